@@ -1,0 +1,232 @@
+"""Reading typed fields out of a located YAML mapping, collecting every
+problem as ``FILE:LINE:COL: path: expected WHAT, got VALUE``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
+
+from .located import LList, LMap, Mark
+
+MISSING = object()
+
+
+def describe(value: Any) -> str:
+    """How a bad value is shown after ``got``."""
+    if value is MISSING:
+        return "nothing"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, list):
+        return "a list"
+    return str(value)
+
+
+class Problems:
+    """Collects problems of one file."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self._items: list[tuple[int, int, int, str]] = []
+
+    def add(self, mark: Mark, path: str, expected: str, got: Any) -> None:
+        text = f"{self.source}:{mark.line}:{mark.col}: {path}: expected {expected}, got {describe(got)}"
+        self._items.append((mark.line, mark.col, len(self._items), text))
+
+    def add_text(self, mark: Mark, path: str, expected: str, got_text: str) -> None:
+        text = f"{self.source}:{mark.line}:{mark.col}: {path}: expected {expected}, got {got_text}"
+        self._items.append((mark.line, mark.col, len(self._items), text))
+
+    def lines(self) -> list[str]:
+        return [item[3] for item in sorted(self._items)]
+
+    def __bool__(self) -> bool:
+        return bool(self._items)
+
+
+def known(names: Iterable[str]) -> str:
+    names = sorted(names)
+    return ", ".join(names) if names else "none are defined"
+
+
+@dataclass(frozen=True)
+class Check:
+    """A value check: ``convert`` returns the value or raises ValueError."""
+
+    expected: str
+    convert: Callable[[Any], Any]
+
+
+def _int(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError
+    return value
+
+
+def integer(lo: int | None = None, hi: int | None = None, what: str = "an integer") -> Check:
+    def convert(value: Any) -> int:
+        value = _int(value)
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ValueError
+        return value
+
+    if lo is not None and hi is not None:
+        what = f"{what} in {lo}..{hi}"
+    elif lo is not None:
+        what = f"{what} >= {lo}"
+    return Check(what, convert)
+
+
+def number(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False,
+           open_hi: bool = False, what: str = "a number") -> Check:
+    def convert(value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError
+        if lo is not None and (value < lo or (open_lo and value == lo)):
+            raise ValueError
+        if hi is not None and (value > hi or (open_hi and value == hi)):
+            raise ValueError
+        return float(value)
+
+    if lo is not None and hi is not None:
+        left, right = ("(" if open_lo else "["), (")" if open_hi else "]")
+        what = f"{what} in {left}{lo:g}, {hi:g}{right}"
+    elif lo is not None:
+        what = f"{what} {'>' if open_lo else '>='} {lo:g}"
+    return Check(what, convert)
+
+
+def _text(value: Any) -> str:
+    if not isinstance(value, str) or not value:
+        raise ValueError
+    return value
+
+
+TEXT = Check("a non-empty string", _text)
+
+
+def _flag(value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError
+    return value
+
+
+FLAG = Check("true or false", _flag)
+
+
+def _argv(value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value:
+        raise ValueError
+    if not all(isinstance(item, str) and item for item in value):
+        raise ValueError
+    return tuple(value)
+
+
+ARGV = Check("a command as a list of strings (argv, no shell)", _argv)
+
+
+def _env(value: Any) -> dict[str, str]:
+    if not isinstance(value, dict):
+        raise ValueError
+    out = {}
+    for key, item in value.items():
+        if not isinstance(key, str) or isinstance(item, (dict, list)) or item is None:
+            raise ValueError
+        out[key] = item if isinstance(item, str) else describe(item)
+    return out
+
+
+ENV = Check("a mapping of variable names to strings", _env)
+
+
+def choice(values: Iterable[str]) -> Check:
+    values = list(values)
+
+    def convert(value: Any) -> str:
+        if value not in values:
+            raise ValueError
+        return value
+
+    return Check("one of " + ", ".join(values), convert)
+
+
+def _names(value: Any) -> tuple[str, ...]:
+    if isinstance(value, str) and value:
+        return (value,)
+    if isinstance(value, list) and all(isinstance(v, str) and v for v in value):
+        return tuple(value)
+    raise ValueError
+
+
+NAMES = Check("a name or a list of names", _names)
+
+
+class Fields:
+    """Typed access to one mapping of the document at ``path``."""
+
+    def __init__(self, problems: Problems, mapping: LMap, path: str,
+                 allowed: Iterable[str]) -> None:
+        self.p, self.m, self.path = problems, mapping, path
+        allowed = list(allowed)
+        for key, mark in mapping.duplicate_keys:
+            problems.add(mark, self.sub(key), "each key once", f"duplicate key {key!r}")
+        for key in mapping:
+            if key not in allowed:
+                problems.add(mapping.key_marks[key], self.sub(key),
+                             "one of the keys " + ", ".join(allowed), key)
+
+    def sub(self, key: Any) -> str:
+        return f"{self.path}.{key}" if self.path else str(key)
+
+    def mark(self, key: str) -> Mark:
+        return self.m.value_marks.get(key, self.m.mark)
+
+    def has(self, key: str) -> bool:
+        return key in self.m
+
+    def get(self, key: str, check: Check, default: Any = None, required: bool = False) -> Any:
+        if key not in self.m:
+            if required:
+                self.p.add(self.m.mark, self.sub(key), check.expected, MISSING)
+            return default
+        value = self.m[key]
+        try:
+            return check.convert(value)
+        except (ValueError, TypeError):
+            self.p.add(self.mark(key), self.sub(key), check.expected, value)
+            return default
+
+    def mapping(self, key: str, required: bool = False) -> LMap | None:
+        if key not in self.m:
+            if required:
+                self.p.add(self.m.mark, self.sub(key), "a mapping", MISSING)
+            return None
+        value = self.m[key]
+        if value is None:
+            return None
+        if not isinstance(value, LMap):
+            self.p.add(self.mark(key), self.sub(key), "a mapping", value)
+            return None
+        return value
+
+    def raw(self, key: str) -> Any:
+        return self.m.get(key, MISSING)
+
+
+def as_map(problems: Problems, value: Any, mark: Mark, path: str, what: str = "a mapping") -> LMap | None:
+    if isinstance(value, LMap):
+        return value
+    problems.add(mark, path, what, value)
+    return None
+
+
+def list_marks(value: Any, fallback: Mark) -> list[Mark]:
+    if isinstance(value, LList):
+        return value.item_marks
+    return []
