@@ -1,0 +1,204 @@
+"""The diagnosis kernel: model + observations in, ranked diagnoses out.
+
+Pure and deterministic: the same model and observations give the same
+result, in the same order, every time.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from math import prod
+from typing import Iterable, Mapping
+
+from ..errors import ObservationError
+from ..model.types import Model
+from . import conflicts as cf
+from .compiled import SCORE_SCALE, CompiledModel
+from .hitting import classes_of, min_card_part, parts_of, subset_minimal
+from .ranking import ListStream, MergeStream, ProductStream, Stream
+
+
+class ObserverState(str, enum.Enum):
+    """What an observer reports (DESIGN.md)."""
+
+    OK = "ok"
+    VIOLATED = "violated"
+    UNKNOWN = "unknown"
+
+
+_STATE_CODE = {ObserverState.OK: cf.OK, ObserverState.VIOLATED: cf.VIOLATED}
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """A set of abnormal components, with the log-odds of its prior."""
+
+    components: tuple[str, ...]
+    log_odds: float
+
+    def __len__(self) -> int:
+        return len(self.components)
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """Components of which at least one is abnormal, and the observers that
+    say so."""
+
+    components: tuple[str, ...]
+    observers: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class DiagnosisResult:
+    """Minimal-cardinality diagnoses as groups: each group is a tuple of
+    classes, each class a tuple of interchangeable components; a diagnosis
+    takes one component of every class of one group. ``count`` is the exact
+    number of diagnoses."""
+
+    cardinality: int
+    count: int
+    groups: tuple[tuple[tuple[str, ...], ...], ...]
+    conflicts: tuple[Conflict, ...]
+    unexplained: tuple[str, ...]
+    exonerated: tuple[str, ...]
+    _stream: Stream | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def fault(self) -> bool:
+        return bool(self.conflicts or self.unexplained)
+
+    @property
+    def inconsistent(self) -> bool:
+        """Some observations are explained by no diagnosis."""
+        return bool(self.unexplained)
+
+    def diagnoses(self, limit: int | None = 100) -> list[Diagnosis]:
+        """The ranked diagnoses (size, then prior, then name), at most
+        ``limit`` of them (None: all ``count``)."""
+        if self._stream is None:
+            return [Diagnosis((), 0.0)] if not self.conflicts else []
+        out = []
+        i = 0
+        while limit is None or i < limit:
+            item = self._stream.get(i)
+            if item is None:
+                break
+            out.append(Diagnosis(item[1], -item[0] / SCORE_SCALE))
+            i += 1
+        return out
+
+    def first(self) -> Diagnosis:
+        found = self.diagnoses(1)
+        return found[0] if found else Diagnosis((), 0.0)
+
+
+class Kernel:
+    """Diagnoses one model; compile once, diagnose often."""
+
+    def __init__(self, model: Model) -> None:
+        self.model = model
+        self.compiled = CompiledModel(model)
+
+    # -- observations -------------------------------------------------------
+    def _states(self, observations: Mapping[str, ObserverState | str]) -> dict[int, int]:
+        index = self.compiled.obs_index
+        unknown = sorted(o for o in observations if o not in index)
+        if unknown:
+            raise ObservationError(
+                f"unknown observer {', '.join(unknown)}; known observers: "
+                f"{', '.join(sorted(index)) or 'none'}")
+        states: dict[int, int] = {}
+        for oid, state in observations.items():
+            try:
+                state = ObserverState(state)
+            except ValueError:
+                raise ObservationError(
+                    f"observer {oid}: expected ok, violated or unknown, got {state!r}") from None
+            code = _STATE_CODE.get(state)
+            if code is not None:
+                states[index[oid]] = code
+        return states
+
+    def observations(self, violated: Iterable[str] = (), ok: Iterable[str] = ()) -> dict[str, ObserverState]:
+        obs = {o: ObserverState.OK for o in ok}
+        obs.update({o: ObserverState.VIOLATED for o in violated})
+        return obs
+
+    # -- diagnosis ----------------------------------------------------------
+    def diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
+        cm = self.compiled
+        prop = cf.propagate(cm, self._states(observations))
+        ids, obs_ids = cm.comp_ids, cm.obs_ids
+        conflicts = tuple(
+            Conflict(tuple(sorted(ids[c] for c in k.comps)),
+                     tuple(sorted(obs_ids[o] for o in k.observers)))
+            for k in prop.conflicts)
+        conflicts = tuple(sorted(conflicts, key=lambda k: (len(k.components), k.components)))
+        unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
+        exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
+        if not prop.conflicts:
+            return DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None)
+
+        sets = [k.comps for k in prop.conflicts]
+        classes = classes_of(sets)
+        class_conflicts = classes.conflicts
+        per_part: list[list[tuple[int, ...]]] = []
+        for part in parts_of(class_conflicts, len(classes.members)):
+            per_part.append(min_card_part([class_conflicts[k] for k in part]))
+
+        members = [self._sorted_members(m) for m in classes.members]
+        cardinality = sum(len(sols[0]) for sols in per_part)
+        count = prod(sum(prod(len(members[c]) for c in sol) for sol in sols) for sols in per_part)
+        class_streams = [ListStream([(-cm.score[c], (ids[c],)) for c in m]) for m in classes.members]
+        part_streams = [
+            MergeStream([ProductStream([class_streams[c] for c in sol]) for sol in sols])
+            for sols in per_part]
+        stream = part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
+
+        groups = self._groups(per_part, members)
+        return DiagnosisResult(cardinality, count, groups, conflicts, unexplained, exonerated, stream)
+
+    def _sorted_members(self, comps: tuple[int, ...]) -> tuple[str, ...]:
+        cm = self.compiled
+        return tuple(cm.comp_ids[c] for c in sorted(comps, key=lambda c: (-cm.score[c], cm.comp_ids[c])))
+
+    @staticmethod
+    def _groups(per_part: list[list[tuple[int, ...]]], members: list[tuple[str, ...]],
+                limit: int = 1000) -> tuple[tuple[tuple[str, ...], ...], ...]:
+        """Groups as products of the parts' solutions (at most ``limit``)."""
+        groups: list[tuple[tuple[str, ...], ...]] = [()]
+        for sols in per_part:
+            nxt = []
+            for group in groups:
+                for sol in sols:
+                    nxt.append(group + tuple(members[c] for c in sol))
+                    if len(nxt) >= limit:
+                        break
+                if len(nxt) >= limit:
+                    break
+            groups = nxt
+        return tuple(tuple(sorted(g)) for g in groups)
+
+    def subset_minimal(self, observations: Mapping[str, ObserverState | str],
+                       max_size: int) -> list[tuple[str, ...]]:
+        """All subset-minimal diagnoses with at most ``max_size``
+        components, smallest first, then by name."""
+        cm = self.compiled
+        prop = cf.propagate(cm, self._states(observations))
+        if not prop.conflicts:
+            return [()]
+        classes = classes_of([k.comps for k in prop.conflicts])
+        found: set[tuple[str, ...]] = set()
+        for sol in subset_minimal(classes.conflicts, max_size):
+            combos: list[tuple[str, ...]] = [()]
+            for cls in sol:
+                combos = [c + (cm.comp_ids[m],) for c in combos for m in classes.members[cls]]
+            found.update(tuple(sorted(c)) for c in combos)
+        return sorted(found, key=lambda s: (len(s), s))
+
+
+def diagnose(model: Model, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
+    """One-shot convenience: compile ``model`` and diagnose."""
+    return Kernel(model).diagnose(observations)
