@@ -55,8 +55,8 @@ services:
 
 connections:
   # --- bus level: frames on can0 ----------------------------------------
-  SYNC:         {type: frame, from: CAN, to: [drive, sonar], bus: can0, cob_id: 0x080}
-  drive.rpdo1:  {type: frame, from: CAN, to: [drive], bus: can0, cob_id: drive.rpdo1}
+  SYNC:         {type: frame, from: CAN, to: [drive, sonar], bus: can0, cob_id: 0x080, inputs: []}
+  drive.rpdo1:  {type: frame, from: CAN, to: [drive], bus: can0, cob_id: drive.rpdo1, inputs: []}
   drive.tpdo1:  {type: frame, from: drive, to: [CAN], cob_id: tpdo1, inputs: [SYNC]}
   sonar.tpdo1:  {type: frame, from: sonar, to: [CAN], cob_id: tpdo1, inputs: [SYNC]}
   # --- software level: calls (strong) and events (weak) over mqtt -------
