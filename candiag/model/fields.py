@@ -85,14 +85,14 @@ def integer(lo: int | None = None, hi: int | None = None, what: str = "an intege
 
 def number(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False,
            open_hi: bool = False, what: str = "a number") -> Check:
-    def convert(value: Any) -> float:
+    def convert(value: Any) -> int | float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError
         if lo is not None and (value < lo or (open_lo and value == lo)):
             raise ValueError
         if hi is not None and (value > hi or (open_hi and value == hi)):
             raise ValueError
-        return float(value)
+        return value
 
     if lo is not None and hi is not None:
         left, right = ("(" if open_lo else "["), (")" if open_hi else "]")

@@ -189,7 +189,7 @@ class _Builder:
                 self.p.add(key_mark, path, "a component name", cid)
                 continue
             if cid in self.components:
-                self.p.add(key_mark, path, "a component id used once",
+                self.p.add_text(key_mark, path, "a component id used once",
                            f"{cid!r}, already defined at line {self.component_marks[cid].line}")
                 continue
             if body is None:
@@ -307,9 +307,9 @@ class _Builder:
                 continue
             other = node_ids.get((bus, node_id))
             if other is not None:
-                self.p.add(self.component_marks[cid], f"nodes.{cid}.node_id",
-                           f"a node id not used by another node on bus {bus}",
-                           f"{node_id}, already used by {other}")
+                self.p.add_text(self.component_marks[cid], f"nodes.{cid}.node_id",
+                                f"a node id not used by another node on bus {bus}",
+                                f"{node_id}, already used by {other}")
             node_ids[(bus, node_id)] = cid
             hb = f"{cid}.heartbeat"
             self.connections[hb] = Connection(
@@ -338,7 +338,7 @@ class _Builder:
                 self.p.add(key_mark, path, "a connection name", cid)
                 continue
             if cid in self.connections:
-                self.p.add(key_mark, path, "a connection id used once",
+                self.p.add_text(key_mark, path, "a connection id used once",
                            f"{cid!r}, already defined at line {self.connection_marks[cid].line}")
                 continue
             body = as_map(self.p, body, value_mark, path)

@@ -44,7 +44,13 @@ def _scalar(constructor: _Constructor, node: yaml.ScalarNode) -> Any:
     return constructor.construct_object(node, deep=True)
 
 
+_PLAIN = {"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq"}
+
+
 def _build(constructor: _Constructor, node: yaml.Node) -> Any:
+    if isinstance(node, (yaml.MappingNode, yaml.SequenceNode)) and node.tag not in _PLAIN:
+        raise yaml.constructor.ConstructorError(
+            None, None, f"a tag this loader does not construct: {node.tag}", node.start_mark)
     if isinstance(node, yaml.MappingNode):
         constructor.flatten_mapping(node)
         out = LMap()

@@ -1,0 +1,235 @@
+"""The YAML loader: every problem at once, each with its position, messages
+pinned word for word."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from candiag.errors import ModelError
+from candiag.model import ConnectionType, Kind, NMTState, ObserverType, load_model, parse_model
+from candiag.model.types import FaultMode
+
+HERE = Path(__file__).parent
+
+BROKEN_EXPECTED = """\
+X:2:1: colour: expected one of the keys name, settle_ms, defaults, buses, brokers, services, nodes, can_nodes, connections, observers, got 'colour'
+X:4:51: buses.can0.bitrate: expected a bitrate in bit/s in 1..8000000, got 'fast'
+X:8:36: services.A.prior: expected a probability in (0, 1), got 2
+X:9:12: services.B.run: expected a command as a list of strings (argv, no shell), got 'python3 b.py'
+X:10:6: services.C.unit: expected a systemd unit name for backend systemd, got nothing
+X:11:3: services.A: expected a component id used once, got 'A', already defined at line 8
+X:13:20: nodes.drive.node_id: expected a node id in 1..127, got 200
+X:14:28: nodes.sonar.bus: expected one of the known buses (can0), got 'can1'
+X:15:3: nodes.arm.heartbeat_ms: expected a heartbeat period in ms > 0 (observer o9 consumes it), got 0
+X:16:3: nodes.arm2.node_id: expected a node id not used by another node on bus can0, got 4, already used by arm
+X:18:3: connections.x1: expected no cycle of strong dependencies, got A -> B -> A
+X:20:27: connections.x3.from: expected one of the known components (A, B, C, arm, arm2, can0, drive, mqtt, sonar), got 'Z'
+X:20:38: connections.x3.to: expected one of the known components (A, B, C, arm, arm2, can0, drive, mqtt, sonar), got 'Q'
+X:21:3: connections.x4.cob_id: expected a frame produced by arm (0x184 is the TPDO1 of node_id 4), got one from A
+X:22:3: connections.x5.cob_id: expected a COB-ID that arm transmits (0x204 is its own RPDO1), got 0x204 from arm
+X:23:7: connections.x6.bus: expected the bus the frame travels on (A is on none), got nothing
+X:23:38: connections.x6.cob_id: expected a standard CAN id (0..0x7FF; set extended: true for 29-bit ids), got 0x900
+X:24:14: connections.x7.type: expected one of call, resource, event, frame, got 'telepathy'
+X:25:48: connections.x8.inputs: expected a connection that A consumes (x2, x5), got 'x9'
+X:27:37: observers.o1.event: expected a connection of type event, got call 'x1'
+X:28:37: observers.o2.event: expected one of the known event connections (x8), got 'nope'
+X:28:55: observers.o2.max_gap_ms: expected a time in ms > 0, got -5
+X:29:50: observers.o3.consumer_ms: expected a consumer time above the producer time (50 ms of arm2), got 40
+X:30:32: observers.o4.service: expected a service, got canopen_node 'drive'
+X:30:44: observers.o4.min: expected an integer >= 1, got 0
+X:31:47: observers.o5.client: expected a consumer of x1 (B), got 'A'
+X:32:14: observers.o6.type: expected one of periodic_event, conditional_event, periodic_call, threads, periodic_frame, conditional_frame, heartbeat, emcy, bus_state, alive, progress, memory, got 'bogus'
+X:33:33: observers.o7.extra_key: expected one of the keys type, description, service, got 'extra_key'
+X:34:69: observers.o8.min_gap_ms: expected a time below max_gap_ms (10), got 20"""
+
+
+def problems(text: str) -> list[str]:
+    with pytest.raises(ModelError) as info:
+        parse_model(textwrap.dedent(text), "m.yaml")
+    return info.value.problems
+
+
+def test_every_problem_at_once_with_positions():
+    path = HERE / "models" / "broken.yaml"
+    with pytest.raises(ModelError) as info:
+        load_model(path)
+    got = [line.replace(str(path), "X", 1) for line in info.value.problems]
+    assert got == BROKEN_EXPECTED.splitlines()
+
+
+def test_yaml_syntax_error_names_file_line_and_column():
+    assert problems("a: [1,\n") == [
+        "m.yaml:2:1: document: expected valid YAML, got expected the node content, but found '<stream end>'"]
+
+
+def test_unreadable_file(tmp_path):
+    with pytest.raises(ModelError) as info:
+        load_model(tmp_path / "missing.yaml")
+    assert info.value.problems == [
+        f"{tmp_path / 'missing.yaml'}: expected a readable model file, got No such file or directory"]
+
+
+def test_document_must_be_a_mapping():
+    assert problems("- a\n- b\n") == [
+        "m.yaml:1:1: document: expected a mapping of model sections, got a list"]
+
+
+def test_duplicate_ids_across_kinds_and_within_sections():
+    got = problems("""\
+        buses:
+          X: {interface: virtual, channel: c}
+        services:
+          X: {run: [a]}
+        connections:
+          e: {type: event, from: X, to: []}
+          e: {type: event, from: X}
+        observers:
+          o: {type: alive, service: X}
+          o: {type: alive, service: X}
+        """)
+    assert got == [
+        "m.yaml:4:3: services.X: expected a component id used once, got 'X', already defined at line 2",
+        "m.yaml:7:3: connections.e: expected a connection id used once, got 'e', already defined at line 6",
+        "m.yaml:9:29: observers.o.service: expected a service or a broker, got bus 'X'",
+        "m.yaml:10:3: observers.o: expected an observer id used once, got 'o', already defined at line 9",
+    ]
+
+
+def test_node_id_twice_on_one_bus_but_fine_on_two_buses():
+    base = """\
+        buses:
+          a: {interface: virtual, channel: a}
+          b: {interface: virtual, channel: b}
+        nodes:
+          n1: {node_id: 5, bus: a}
+          n2: {node_id: 5, bus: %s}
+        """
+    parse_model(textwrap.dedent(base % "b"), "m.yaml")
+    assert problems(base % "a") == [
+        "m.yaml:6:3: nodes.n2.node_id: expected a node id not used by another node on bus a, got 5, already used by n1"]
+
+
+def test_heartbeat_consumer_time_must_exceed_producer_time():
+    text = """\
+        buses: {can0: {interface: virtual, channel: c}}
+        nodes: {drive: {node_id: 2, bus: can0, heartbeat_ms: 100}}
+        observers:
+          hb: {type: heartbeat, node: drive, consumer_ms: %s}
+        """
+    assert problems(text % 100) == [
+        "m.yaml:4:51: observers.hb.consumer_ms: expected a consumer time above the producer time (100 ms of drive), got 100"]
+    model = parse_model(textwrap.dedent(text % 250), "m.yaml")
+    assert model.observers["hb"].params["consumer_ms"] == 250
+
+
+def test_heartbeat_defaults_three_times_producer_and_operational():
+    model = parse_model(textwrap.dedent("""\
+        buses: {can0: {interface: virtual, channel: c}}
+        nodes: {drive: {node_id: 2, bus: can0, heartbeat_ms: 100}}
+        observers: {hb: {type: heartbeat, node: drive}}
+        """))
+    hb = model.observers["hb"]
+    assert hb.params["consumer_ms"] == 300
+    assert hb.params["states"] == (NMTState.OPERATIONAL,)
+    conn = model.connections[hb.connection]
+    assert (conn.producer, conn.via, conn.cob_id, conn.inputs) == ("drive", "can0", 0x702, ())
+
+
+def test_cob_id_object_names_resolve_per_node():
+    model = parse_model(textwrap.dedent("""\
+        buses: {can0: {interface: virtual, channel: c}}
+        nodes: {drive: {node_id: 2, bus: can0}}
+        services: {CAN: {run: [x]}}
+        connections:
+          t: {type: frame, from: drive, to: [CAN], cob_id: tpdo2}
+          r: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: drive.rpdo1}
+          sdo: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: drive.sdo_rx}
+        """))
+    assert model.connections["t"].cob_id == 0x282
+    assert model.connections["t"].via == "can0"  # a node's frames default to its bus
+    assert model.connections["r"].cob_id == 0x202
+    assert model.connections["sdo"].cob_id == 0x602
+
+
+def test_extended_ids_need_the_flag():
+    text = """\
+        buses: {can0: {interface: virtual, channel: c}}
+        can_nodes: {lidar: {bus: can0}}
+        connections:
+          f: {type: frame, from: lidar, cob_id: 0x18FF0010%s}
+        """
+    assert problems(text % "") == [
+        "m.yaml:4:41: connections.f.cob_id: expected a standard CAN id (0..0x7FF; set extended: true for 29-bit ids), got 0x18FF0010"]
+    model = parse_model(textwrap.dedent(text % ", extended: true"))
+    assert model.connections["f"].extended and model.connections["f"].cob_id == 0x18FF0010
+
+
+def test_frames_travel_on_buses_and_events_via_brokers():
+    got = problems("""\
+        buses: {can0: {interface: virtual, channel: c}}
+        brokers: {mqtt: {}}
+        services: {A: {run: [a]}, B: {run: [b]}}
+        connections:
+          e: {type: event, from: A, to: [B], via: can0}
+          f: {type: frame, from: A, to: [B], bus: mqtt, cob_id: 0x123}
+        """)
+    assert got == [
+        "m.yaml:5:43: connections.e.via: expected a broker, got bus 'can0'",
+        "m.yaml:6:43: connections.f.bus: expected a bus, got broker 'mqtt'",
+    ]
+
+
+def test_defaults_and_kinds(robot):
+    assert robot.components["can0"].kind is Kind.BUS
+    assert robot.components["can0"].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
+    assert robot.components["mqtt"].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
+    assert robot.components["Motion"].fault_mode is FaultMode.WEAK
+    assert robot.components["Motion"].repair.stop_delays_s == (5.0, 5.0)
+    assert robot.components["Motion"].params["run"][-1] == "motion"
+    assert robot.connections["CAN_2"].type is ConnectionType.CALL and robot.connections["CAN_2"].strong
+    assert not robot.connections["MotionDelta"].strong
+    # default inputs: everything the producer consumes; narrowed where given
+    assert robot.connections["WorldState"].inputs == ("MotionDelta", "ObjectMeasurement")
+    assert robot.connections["CAN_2"].inputs == ("drive.tpdo1",)
+    assert robot.observers["motion_threads"].type is ObserverType.THREADS
+    assert robot.observers["motion_threads"].params["min"] == 6
+    assert robot.observers["range_sensor_calls"].extra == ("BehaviorEngine",)
+
+
+def test_repair_settings_and_priors():
+    model = parse_model(textwrap.dedent("""\
+        defaults:
+          priors: {service: 0.2}
+          repair: {stop_delays_s: [1, 2], rate_limit: {burst: 5, interval_s: 60}}
+        services:
+          A: {run: [a]}
+          B: {run: [b], prior: 0.5, repair: {safe_state: [stop-motors, --now]}}
+          C: {match: c-daemon}
+        """))
+    a, b, c = (model.components[x] for x in "ABC")
+    assert a.prior == 0.2 and b.prior == 0.5
+    assert a.repair.stop_delays_s == (1.0, 2.0) and b.repair.stop_delays_s == (1.0, 2.0)
+    assert b.repair.rate_limit.burst == 5 and b.repair.safe_state == ("stop-motors", "--now")
+    assert c.params["backend"] == "observe" and not c.restartable
+
+
+def test_safe_state_must_be_an_argv_list():
+    got = problems("""\
+        services:
+          A: {run: [a], repair: {safe_state: "stop-motors --now"}}
+        """)
+    assert got == ["m.yaml:2:38: services.A.repair.safe_state: expected a command as a list of strings "
+                   "(argv, no shell), got 'stop-motors --now'"]
+
+
+def test_yaml_is_loaded_safely():
+    got = problems("name: !!python/object/apply:os.system ['true']\n")
+    assert len(got) == 1 and "expected valid YAML" in got[0]
+
+
+def test_shipped_models_load():
+    for path in sorted((HERE.parent / "models").glob("*.yaml")):
+        load_model(path)
