@@ -46,6 +46,7 @@ class CompiledModel:
             model.components[cid].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
             for cid in self.comp_ids
         ]
+        self.strong_fault_comps: list[int] = [c for c, s in enumerate(self.strong_fault) if s]
         self.score: list[int] = []
         for cid in self.comp_ids:
             p = model.components[cid].prior

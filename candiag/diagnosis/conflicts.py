@@ -72,18 +72,24 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
     plain_violated: dict[int, list[int]] = {}  # conn -> violated observers w/o extras
     extra_violated: list[int] = []
     comp_violated: dict[int, list[int]] = {}
+    obs_conn, obs_comp, obs_extra = cm.obs_conn, cm.obs_comp, cm.obs_extra
     for o, st in states.items():
-        j = cm.obs_conn[o]
+        j = obs_conn[o]
         if j < 0:
             if st == VIOLATED:
-                comp_violated.setdefault(cm.obs_comp[o], []).append(o)
-            continue
-        if st == OK:
+                c = obs_comp[o]
+                if c in comp_violated:
+                    comp_violated[c].append(o)
+                else:
+                    comp_violated[c] = [o]
+        elif st == OK:
             status[j] = OK
-        elif cm.obs_extra[o]:
+        elif obs_extra[o]:
             extra_violated.append(o)
+        elif j in plain_violated:
+            plain_violated[j].append(o)
         else:
-            plain_violated.setdefault(j, []).append(o)
+            plain_violated[j] = [o]
 
     unexplained: list[int] = []
     for j, observers in plain_violated.items():
@@ -94,9 +100,11 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
             status[j] = VIOLATED
 
     exonerated: set[int] = set()
-    for c, strong in enumerate(cm.strong_fault):
-        if strong and any(status[j] == OK for j in cm.direct_outputs[c]):
-            exonerated.add(c)
+    for c in cm.strong_fault_comps:
+        for j in cm.direct_outputs[c]:
+            if status[j] == OK:
+                exonerated.add(c)
+                break
 
     raw: list[ConflictSet] = []
     for c, observers in comp_violated.items():

@@ -27,7 +27,8 @@ class ObserverState(str, enum.Enum):
     UNKNOWN = "unknown"
 
 
-_STATE_CODE = {ObserverState.OK: cf.OK, ObserverState.VIOLATED: cf.VIOLATED}
+#: observer state (enum or its string) -> propagation code; unknown is 0
+_CODES: dict[object, int] = {"ok": cf.OK, "violated": cf.VIOLATED, "unknown": cf.UNKNOWN}
 
 
 @dataclass(frozen=True)
@@ -104,21 +105,22 @@ class Kernel:
     # -- observations -------------------------------------------------------
     def _states(self, observations: Mapping[str, ObserverState | str]) -> dict[int, int]:
         index = self.compiled.obs_index
-        unknown = sorted(o for o in observations if o not in index)
-        if unknown:
-            raise ObservationError(
-                f"unknown observer {', '.join(unknown)}; known observers: "
-                f"{', '.join(sorted(index)) or 'none'}")
+        codes = _CODES
         states: dict[int, int] = {}
-        for oid, state in observations.items():
-            try:
-                state = ObserverState(state)
-            except ValueError:
+        try:
+            for oid, state in observations.items():
+                code = codes[state]
+                if code:
+                    states[index[oid]] = code
+        except (KeyError, TypeError):
+            unknown = sorted(o for o in observations if o not in index)
+            if unknown:
                 raise ObservationError(
-                    f"observer {oid}: expected ok, violated or unknown, got {state!r}") from None
-            code = _STATE_CODE.get(state)
-            if code is not None:
-                states[index[oid]] = code
+                    f"unknown observer {', '.join(unknown)}; known observers: "
+                    f"{', '.join(sorted(index)) or 'none'}") from None
+            bad = next(o for o, s in observations.items() if s not in codes)
+            raise ObservationError(f"observer {bad}: expected ok, violated or unknown, "
+                                   f"got {observations[bad]!r}") from None
         return states
 
     def observations(self, violated: Iterable[str] = (), ok: Iterable[str] = ()) -> dict[str, ObserverState]:
