@@ -202,12 +202,14 @@ def _rule(element: ET.Element, cid: str, path: str, marks: dict[ET.Element, Mark
     ok = True
     for child in element:
         pname = child.get("name")
-        ppath = f"{path}.property[{pname}]"
-        if child.tag != "property" or pname not in allowed:
-            what = (f"a <property> of {cls} named one of " + ", ".join(allowed))
-            p.add(marks[child], ppath if child.tag == "property" else f"{path}.{child.tag}", what,
-                  MISSING if child.tag == "property" and pname is None else
-                  (pname if child.tag == "property" else child.tag))
+        ppath = f"{path}.property[{pname}]" if pname else f"{path}.property"
+        if child.tag != "property":
+            p.add(marks[child], f"{path}.{child.tag}", "a <property> element", child.tag)
+            ok = False
+            continue
+        if pname not in allowed:
+            p.add(marks[child], ppath, f"a <property> of {cls} named one of " + ", ".join(allowed),
+                  MISSING if pname is None else pname)
             ok = False
             continue
         if pname in rule.marks:
@@ -237,12 +239,13 @@ class _Draft:
     connections: dict[str, dict[str, Any]] = field(default_factory=dict)
     connection_rules: dict[str, _Rule] = field(default_factory=dict)
     observers: dict[str, dict[str, Any]] = field(default_factory=dict)
-    calls: list[tuple[str, str, _Rule, str]] = field(default_factory=list)  # client, server
+    calls: list[tuple[str, str, _Rule]] = field(default_factory=list)  # client, server
 
 
 class _Importer:
     def __init__(self, source: str) -> None:
         self.p = Problems(source)
+        self.events: dict[str, _Rule] = {}  # event name -> its first production rule
 
     def run(self, xml_text: str, source: str) -> _Draft:
         root, marks = _parse(xml_text, source)
@@ -250,8 +253,10 @@ class _Importer:
         if self.p:  # the references below would only repeat these problems
             raise ModelError(self.p.lines())
         d = self.d = _Draft(name, {cid: None for cid in defined})
-        taken = {r.props["event-name"] for r in rules if r.cls in _PRODUCTION_RULES}
-        taken |= {r.props["method-name"] for r in rules if r.cls == PERIODIC_CALL}
+        for r in rules:  # an event's name is its own, whatever rule comes first
+            if r.cls in _PRODUCTION_RULES:
+                self.events.setdefault(r.props["event-name"], r)
+        taken = set(self.events) | {r.props["method-name"] for r in rules if r.cls == PERIODIC_CALL}
         for r in rules:
             c = r.component
             if r.cls == SPAWNS:
@@ -293,26 +298,26 @@ class _Importer:
         self.d.connections[cid] = {"type": "call", "from": server, "to": [r.component],
                                    "dependency": True}
         self.d.connection_rules[cid] = r
-        self.d.calls.append((r.component, server, r, "component-id"))
+        self.d.calls.append((r.component, server, r))
 
     def _claim(self, r: _Rule, prop: str, ctype: str, producer: str) -> dict[str, Any] | None:
         """The connection named by ``prop``: created, or checked to match."""
         cid = r.props[prop]
+        mark, path = r.at(prop)
+        event = self.events.get(cid)
+        if ctype == "call" and event is not None:
+            self.p.add_text(mark, path, f"a name not used by an event ({event.cls} at line "
+                            f"{event.marks[''].line})", repr(cid))
+            return None
         conn = self.d.connections.get(cid)
         if conn is None:
             conn = self.d.connections[cid] = {"type": ctype, "from": producer, "to": []}
             self.d.connection_rules[cid] = r
-            return conn
-        first = self.d.connection_rules[cid]
-        mark, path = r.at(prop)
-        if conn["type"] != ctype:
-            self.p.add_text(mark, path, f"a name not used by {_A[conn['type']]} ({first.cls} at "
-                            f"line {first.marks[''].line})", repr(cid))
-            return None
-        if conn["from"] != producer:
+        elif conn["from"] != producer:
             what = "produced" if ctype == "event" else "served"
-            self.p.add_text(mark, path, f"{_A[ctype]} {what} by one component ({cid} is {what} by "
-                            f"{conn['from']}, line {first.marks[''].line})", repr(producer))
+            line = self.d.connection_rules[cid].marks[""].line
+            self.p.add_text(mark, path, f"{_A[ctype]} {what} by one component ({cid} is {what} "
+                            f"by {conn['from']}, line {line})", repr(producer))
             return None
         return conn
 
@@ -344,7 +349,7 @@ class _Importer:
         if "max-response-time" in r.props:
             body["answer_within_ms"] = r.props["max-response-time"]
         self._observer(f"{method}_{r.component}_calls", body)
-        self.d.calls.append((r.component, server, r, "component-id"))
+        self.d.calls.append((r.component, server, r))
 
     def _consume(self, r: _Rule, prop: str, own_is_error: bool) -> None:
         event = r.props[prop]
@@ -367,10 +372,10 @@ class _Importer:
         deps: dict[str, list[str]] = {}
         for client, server, *_ in self.d.calls:
             deps.setdefault(client, []).append(server)
-        for client, server, rule, prop in self.d.calls:
+        for client, server, rule in self.d.calls:
             path = _find_path(deps, server, client)
             if path is not None:
-                mark, where = rule.at(prop)
+                mark, where = rule.at("component-id")
                 self.p.add_text(mark, where, "no cycle of strong dependencies",
                                 " -> ".join([client, *path]))
                 return  # one report per cycle is enough; the first will do
