@@ -119,3 +119,25 @@ def test_console_entry_point_runs():
     proc = subprocess.run([sys.executable, "-m", "candiag", "model", "check", ROBOT],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "ok (13 components" in proc.stdout
+
+
+def test_model_import_and_export_round_trip(capsys, tmp_path):
+    out_yaml = tmp_path / "motion.yaml"
+    code, _, _ = run(capsys, "model", "import", str(MODELS / "paper-table1.xml"), "-o", str(out_yaml))
+    assert code == 0
+    code, out, _ = run(capsys, "model", "show", str(out_yaml), "--json")
+    doc = json.loads(out)
+    motion = next(c for c in doc["components"] if c["id"] == "MotionService")
+    assert motion["depends_strong"] == ["CanService"]
+    assert {(o["type"], o["producer"]) for o in doc["observers"]} == {
+        ("threads", "MotionService"), ("periodic_event", "MotionService")}
+    code, xml_out, _ = run(capsys, "model", "export", str(out_yaml))
+    assert code == 0 and 'class="SPAWNS-PROCESS-RULE"' in xml_out
+    assert '<property name="max-sleep-time">150</property>' in xml_out
+
+
+def test_model_import_broken_xml_exits_2(capsys, tmp_path):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<model><component id='A'>\n")
+    code, out, err = run(capsys, "model", "import", str(bad))
+    assert code == 2 and out == "" and err.startswith(f"{bad}:")
