@@ -6,25 +6,16 @@ result, in the same order, every time.
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass, field
 from math import prod
 from typing import Iterable, Mapping
 
 from ..errors import ObservationError
-from ..model.types import Model
+from ..model.types import Model, ObserverState
 from . import conflicts as cf
 from .compiled import SCORE_SCALE, CompiledModel
 from .hitting import classes_of, min_card_part, parts_of, subset_minimal
 from .ranking import ListStream, MergeStream, ProductStream, Stream
-
-
-class ObserverState(str, enum.Enum):
-    """What an observer reports (DESIGN.md)."""
-
-    OK = "ok"
-    VIOLATED = "violated"
-    UNKNOWN = "unknown"
 
 
 #: observer state (enum or its string) -> propagation code; unknown is 0

@@ -81,6 +81,15 @@ CONNECTION_OBSERVERS = frozenset(
 )
 
 
+class ObserverState(str, enum.Enum):
+    """What an observer reports (DESIGN.md): ``unknown`` until it has
+    watched long enough to tell."""
+
+    OK = "ok"
+    VIOLATED = "violated"
+    UNKNOWN = "unknown"
+
+
 class NMTState(str, enum.Enum):
     """CANopen NMT states with their heartbeat codes (CiA 301)."""
 

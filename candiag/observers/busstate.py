@@ -1,0 +1,154 @@
+"""The bus-state observer and the decoding of SocketCAN error frames
+(``linux/can/error.h``).
+
+An error frame's CAN id holds the error classes; data bytes give details
+(data[1]: controller state, data[2..3]: protocol violation). Error-warning
+is only reported; error-passive and bus-off are violations, as is an error
+frame rate above the bound or a bus that is entirely silent when frames are
+expected.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+from ..model.types import Observer, ObserverState
+from .base import OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+
+# error classes (CAN id of an error frame)
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200
+
+ERROR_CLASSES = {
+    CAN_ERR_TX_TIMEOUT: "tx_timeout", CAN_ERR_LOSTARB: "lost_arbitration",
+    CAN_ERR_CRTL: "controller", CAN_ERR_PROT: "protocol", CAN_ERR_TRX: "transceiver",
+    CAN_ERR_ACK: "no_ack", CAN_ERR_BUSOFF: "bus_off", CAN_ERR_BUSERROR: "bus_error",
+    CAN_ERR_RESTARTED: "restarted", CAN_ERR_CNT: "counters",
+}
+
+# controller status, data[1] with CAN_ERR_CRTL
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+
+@dataclass(frozen=True)
+class ErrorFrame:
+    classes: tuple[str, ...]
+    warning: bool
+    passive: bool
+    active: bool
+    bus_off: bool
+    restarted: bool
+    tx_errors: int | None
+    rx_errors: int | None
+
+
+def decode_error_frame(can_id: int, data: bytes) -> ErrorFrame:
+    can_id &= 0x1FFFFFFF
+    classes = tuple(name for bit, name in ERROR_CLASSES.items() if can_id & bit)
+    ctrl = data[1] if len(data) > 1 and can_id & CAN_ERR_CRTL else 0
+    counters = can_id & CAN_ERR_CNT and len(data) > 7
+    return ErrorFrame(
+        classes=classes,
+        warning=bool(ctrl & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING)),
+        passive=bool(ctrl & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE)),
+        active=bool(ctrl & CAN_ERR_CRTL_ACTIVE),
+        bus_off=bool(can_id & CAN_ERR_BUSOFF),
+        restarted=bool(can_id & CAN_ERR_RESTARTED),
+        tx_errors=data[6] if counters else None,
+        rx_errors=data[7] if counters else None,
+    )
+
+
+class BusState(ObserverLogic):
+    """Bus-off, error-passive, error frames per second, silence."""
+
+    WINDOW_S = 1.0
+
+    def __init__(self, spec: Observer) -> None:
+        super().__init__(spec)
+        p = spec.params
+        self.max_rate = float(p.get("max_error_rate") if p.get("max_error_rate") is not None else 10.0)
+        self.silent = float(p["silent_ms"]) / 1e3 if p.get("silent_ms") else None
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.last_frame: float | None = None
+        self.errors: deque[float] = deque()
+        self.by_class: dict[str, int] = {}
+        self.error_frames = 0
+        self.bus_off_at: float | None = None
+        self.passive_at: float | None = None
+        self.warning = False
+        self.down_since: float | None = None  # the interface is down (ENETDOWN)
+
+    def frame(self, now: float) -> None:
+        self.last_frame = now
+        if self.bus_off_at is not None and now > self.bus_off_at:
+            self.bus_off_at = None  # frames flow again: the controller recovered
+
+    def error_frame(self, now: float, err: ErrorFrame) -> None:
+        self.error_frames += 1
+        for name in err.classes:
+            self.by_class[name] = self.by_class.get(name, 0) + 1
+        self.errors.append(now)
+        if err.bus_off:
+            self.bus_off_at = now
+        if err.restarted:
+            self.bus_off_at = None
+        if err.passive:
+            self.passive_at = now
+        if err.active:
+            self.passive_at = None
+            self.warning = False
+        elif err.warning:
+            self.warning = True
+
+    def interface_down(self, now: float, down: bool) -> None:
+        """The frame source reports the interface down (ENETDOWN) or up."""
+        self.down_since = now if down else None
+
+    def rate(self, now: float) -> float:
+        errors = self.errors
+        while errors and errors[0] < now - self.WINDOW_S:
+            errors.popleft()
+        return len(errors) / self.WINDOW_S
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        if self.down_since is not None:
+            return VIOLATED, "interface down", self.down_since
+        if self.bus_off_at is not None:
+            return VIOLATED, "bus-off", self.bus_off_at
+        rate = self.rate(now)
+        if rate > self.max_rate:
+            return VIOLATED, f"{rate:.0f} error frames/s (max {self.max_rate:g})", self.errors[-1]
+        if self.passive_at is not None:
+            if now - self.passive_at <= self.WINDOW_S or rate > 0:
+                return VIOLATED, "error-passive", self.passive_at
+            self.passive_at = None  # a second without errors: back to active
+        if self.silent is not None:
+            last = self.last_frame
+            if last is None:
+                if now - self.started >= self.silent:
+                    return VIOLATED, f"bus silent for {ms(now - self.started)}", self.started + self.silent
+                return UNKNOWN, "waiting for frames", now
+            if now - last > self.silent:
+                return VIOLATED, f"bus silent for {ms(now - last)}", last + self.silent
+        elif self.last_frame is None and not self.error_frames:
+            return UNKNOWN, "waiting for frames", now
+        detail = "error-warning" if self.warning else "error-active"
+        return OK, f"{detail}, {rate:.0f} error frames/s", now

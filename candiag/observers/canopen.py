@@ -1,0 +1,148 @@
+"""CANopen observers: the heartbeat consumer (CiA 301) and EMCY."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..model.types import NMTState, Observer, ObserverState
+from .base import OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
+
+
+class Heartbeat(ObserverLogic):
+    """Heartbeat consumer. Monitoring starts at the first heartbeat, or at
+    start-up for a mandatory node; a heartbeat older than the consumer time
+    is a loss; the NMT state must be in the expected set. A boot-up in the
+    middle of operation is a reset nobody asked for: reported as a notice,
+    unless the agent announced it (:meth:`expect_bootup`)."""
+
+    def __init__(self, spec: Observer) -> None:
+        super().__init__(spec)
+        p = spec.params
+        self.consumer = float(p["consumer_ms"]) / 1e3
+        self.expected = frozenset(NMTState(s) for s in p["states"])
+        self.mandatory = bool(p.get("mandatory"))
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.last: float | None = None
+        self.nmt: NMTState | None = None
+        self.bootups = 0
+        self.unexpected_bootups = 0
+        self.malformed = 0
+        self._expect_bootup_until = -1.0
+
+    def expect_bootup(self, until: float) -> None:
+        """The agent resets the node: a boot-up before ``until`` is expected."""
+        self._expect_bootup_until = until
+
+    def feed(self, now: float, data: bytes) -> None:
+        if len(data) < 1:
+            self.malformed += 1
+            return
+        try:
+            state = NMTState.from_code(data[0] & 0x7F)
+        except ValueError:
+            self.malformed += 1
+            return
+        if state is NMTState.BOOTUP:
+            self.bootups += 1
+            if self.last is not None and now > self._expect_bootup_until:
+                self.unexpected_bootups += 1
+                self.notices.append(Notice(self.id, now, "unexpected boot-up: the node reset "
+                                                         "without being asked"))
+        self.last = now
+        self.nmt = state
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        last = self.last
+        if last is None:
+            deadline = self.started + self.consumer
+            if self.mandatory and now >= deadline:
+                return VIOLATED, f"no heartbeat within {ms(self.consumer)}", deadline
+            return UNKNOWN, "waiting for the first heartbeat", now
+        if now - last > self.consumer:
+            return VIOLATED, f"heartbeat lost: none for {ms(now - last)} (consumer time " \
+                             f"{ms(self.consumer)})", last + self.consumer
+        assert self.nmt is not None
+        if self.nmt not in self.expected:
+            wanted = ", ".join(sorted(s.value for s in self.expected))
+            return VIOLATED, f"NMT state {self.nmt.value}, expected {wanted}", last
+        return OK, f"{self.nmt.value}, last {ms(now - last)} ago", last
+
+
+#: CiA 301 emergency error code classes (high byte, or the whole code)
+EMCY_CLASSES = {
+    0x00: "error reset or no error", 0x10: "generic error", 0x20: "current",
+    0x21: "current, device input side", 0x22: "current inside the device",
+    0x23: "current, device output side", 0x30: "voltage", 0x31: "mains voltage",
+    0x32: "voltage inside the device", 0x33: "output voltage", 0x40: "temperature",
+    0x41: "ambient temperature", 0x42: "device temperature", 0x50: "device hardware",
+    0x60: "device software", 0x61: "internal software", 0x62: "user software",
+    0x63: "data set", 0x70: "additional modules", 0x80: "monitoring",
+    0x81: "communication", 0x82: "protocol error", 0x90: "external error",
+    0xF0: "additional functions", 0xFF: "device specific",
+}
+EMCY_CODES = {
+    0x8110: "CAN overrun (objects lost)", 0x8120: "CAN in error passive mode",
+    0x8130: "life guard or heartbeat error", 0x8140: "recovered from bus off",
+    0x8150: "CAN-ID collision", 0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded", 0x8240: "unexpected SYNC data length",
+    0x8250: "RPDO timeout",
+}
+
+
+@dataclass(frozen=True)
+class Emergency:
+    code: int
+    register: int
+    manufacturer: bytes
+
+    @property
+    def text(self) -> str:
+        name = EMCY_CODES.get(self.code) or EMCY_CLASSES.get(self.code >> 8) \
+            or EMCY_CLASSES.get((self.code >> 8) & 0xF0, "unknown")
+        return f"EMCY 0x{self.code:04X} ({name}), error register 0x{self.register:02X}" + (
+            f", manufacturer {self.manufacturer.hex()}" if any(self.manufacturer) else "")
+
+
+def decode_emcy(data: bytes) -> Emergency | None:
+    """The CiA 301 layout: code (2 bytes, little endian), error register,
+    5 manufacturer bytes. None if the frame is too short to be one."""
+    if len(data) < 3:
+        return None
+    return Emergency(int.from_bytes(data[0:2], "little"), data[2], bytes(data[3:8]))
+
+
+class Emcy(ObserverLogic):
+    """No emergency since the last reset: the node is in error from an EMCY
+    until its error-reset EMCY (code 0x0000)."""
+
+    def __init__(self, spec: Observer) -> None:
+        super().__init__(spec)
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.active: Emergency | None = None
+        self.active_since = now
+        self.count = 0
+        self.malformed = 0
+        self.history: list[tuple[float, Emergency]] = []
+
+    def feed(self, now: float, data: bytes) -> None:
+        emcy = decode_emcy(data)
+        if emcy is None or len(data) < 8:
+            self.malformed += 1
+            if emcy is None:
+                return
+        self.count += 1
+        self.history = (self.history + [(now, emcy)])[-20:]
+        if emcy.code == 0:
+            self.active = None
+        else:
+            self.active, self.active_since = emcy, now
+            self.notices.append(Notice(self.id, now, emcy.text))
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        if self.active is not None:
+            return VIOLATED, self.active.text, self.active_since
+        return OK, "no emergency", now

@@ -1,0 +1,179 @@
+"""Frames to observers (pure): the per-bus router that live monitoring and
+replay both drive.
+
+Each frame goes to the observers that want it in constant time: handlers are
+indexed by (CAN id, extended); masked connections are matched once per new
+id and the result cached. Error frames go to the bus-state observers. A frame
+is any object with python-can's ``Message`` attributes (``arbitration_id``,
+``is_extended_id``, ``is_error_frame``, ``is_remote_frame``, ``dlc``,
+``data``, ``is_fd``). Malformed frames are counted by the observer that
+rejects them; unknown ids are only counted.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from ..model import canopen_ids
+from ..model.types import Kind, Model, ObserverType
+from .base import ObserverLogic
+from .busstate import BusState, decode_error_frame
+from .canopen import Emcy, Heartbeat
+from .timing import Conditional, Periodic
+
+Handler = Callable[[float, Any], None]
+
+#: bit-stuffing estimate: half of the worst case (one stuff bit per 4 bits
+#: of the stuffed fields), see FrameStats.bits
+STUFF_FACTOR = 0.5
+
+
+def _sdo_key(msg: Any) -> tuple[int, ...]:
+    data = msg.data
+    return tuple(data[1:4]) if len(data) >= 4 else ()
+
+
+class FrameStats:
+    """Counts for the health report: per id frames, first and last seen,
+    and the bits on the wire (for bus load)."""
+
+    def __init__(self) -> None:
+        self.per_id: dict[int, list[float]] = {}  # id -> [count, first, last]
+        self.frames = 0
+        self.bits = 0.0
+        self.error_frames = 0
+        self.remote_frames = 0
+        self.fd_frames = 0
+        self.unwatched = 0
+
+    @staticmethod
+    def bits_of(dlc: int, extended: bool) -> float:
+        """Bits of a classic frame on the wire: 47 (11-bit id) or 67 (29-bit
+        id) + 8 per data byte, plus STUFF_FACTOR of the worst-case stuff bits
+        over SOF..CRC (34 or 54 + 8n bits, one per 4)."""
+        n = min(dlc, 8)
+        stuffed = (54 if extended else 34) + 8 * n
+        return (67 if extended else 47) + 8 * n + STUFF_FACTOR * ((stuffed - 1) // 4)
+
+    def load_percent(self, bitrate: int, seconds: float) -> float:
+        return 100.0 * self.bits / (bitrate * seconds) if seconds > 0 else 0.0
+
+
+class FrameRouter:
+    """Routes one bus's frames to the observers of ``logics``."""
+
+    def __init__(self, model: Model, bus: str, logics: dict[str, ObserverLogic]) -> None:
+        self.model = model
+        self.bus = bus
+        self.stats = FrameStats()
+        self._exact: dict[tuple[int, bool], list[Handler]] = {}
+        self._masked: list[tuple[int, int, bool, Handler]] = []
+        self._cache: dict[tuple[int, bool], list[Handler]] = {}
+        self.bus_observers: list[BusState] = []
+        self._build(logics)
+        self.watched_ids = sorted({key for key in self._exact} | {(i, e) for i, _, e, _ in self._masked})
+
+    # -- building the index ------------------------------------------------
+    def _add(self, cob_id: int, mask: int | None, extended: bool, handler: Handler) -> None:
+        if mask is None or mask == (0x1FFFFFFF if extended else 0x7FF):
+            self._exact.setdefault((cob_id, extended), []).append(handler)
+        else:
+            self._masked.append((cob_id & mask, mask, extended, handler))
+
+    def _build(self, logics: dict[str, ObserverLogic]) -> None:
+        model = self.model
+        for oid, spec in model.observers.items():
+            logic = logics.get(oid)
+            if logic is None:
+                continue
+            if spec.type is ObserverType.BUS_STATE and spec.component == self.bus:
+                assert isinstance(logic, BusState)
+                self.bus_observers.append(logic)
+                continue
+            if spec.type is ObserverType.EMCY:
+                node = model.components[spec.component or ""]
+                if node.params.get("bus") == self.bus:
+                    assert isinstance(logic, Emcy)
+                    self._add(canopen_ids.cob_id("emcy", node.params["node_id"]), None, False,
+                              lambda now, msg, f=logic.feed: f(now, msg.data))
+                continue
+            if spec.connection is None:
+                continue
+            conn = model.connections[spec.connection]
+            if conn.via != self.bus or conn.cob_id is None:
+                continue
+            if spec.type is ObserverType.PERIODIC_FRAME:
+                assert isinstance(logic, Periodic)
+                self._add(conn.cob_id, conn.mask, conn.extended,
+                          lambda now, msg, f=logic.feed: f(now, msg.dlc))
+            elif spec.type is ObserverType.HEARTBEAT:
+                assert isinstance(logic, Heartbeat)
+                self._add(conn.cob_id, None, False, lambda now, msg, f=logic.feed: f(now, msg.data))
+            elif spec.type is ObserverType.CONDITIONAL_FRAME:
+                assert isinstance(logic, Conditional)
+                after = model.connections[spec.params["after"]]
+                if spec.params.get("pair") == "sdo":
+                    respond = lambda now, msg, f=logic.respond: f(now, _sdo_key(msg))  # noqa: E731
+                    trigger = lambda now, msg, f=logic.trigger: f(now, _sdo_key(msg))  # noqa: E731
+                else:
+                    respond = lambda now, msg, f=logic.respond: f(now)  # noqa: E731
+                    trigger = lambda now, msg, f=logic.trigger: f(now)  # noqa: E731
+                self._add(conn.cob_id, conn.mask, conn.extended, respond)
+                if after.cob_id is not None and after.via == self.bus:
+                    self._add(after.cob_id, after.mask, after.extended, trigger)
+
+    def _lookup(self, key: tuple[int, bool]) -> list[Handler]:
+        handlers = list(self._exact.get(key, ()))
+        cob_id, extended = key
+        for value, mask, ext, handler in self._masked:
+            if ext == extended and cob_id & mask == value:
+                handlers.append(handler)
+        if len(self._cache) < 65536:
+            self._cache[key] = handlers
+        return handlers
+
+    # -- the hot path --------------------------------------------------------
+    def route(self, now: float, msg: Any) -> None:
+        stats = self.stats
+        if msg.is_error_frame:
+            stats.error_frames += 1
+            err = decode_error_frame(msg.arbitration_id, bytes(msg.data))
+            for bus in self.bus_observers:
+                bus.error_frame(now, err)
+            return
+        stats.frames += 1
+        extended = msg.is_extended_id
+        stats.bits += FrameStats.bits_of(msg.dlc, extended)
+        for bus in self.bus_observers:
+            bus.last_frame = now
+            if bus.bus_off_at is not None:
+                bus.frame(now)
+        key = (msg.arbitration_id, extended)
+        entry = stats.per_id.get(msg.arbitration_id)
+        if entry is None:
+            stats.per_id[msg.arbitration_id] = [1, now, now]
+        else:
+            entry[0] += 1
+            entry[2] = now
+        if msg.is_remote_frame:
+            stats.remote_frames += 1
+            return
+        if msg.is_fd:
+            stats.fd_frames += 1
+        handlers = self._cache.get(key)
+        if handlers is None:
+            handlers = self._lookup(key)
+        if not handlers:
+            stats.unwatched += 1
+            return
+        for handler in handlers:
+            handler(now, msg)
+
+    def interface_down(self, now: float, down: bool) -> None:
+        for bus in self.bus_observers:
+            bus.interface_down(now, down)
+
+
+def routers_for(model: Model, logics: dict[str, ObserverLogic]) -> dict[str, FrameRouter]:
+    return {cid: FrameRouter(model, cid, logics)
+            for cid, comp in model.components.items() if comp.kind is Kind.BUS}

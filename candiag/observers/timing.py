@@ -1,0 +1,194 @@
+"""The paper's timing observers and their bus twins: periodic production
+(events, frames), conditional production (e1 within n ms after e2), periodic
+method calls (a call at least every n ms, each answered within m ms)."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Hashable
+
+from ..model.types import Observer, ObserverState
+from .base import OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+
+#: weight of the newest gap in the babbling detector's moving average
+_EWMA = 0.3
+#: pending triggers or calls kept at most (a babbling trigger must not grow memory)
+MAX_PENDING = 1024
+
+
+class Periodic(ObserverLogic):
+    """Something must be seen at least every ``max_gap_ms``; optionally not
+    faster than ``min_gap_ms`` on average (a babbling producer) and always
+    with the expected ``dlc``."""
+
+    def __init__(self, spec: Observer, what: str = "event") -> None:
+        super().__init__(spec)
+        p = spec.params
+        self.max_gap = float(p["max_gap_ms"]) / 1e3
+        self.min_gap = float(p["min_gap_ms"]) / 1e3 if p.get("min_gap_ms") else None
+        self.dlc = p.get("dlc")
+        self.what = what
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.last: float | None = None
+        self.count = 0
+        self.gap_min = float("inf")
+        self.gap_max = 0.0
+        self.gap_sum = 0.0
+        self.ewma: float | None = None
+        self.bad_dlc: int | None = None
+        self.bad_dlc_count = 0
+
+    def feed(self, now: float, dlc: int | None = None) -> None:
+        last = self.last
+        if last is not None:
+            gap = now - last
+            if gap < self.gap_min:
+                self.gap_min = gap
+            if gap > self.gap_max:
+                self.gap_max = gap
+            self.gap_sum += gap
+            if self.min_gap is not None:
+                self.ewma = gap if self.ewma is None else self.ewma + _EWMA * (gap - self.ewma)
+        self.last = now
+        self.count += 1
+        if self.dlc is not None and dlc is not None:
+            if dlc != self.dlc:
+                self.bad_dlc = dlc
+                self.bad_dlc_count += 1
+            else:
+                self.bad_dlc = None
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        last = self.last
+        if last is None:
+            deadline = self.started + self.max_gap
+            if now >= deadline:
+                return VIOLATED, f"no {self.what} within {ms(self.max_gap)}", deadline
+            return UNKNOWN, f"waiting for the first {self.what}", now
+        if now - last > self.max_gap:
+            return VIOLATED, f"no {self.what} for {ms(now - last)} (max {ms(self.max_gap)})", last + self.max_gap
+        if self.min_gap is not None and self.ewma is not None and self.count >= 4 \
+                and self.ewma < self.min_gap:
+            return VIOLATED, f"babbling: gaps of {ms(self.ewma)} (min {ms(self.min_gap)})", last
+        if self.bad_dlc is not None:
+            return VIOLATED, f"DLC {self.bad_dlc}, expected {self.dlc}", last
+        return OK, f"last {ms(now - last)} ago", last
+
+    def gaps(self) -> dict:
+        n = self.count - 1
+        return {"count": self.count,
+                "gap_min_ms": round(self.gap_min * 1e3, 3) if n > 0 else None,
+                "gap_mean_ms": round(self.gap_sum / n * 1e3, 3) if n > 0 else None,
+                "gap_max_ms": round(self.gap_max * 1e3, 3) if n > 0 else None}
+
+
+class Conditional(ObserverLogic):
+    """Each trigger (e2, frame A) must be followed by a response (e1, frame
+    B) within ``within_ms``. With a pairing key a response answers only the
+    trigger of the same key (an SDO request and its response); without one,
+    a response answers every pending trigger."""
+
+    def __init__(self, spec: Observer, what: str = "event") -> None:
+        super().__init__(spec)
+        self.within = float(spec.params["within_ms"]) / 1e3
+        self.what = what
+        self.after = spec.params.get("after")
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.pending: OrderedDict[Hashable, float] = OrderedDict()
+        self.answered = 0
+        self.late: float | None = None  # latency of the last late answer
+        self.last_answer: float | None = None
+
+    def trigger(self, now: float, key: Hashable = None) -> None:
+        if key not in self.pending:
+            self.pending[key] = now
+            if len(self.pending) > MAX_PENDING:
+                self.pending.popitem(last=False)
+
+    def respond(self, now: float, key: Hashable = None) -> None:
+        if key is None:
+            if not self.pending:
+                return
+            oldest = next(iter(self.pending.values()))
+            self.pending.clear()
+        else:
+            oldest = self.pending.pop(key, None)
+            if oldest is None:
+                return
+        latency = now - oldest
+        self.late = latency if latency > self.within else None
+        self.answered += 1
+        self.last_answer = now
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        if self.pending:
+            first = next(iter(self.pending.values()))
+            if now - first > self.within:
+                return (VIOLATED, f"no {self.what} within {ms(self.within)} after {self.after}",
+                        first + self.within)
+        if self.late is not None:
+            return VIOLATED, f"{self.what} {ms(self.late)} after {self.after} (max {ms(self.within)})", \
+                self.last_answer or now
+        if self.answered:
+            return OK, f"{self.answered} answered in time", self.last_answer or now
+        return UNKNOWN, f"waiting for {self.after}", now
+
+
+class Calls(ObserverLogic):
+    """The client calls at least every ``max_gap_ms``; with
+    ``answer_within_ms`` each call is answered in time (paired by the
+    correlation id)."""
+
+    def __init__(self, spec: Observer) -> None:
+        super().__init__(spec)
+        p = spec.params
+        self.max_gap = float(p["max_gap_ms"]) / 1e3
+        answer = p.get("answer_within_ms")
+        self.answer_within = float(answer) / 1e3 if answer else None
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.last_request: float | None = None
+        self.requests = 0
+        self.pending: OrderedDict[Hashable, float] = OrderedDict()
+        self.late: float | None = None
+        self.last_answer: float | None = None
+
+    def request(self, now: float, corr_id: Hashable) -> None:
+        self.last_request = now
+        self.requests += 1
+        if self.answer_within is not None:
+            self.pending[corr_id] = now
+            if len(self.pending) > MAX_PENDING:
+                self.pending.popitem(last=False)
+
+    def response(self, now: float, corr_id: Hashable) -> None:
+        sent = self.pending.pop(corr_id, None)
+        if sent is None:
+            return
+        latency = now - sent
+        self.late = latency if self.answer_within is not None and latency > self.answer_within else None
+        self.last_answer = now
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        last = self.last_request
+        if last is None:
+            deadline = self.started + self.max_gap
+            if now >= deadline:
+                return VIOLATED, f"no call within {ms(self.max_gap)}", deadline
+            return UNKNOWN, "waiting for the first call", now
+        if now - last > self.max_gap:
+            return VIOLATED, f"no call for {ms(now - last)} (max {ms(self.max_gap)})", last + self.max_gap
+        if self.answer_within is not None:
+            if self.pending:
+                first = next(iter(self.pending.values()))
+                if now - first > self.answer_within:
+                    return VIOLATED, f"call unanswered after {ms(now - first)}", first + self.answer_within
+            if self.late is not None:
+                return VIOLATED, f"call answered after {ms(self.late)} (max {ms(self.answer_within)})", \
+                    self.last_answer or now
+        return OK, f"last call {ms(now - last)} ago", last
