@@ -233,3 +233,17 @@ def test_yaml_is_loaded_safely():
 def test_shipped_models_load():
     for path in sorted((HERE.parent / "models").glob("*.yaml")):
         load_model(path)
+
+
+def test_consumer_twice_and_broker_without_command():
+    got = problems("""\
+        brokers: {mqtt: {backend: process}}
+        services: {A: {run: [a]}, B: {run: [b]}}
+        connections:
+          e: {type: event, from: A, to: [B, B]}
+        """)
+    assert got == [
+        "m.yaml:1:17: brokers.mqtt.run: expected a command as a list of strings (argv, no shell) "
+        "for backend process, got nothing",
+        "m.yaml:4:33: connections.e.to: expected each consumer once, got 'B' more than once",
+    ]

@@ -228,11 +228,15 @@ class _Builder:
                     "match": f.get("match", TEXT), "ready_event": f.get("ready_event", TEXT)}
         if kind is Kind.BROKER:
             run = f.get("run", ARGV)
+            backend = f.get("backend", choice([b.value for b in Backend]),
+                            default=Backend.PROCESS.value if run else Backend.OBSERVE.value)
+            if backend == Backend.PROCESS.value and run is None and not f.has("run"):
+                self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
+                           "for backend process", MISSING)
             return {"host": f.get("host", TEXT, default="127.0.0.1"),
                     "port": f.get("port", integer(1, 65535, "a port"), default=1883),
                     "run": run,
-                    "backend": f.get("backend", choice([b.value for b in Backend]),
-                                     default=Backend.PROCESS.value if run else Backend.OBSERVE.value),
+                    "backend": backend,
                     "unit": f.get("unit", TEXT), "cwd": f.get("cwd", TEXT),
                     "env": MappingProxyType(f.get("env", ENV, default={}))}
         if kind is Kind.BUS:
@@ -374,6 +378,10 @@ class _Builder:
                 for key in ("cob_id", "mask", "extended"):
                     if f.has(key):
                         self.p.add(f.m.key_marks[key], f.sub(key), "no CAN fields on a " + ctype.value, key)
+            if len(set(consumers)) != len(consumers):
+                twice = sorted({c for c in consumers if consumers.count(c) > 1})
+                self.p.add_text(f.mark("to"), f.sub("to"), "each consumer once",
+                                ", ".join(repr(c) for c in twice) + " more than once")
             if producer in consumers:
                 self.p.add(f.mark("to"), f.sub("to"), "consumers other than the producer", producer)
             self.connections[cid] = Connection(
