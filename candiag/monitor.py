@@ -32,7 +32,7 @@ class Monitor:
             if change is not None:
                 changes.append(change)
         if changes:
-            self.last_change = now
+            self.last_change = max(max(c.at for c in changes), self.last_change)
         return changes
 
     def notices(self) -> list[Notice]:

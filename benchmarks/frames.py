@@ -1,0 +1,207 @@
+"""The observer engine on frames: how many frames a second it judges.
+
+1. Replay: 1,000,000 recorded frames (built in memory, as a log reader
+   would yield them) through the robot model's bus-level observers plus 200
+   more periodic frame observers, driven exactly as `candiag replay` drives
+   them (ReplayEngine.feed). Side by side: a bare python-can receive loop on
+   a virtual bus (the Python limit of getting frames at all), and the ratio.
+2. Live: a sender thread on a python-can virtual bus at a full 1 Mbit/s
+   classic CAN load (about 8,500 frames/s) for a few seconds, our FrameSource
+   + observers on the other end: frames lost and CPU of the receiving side
+   (thread CPU time of the reader, in % of one core).
+
+Usage: python benchmarks/frames.py [--frames N] [--live-s S] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from candiag.bus.source import FrameSource  # noqa: E402
+from candiag.model import parse_model  # noqa: E402
+from candiag.monitor import Monitor  # noqa: E402
+from candiag.observers.frames import routers_for  # noqa: E402
+from candiag.replay import ReplayEngine  # noqa: E402
+
+ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
+EXTRA = 200
+#: ids of the extra frames: not any standard COB-ID of the robot's nodes 2 and 3
+EXTRA_IDS = [i for i in range(0x100, 0x7FF) if i & 0x7F not in (2, 3)][:EXTRA]
+
+
+def big_model(channel: str = "bench"):
+    text = ROBOT.read_text().replace("channel: robot", f"channel: {channel}")
+    text = text.replace("observers:\n", "observers:\n" + "".join(
+        f"  extra{i}: {{type: periodic_frame, frame: x{i}, max_gap_ms: 1000}}\n" for i in range(EXTRA)), 1)
+    text = text.replace("connections:\n", "connections:\n" + "".join(
+        f"  x{i}: {{type: frame, from: aux, bus: can0, cob_id: {EXTRA_IDS[i]}}}\n" for i in range(EXTRA)), 1)
+    text = text.replace("services:\n", "can_nodes:\n  aux: {bus: can0}\nservices:\n", 1)
+    return parse_model(text, "robot+200")
+
+
+def recorded(n: int) -> list[can.Message]:
+    """A robot-like bus: SYNC every 10 ms, two TPDOs after it, heartbeats
+    every 100 ms, and the 200 extra ids filling the rest."""
+    out = []
+    t = 0.0
+    step = 1.0 / 8500
+    extra = 0
+    for i in range(n):
+        t += step
+        k = i % 85
+        if k == 0:
+            msg = can.Message(arbitration_id=0x080, dlc=0, is_extended_id=False)
+        elif k == 1:
+            msg = can.Message(arbitration_id=0x182, data=b"\x01\x02\x03\x04\x05\x06\x07\x08", is_extended_id=False)
+        elif k == 2:
+            msg = can.Message(arbitration_id=0x183, data=b"\x01\x02\x03\x04", is_extended_id=False)
+        elif k == 3 and i % 850 == 3:
+            msg = can.Message(arbitration_id=0x702, data=b"\x05", is_extended_id=False)
+        elif k == 4 and i % 850 == 4:
+            msg = can.Message(arbitration_id=0x703, data=b"\x05", is_extended_id=False)
+        else:
+            msg = can.Message(arbitration_id=EXTRA_IDS[extra % EXTRA], data=b"\x00" * 8, is_extended_id=False)
+            extra += 1
+        msg.timestamp = t
+        out.append(msg)
+    return out
+
+
+def bench_replay(n: int) -> dict:
+    model = big_model()
+    frames = recorded(n)
+    engine = ReplayEngine(model)
+    t0 = time.process_time()
+    w0 = time.perf_counter()
+    for msg in frames:
+        engine.feed(msg)
+    timeline = engine.finish()
+    cpu = time.process_time() - t0
+    wall = time.perf_counter() - w0
+    violated = [e for e in timeline if e.event == "violated"]
+    return {"frames": n, "observers": len(engine.monitor.logics), "cpu_s": round(cpu, 3),
+            "frames_per_s": round(n / wall), "violations": len(violated)}
+
+
+def bench_bare(n: int) -> dict:
+    """python-can alone: send on one virtual bus, receive on another."""
+    chan = f"bare-{time.monotonic_ns()}"
+    tx, rx = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
+    msg = can.Message(arbitration_id=0x300, data=b"\x00" * 8, is_extended_id=False)
+    try:
+        batch = 10_000
+        got = 0
+        t0 = time.perf_counter()
+        while got < n:
+            for _ in range(batch):
+                tx.send(msg)
+            for _ in range(batch):
+                if rx.recv(timeout=1.0) is not None:
+                    got += 1
+        wall = time.perf_counter() - t0
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    return {"frames": got, "frames_per_s": round(got / wall)}
+
+
+def bench_live(seconds: float, rate: float = 8500.0) -> dict:
+    channel = f"live-{time.monotonic_ns()}"
+    model = big_model(channel)
+    monitor = Monitor(model)
+    router = routers_for(model, monitor.logics)["can0"]
+    lock = threading.Lock()
+    monitor.reset(time.monotonic())
+    source = FrameSource(model, "can0", router, lock)
+    source.start()
+    tx = can.Bus(interface="virtual", channel=channel)
+    frames = recorded(int(seconds * rate))
+    time.sleep(0.2)
+    stop = threading.Event()
+
+    def ticker() -> None:
+        while not stop.is_set():
+            with lock:
+                monitor.tick(time.monotonic())
+            stop.wait(0.01)
+
+    tick_thread = threading.Thread(target=ticker)
+    tick_thread.start()
+    reader = source._thread
+    assert reader is not None
+    reader_cpu0 = _thread_cpu(reader.native_id)
+    proc0 = time.process_time()
+    t0 = time.perf_counter()
+    for i, msg in enumerate(frames):
+        target = t0 + i / rate
+        delay = target - time.perf_counter()
+        if delay > 0.002:
+            time.sleep(delay)
+        tx.send(msg)
+    sent_wall = time.perf_counter() - t0
+    time.sleep(0.3)
+    reader_cpu = _thread_cpu(reader.native_id) - reader_cpu0
+    stop.set()
+    tick_thread.join()
+    proc = time.process_time() - proc0
+    received = router.stats.frames
+    source.stop()
+    tx.shutdown()
+    return {"sent": len(frames), "received": received, "lost": len(frames) - received,
+            "rate_fps": round(len(frames) / sent_wall),
+            "reader_cpu_percent": round(100 * reader_cpu / sent_wall, 1) if reader_cpu >= 0 else None,
+            "process_cpu_percent_incl_sender": round(100 * proc / sent_wall, 1)}
+
+
+def _thread_cpu(tid: int | None) -> float:
+    """CPU seconds of one thread (Linux /proc); -1 where unknown."""
+    try:
+        with open(f"/proc/self/task/{tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        ticks = int(fields[11]) + int(fields[12])
+        import os
+
+        return ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return -1.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=1_000_000)
+    parser.add_argument("--live-s", type=float, default=5.0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    replay = bench_replay(args.frames)
+    bare = bench_bare(min(args.frames, 300_000))
+    live = bench_live(args.live_s)
+    result = {"replay": replay, "bare_python_can": bare, "live": live,
+              "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"replay engine: {replay['frames']} frames through {replay['observers']} observers: "
+          f"{replay['frames_per_s']:,} frames/s (goal >= 200,000)  "
+          f"[{'pass' if replay['frames_per_s'] >= 200_000 else 'FAIL'}]")
+    print(f"bare python-can virtual send+recv loop: {bare['frames_per_s']:,} frames/s; "
+          f"engine/bare = {result['ratio_engine_to_bare']}")
+    print(f"live at {live['rate_fps']:,} frames/s on a virtual bus: sent {live['sent']}, received "
+          f"{live['received']}, lost {live['lost']} (goal 0)  "
+          f"[{'pass' if live['lost'] == 0 else 'FAIL'}]")
+    print(f"  reader thread (source + observers): {live['reader_cpu_percent']} % of one core "
+          f"(goal < 15)  [{'pass' if (live['reader_cpu_percent'] or 99) < 15 else 'FAIL'}]; "
+          f"whole process incl. the sender: {live['process_cpu_percent_incl_sender']} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

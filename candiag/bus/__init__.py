@@ -1,0 +1,2 @@
+"""The bus edge: python-can frame sources, bus restarts, CANopen node
+reinitialisation."""

@@ -1,0 +1,223 @@
+"""The live frame source: one python-can Bus per model bus, read in a thread
+of its own, every frame routed to the observers (candiag.observers.frames).
+
+It never dies and never busy-loops because of the bus:
+
+- ENETDOWN (the interface is down) is reported to the bus-state observers as
+  the interface going down; the source keeps polling slowly and reports the
+  interface up again at the first frame.
+- ENODEV (the adapter is gone) and any other bus error close the Bus and
+  reopen it with exponential backoff.
+- A reader thread that dies anyway is noticed by :meth:`FrameSource.check`
+  (the agent calls it every tick), reported and restarted.
+
+Observers get the monotonic arrival time; the interface's own timestamp is
+kept on the message for logs.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import threading
+import time
+from typing import Any, Callable
+
+import can
+
+from ..errors import AdapterError
+from ..model.types import Component, Model, ObserverType
+from ..observers.frames import FrameRouter
+
+logger = logging.getLogger(__name__)
+
+BusFactory = Callable[..., can.BusABC]
+
+
+def bus_kwargs(component: Component, can_filters: list[dict] | None = None) -> dict[str, Any]:
+    """python-can constructor arguments for a model bus."""
+    p = component.params
+    kwargs: dict[str, Any] = {"interface": p["interface"], "channel": p["channel"],
+                              "bitrate": p.get("bitrate")}
+    if p.get("fd"):
+        kwargs["fd"] = True
+    kwargs.update(dict(p.get("options") or {}))
+    if p["interface"] == "virtual":
+        kwargs.pop("bitrate", None)
+        kwargs.setdefault("receive_own_messages", False)
+    if can_filters:
+        kwargs["can_filters"] = can_filters
+    return kwargs
+
+
+def kernel_filters(model: Model, router: FrameRouter) -> list[dict] | None:
+    """Filters for exactly the watched ids, or None when the bus-state
+    observer needs every frame (silence, load)."""
+    if any(o.type is ObserverType.BUS_STATE and o.component == router.bus
+           for o in model.observers.values()):
+        return None
+    if not router.watched_ids:
+        return None
+    return [{"can_id": cob_id, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
+            for cob_id, ext in router.watched_ids]
+
+
+def open_bus(component: Component, factory: BusFactory = can.Bus, **extra: Any) -> can.BusABC:
+    kwargs = bus_kwargs(component)
+    kwargs.update(extra)
+    try:
+        return factory(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise AdapterError(f"cannot open bus {component.id} ({kwargs.get('interface')} "
+                           f"{kwargs.get('channel')}): {exc}") from exc
+
+
+class FrameSource:
+    """Reads one bus and routes its frames under ``lock`` (shared with the
+    monitor's tick)."""
+
+    POLL_S = 0.05
+    DOWN_POLL_S = 0.2
+    BACKOFF_MIN_S = 0.1
+    BACKOFF_MAX_S = 5.0
+
+    def __init__(self, model: Model, bus_id: str, router: FrameRouter, lock: threading.Lock,
+                 clock: Callable[[], float] = time.monotonic, factory: BusFactory = can.Bus,
+                 on_report: Callable[[str, dict], None] | None = None) -> None:
+        self.model = model
+        self.component = model.components[bus_id]
+        self.router = router
+        self.lock = lock
+        self.clock = clock
+        self.factory = factory
+        self.on_report = on_report or (lambda verb, fields: None)
+        self.filters = kernel_filters(model, router)
+        self.bus: can.BusABC | None = None
+        self.down = False
+        self.reopens = 0
+        self.restarts = 0
+        self.errors = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus_lock = threading.Lock()
+
+    # -- lifecycle ---------------------------------------------------------
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"frames-{self.component.id}",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close()
+
+    def check(self) -> bool:
+        """Restart a reader thread that died; True if it was alive."""
+        if self._stop.is_set() or (self._thread is not None and self._thread.is_alive()):
+            return True
+        self.restarts += 1
+        self._report("reader restarted", {"bus": self.component.id, "restarts": self.restarts})
+        self.start()
+        return False
+
+    def reopen(self) -> None:
+        """Close and reopen the Bus (the bus repair calls this)."""
+        self._close()
+
+    def send(self, msg: can.Message) -> None:
+        bus = self.bus
+        if bus is None:
+            raise AdapterError(f"bus {self.component.id} is not open")
+        bus.send(msg)
+
+    # -- the reader ------------------------------------------------------------
+    def _report(self, verb: str, fields: dict) -> None:
+        logger.warning("%s: %s", verb, " ".join(f"{k}={v}" for k, v in fields.items()))
+        try:
+            self.on_report(verb, fields)
+        except Exception:  # noqa: BLE001 - a report must not kill the reader
+            logger.exception("report failed: verb=%s", verb)
+
+    def _open(self) -> can.BusABC:
+        with self._bus_lock:
+            if self.bus is None:
+                extra = {"can_filters": self.filters} if self.filters else {}
+                self.bus = open_bus(self.component, self.factory, **extra)
+            return self.bus
+
+    def _close(self) -> None:
+        with self._bus_lock:
+            bus, self.bus = self.bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - closing a broken bus may fail too
+                logger.debug("bus shutdown failed: bus=%s", self.component.id, exc_info=True)
+
+    def interface_up(self) -> bool | None:
+        """For socketcan: is the interface administratively up (IFF_UP in
+        /sys/class/net/CH/flags)? None where it cannot be told."""
+        if self.component.params["interface"] != "socketcan":
+            return None
+        try:
+            with open(f"/sys/class/net/{self.component.params['channel']}/flags") as f:
+                return bool(int(f.read().strip(), 16) & 0x1)
+        except (OSError, ValueError):
+            return None
+
+    def _set_down(self, down: bool) -> None:
+        if down == self.down:
+            return
+        self.down = down
+        with self.lock:
+            self.router.interface_down(self.clock(), down)
+        self._report("interface down" if down else "interface up", {"bus": self.component.id})
+
+    def _run(self) -> None:
+        backoff = self.BACKOFF_MIN_S
+        route, clock, lock = self.router.route, self.clock, self.lock
+        while not self._stop.is_set():
+            try:
+                bus = self._open()
+            except AdapterError as exc:
+                self.errors += 1
+                self._report("bus open failed", {"bus": self.component.id, "error": exc,
+                                                 "retry_s": backoff})
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.BACKOFF_MAX_S)
+                continue
+            try:
+                msg = bus.recv(timeout=self.POLL_S)
+            except can.CanOperationError as exc:
+                self.errors += 1
+                if getattr(exc, "error_code", None) == errno.ENETDOWN:
+                    self._set_down(True)
+                    self._stop.wait(self.DOWN_POLL_S)
+                    continue
+                self._report("bus lost", {"bus": self.component.id, "error": exc, "retry_s": backoff})
+                self._close()
+                self.reopens += 1
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.BACKOFF_MAX_S)
+                continue
+            except (can.CanError, OSError, ValueError) as exc:
+                self.errors += 1
+                self._report("bus lost", {"bus": self.component.id, "error": exc, "retry_s": backoff})
+                self._close()
+                self.reopens += 1
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.BACKOFF_MAX_S)
+                continue
+            if msg is None:
+                if self.down and self.interface_up() is True:
+                    self._set_down(False)
+                continue
+            backoff = self.BACKOFF_MIN_S
+            if self.down:
+                self._set_down(False)
+            with lock:
+                route(clock(), msg)
