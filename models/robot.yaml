@@ -25,6 +25,7 @@ nodes:
   drive:
     node_id: 2
     bus: can0
+    eds: eds/drive.eds
     heartbeat_ms: 100
     reset: node
     emulate: true
@@ -33,6 +34,7 @@ nodes:
   sonar:
     node_id: 3
     bus: can0
+    eds: eds/sonar.eds
     heartbeat_ms: 100
     reset: node
     emulate: true
