@@ -227,7 +227,7 @@ def test_stop_of_a_stopped_service_sends_nothing(real):
 def test_failed_start_names_the_exit_code_and_the_log(real):
     sup = real({"A": FAILS})
     with pytest.raises(StartError) as err:
-        sup.start("A")
+        sup.start("A", ready=lambda: False)  # never ready: only its exit ends the start
     assert err.value.exit_code == 3
     assert "exit code 3" in str(err.value)
     assert "boom: missing config /etc/robot.yaml" in err.value.log_tail
