@@ -23,7 +23,7 @@ class ProcessSample:
     rss_mb: float = 0.0
 
 
-class _ProcessObserver(ObserverLogic):
+class ProcessObserver(ObserverLogic):
     def __init__(self, spec: Observer) -> None:
         super().__init__(spec)
         self._reset(0.0)
@@ -56,7 +56,7 @@ class _ProcessObserver(ObserverLogic):
         return None
 
 
-class Alive(_ProcessObserver):
+class Alive(ProcessObserver):
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         gone = self._gone()
         if gone is not None:
@@ -65,7 +65,7 @@ class Alive(_ProcessObserver):
         return OK, f"pid {self.sample.pid}", now
 
 
-class Threads(_ProcessObserver):
+class Threads(ProcessObserver):
     def __init__(self, spec: Observer) -> None:
         self.min = int(spec.params["min"])
         super().__init__(spec)
@@ -81,7 +81,7 @@ class Threads(_ProcessObserver):
         return OK, f"{n} threads", now
 
 
-class Progress(_ProcessObserver):
+class Progress(ProcessObserver):
     """CPU time must advance within ``within_ms``. A new pid (a restart)
     starts afresh."""
 
@@ -114,7 +114,7 @@ class Progress(_ProcessObserver):
         return OK, f"CPU {self.cpu:.2f} s", now
 
 
-class Memory(_ProcessObserver):
+class Memory(ProcessObserver):
     def __init__(self, spec: Observer) -> None:
         self.max_mb = float(spec.params["max_mb"])
         super().__init__(spec)

@@ -1,0 +1,99 @@
+"""From the sources to the observers: the event-channel sink and the
+process-sample feed, each taking the agent's lock around the observers."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Callable, Mapping
+
+from ..model.types import ConnectionType, Model, ObserverType
+from ..observers import Calls, Conditional, Periodic, ProcessSample
+from ..observers.base import ObserverLogic
+from ..observers.process import ProcessObserver
+
+logger = logging.getLogger(__name__)
+
+Feed = Callable[[float], None]
+CallFeed = Callable[[float, object], None]
+
+
+class ObserverSink:
+    """A ChannelSink (candiag.sources.channel) that feeds the observers of
+    one broker's events and calls."""
+
+    def __init__(self, model: Model, logics: Mapping[str, ObserverLogic], lock: threading.Lock,
+                 broker: str | None = None,
+                 on_report: Callable[[str, dict], None] | None = None) -> None:
+        self.lock = lock
+        self.broker = broker
+        self.on_report = on_report or (lambda verb, fields: None)
+        self.connected: bool | None = None
+        self.malformed = 0
+        self.events: dict[str, list[Feed]] = {}
+        self.requests: dict[str, list[CallFeed]] = {}
+        self.responses: dict[str, list[CallFeed]] = {}
+        for oid, spec in model.observers.items():
+            logic = logics.get(oid)
+            if logic is None or spec.connection is None:
+                continue
+            conn = model.connections[spec.connection]
+            if conn.topic is None or (broker is not None and conn.via != broker):
+                continue
+            if spec.type is ObserverType.PERIODIC_EVENT and isinstance(logic, Periodic):
+                self.events.setdefault(conn.topic, []).append(logic.feed)
+            elif spec.type is ObserverType.CONDITIONAL_EVENT and isinstance(logic, Conditional):
+                self.events.setdefault(conn.topic, []).append(logic.respond)
+                after = model.connections[spec.params["after"]]
+                if after.topic is not None and after.type is ConnectionType.EVENT:
+                    self.events.setdefault(after.topic, []).append(logic.trigger)
+            elif spec.type is ObserverType.PERIODIC_CALL and isinstance(logic, Calls):
+                self.requests.setdefault(conn.topic, []).append(logic.request)
+                self.responses.setdefault(conn.topic, []).append(logic.response)
+
+    def on_event(self, now: float, topic: str, payload: bytes) -> None:
+        feeds = self.events.get(topic)
+        if feeds:
+            with self.lock:
+                for feed in feeds:
+                    feed(now)
+
+    def on_call_request(self, now: float, topic: str, corr_id: object) -> None:
+        feeds = self.requests.get(topic)
+        if feeds:
+            with self.lock:
+                for feed in feeds:
+                    feed(now, corr_id)
+
+    def on_call_response(self, now: float, topic: str, corr_id: object) -> None:
+        feeds = self.responses.get(topic)
+        if feeds:
+            with self.lock:
+                for feed in feeds:
+                    feed(now, corr_id)
+
+    def on_channel(self, now: float, connected: bool, reason: str) -> None:
+        self.connected = connected
+        self.on_report("channel up" if connected else "channel lost",
+                       {"broker": self.broker, "reason": reason})
+
+    def on_malformed(self, now: float, topic: str, reason: str) -> None:
+        self.malformed += 1
+
+
+def process_observers(model: Model, logics: Mapping[str, ObserverLogic]) -> dict[str, list[ProcessObserver]]:
+    """Process observers by the service they watch."""
+    out: dict[str, list[ProcessObserver]] = {}
+    for oid, spec in model.observers.items():
+        logic = logics.get(oid)
+        if isinstance(logic, ProcessObserver) and spec.component is not None:
+            out.setdefault(spec.component, []).append(logic)
+    return out
+
+
+def feed_samples(by_service: Mapping[str, list[ProcessObserver]], now: float,
+                 samples: Mapping[str, ProcessSample | None]) -> None:
+    for service, observers in by_service.items():
+        sample = samples.get(service)
+        for observer in observers:
+            observer.feed(now, sample)
