@@ -1,0 +1,305 @@
+"""The agent at the edge: sources feed the observers, the core decides, the
+executors change the world (``candiag run MODEL``).
+
+Threads: one reader per bus (FrameSource), one per broker (the MQTT tap),
+the control socket; the main loop samples processes, ticks the core and
+executes its decisions. One lock guards the observers.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from ..bus.source import FrameSource
+from ..errors import AdapterError, CandiagError
+from ..model.types import Kind, Model
+from ..monitor import Monitor
+from ..observers import Heartbeat
+from ..observers.frames import routers_for
+from ..report import build_report
+from .control import ControlServer
+from .core import AgentCore, Decision
+from .eventlog import EventLog, repair_history
+from .sdnotify import SdNotify
+from .wiring import ObserverSink, feed_samples, process_observers
+
+logger = logging.getLogger(__name__)
+
+
+class Agent:
+    def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
+                 log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
+                 verify_s: float | None = None, tick_s: float = 0.01, sample_s: float = 0.1,
+                 launch: bool = False, stop_on_exit: bool = False,
+                 clock: Callable[[], float] = time.monotonic,
+                 on_event: Callable[[dict], None] | None = None) -> None:
+        from ..supervisor import Supervisor
+
+        self.model = model
+        self.clock = clock
+        self.tick_s, self.sample_s = tick_s, sample_s
+        self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
+        self.lock = threading.Lock()
+        self.log = EventLog(event_log)
+        self.on_event = on_event
+        self.monitor = Monitor(model, settle_s)
+        self.logics = self.monitor.logics
+        history = repair_history(event_log, time.time(), clock())
+        self.core = AgentCore(model, self.monitor, self.emit, verify_s=verify_s, dry_run=dry_run,
+                              history=history)
+        self.routers = routers_for(model, self.logics)
+        self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit)
+                        for bus, router in self.routers.items()}
+        self.sinks: dict[str, ObserverSink] = {}
+        self.taps: dict[str, Any] = {}
+        self.by_service = process_observers(model, self.logics)
+        self.supervisor = Supervisor(model, log_dir, executors={
+            "reinit": self._reinit, "stop": self._stop_other, "start": self._start_other})
+        self.processes = self._process_source()
+        self.samples: dict = {}
+        self.cpu_percent: dict[str, float] = {}
+        self._last_cpu: dict[str, tuple[float, float, int]] = {}
+        self.control = ControlServer(socket_path, self._handle) if socket_path else None
+        self.notify = SdNotify()
+        self.started = clock()
+        self._stop = threading.Event()
+        self._node_repairers: dict[str, Any] = {}
+
+    # -- events ----------------------------------------------------------------
+    def emit(self, verb: str, fields: dict) -> None:
+        record = self.log.append(verb, fields)
+        text = " ".join(f"{k}={_short(v)}" for k, v in fields.items())
+        logger.info("%s: %s", verb, text)
+        if self.on_event is not None:
+            try:
+                self.on_event(record)
+            except Exception:  # noqa: BLE001 - a listener must not stop the agent
+                logger.exception("event listener failed")
+
+    # -- set-up ------------------------------------------------------------------
+    def _process_source(self) -> Any:
+        from ..sources.processes import ProcessSource
+
+        return ProcessSource(self.model, self.supervisor.pid)
+
+    def _start_taps(self) -> None:
+        from ..sources.channel import watched_topics
+        from ..sources.mqtt import MqttTap
+
+        for cid, comp in self.model.components.items():
+            if comp.kind is not Kind.BROKER:
+                continue
+            events, calls = watched_topics(self.model, cid)
+            if not events and not calls:
+                continue
+            sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit)
+            tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
+                          clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=1.0, keepalive_s=2)
+            self.sinks[cid], self.taps[cid] = sink, tap
+            tap.start()
+
+    def start(self) -> None:
+        if self.control is not None:
+            self.control.start()
+        if self.launch:
+            for cid, comp in self.model.components.items():
+                if comp.kind in (Kind.BROKER, Kind.SERVICE) and comp.restartable and \
+                        comp.params.get("run") and not self.supervisor.is_running(cid):
+                    try:
+                        self.supervisor.start(cid)
+                        self.emit("launched", {"component": cid, "pid": self.supervisor.pid(cid)})
+                    except CandiagError as exc:
+                        self.emit("launch failed", {"component": cid, "error": str(exc)})
+        for source in self.sources.values():
+            source.start()
+        self._start_taps()
+        with self.lock:
+            self.core.start(self.clock())
+        self.notify.ready("watching")
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.notify.stopping()
+        for tap in self.taps.values():
+            tap.stop()
+        for source in self.sources.values():
+            source.stop()
+        for repairer in self._node_repairers.values():
+            close = getattr(repairer, "close", None)
+            if close:
+                close()
+        if self.stop_on_exit:
+            self.supervisor.stop_all()
+        if self.control is not None:
+            self.control.stop()
+        self.emit("stopped", {})
+        self.log.close()
+
+    # -- the loop ------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until stop() (or SIGINT/SIGTERM when called from the main thread)."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.stop())
+        self.start()
+        end = None if duration_s is None else self.clock() + duration_s
+        next_sample = 0.0
+        next_watchdog = 0.0
+        try:
+            while not self._stop.is_set():
+                now = self.clock()
+                if end is not None and now >= end:
+                    break
+                if now >= next_sample:
+                    self._sample(now)
+                    next_sample = now + self.sample_s
+                with self.lock:
+                    decision = self.core.tick(now)
+                if decision is not None:
+                    self._execute(decision)
+                for source in self.sources.values():
+                    source.check()
+                if self.notify.watchdog_s and now >= next_watchdog:
+                    self.notify.watchdog()
+                    next_watchdog = now + self.notify.watchdog_s / 2
+                self._stop.wait(self.tick_s)
+        finally:
+            self.close()
+
+    def _sample(self, now: float) -> None:
+        try:
+            samples = self.processes.sample(now)
+        except Exception as exc:  # noqa: BLE001 - a robot that misbehaves must not kill us
+            logger.warning("sampling failed: error=%s", exc)
+            return
+        for cid, sample in samples.items():
+            if sample is None:
+                continue
+            prev = self._last_cpu.get(cid)
+            if prev is not None and prev[2] == sample.pid and now > prev[0]:
+                self.cpu_percent[cid] = 100.0 * (sample.cpu_s - prev[1]) / (now - prev[0])
+            self._last_cpu[cid] = (now, sample.cpu_s, sample.pid)
+        self.samples = samples
+        with self.lock:
+            feed_samples(self.by_service, now, samples)
+
+    # -- executing decisions -------------------------------------------------------
+    def _execute(self, decision: Decision) -> None:
+        for comp, argv in decision.safe_state:
+            self._safe_state(comp, argv, decision.dry_run)
+        if decision.plan is None or decision.dry_run:
+            return
+        plan = decision.plan
+        t0 = self.clock()
+        try:
+            result = self.supervisor.execute(plan)
+        except Exception as exc:  # noqa: BLE001 - report, never die
+            logger.exception("repair crashed")
+            with self.lock:
+                self.core.repair_done(self.clock(), False, {"error": str(exc)})
+            return
+        for step in result.steps:
+            self.emit("step", {"action": getattr(step.action, "value", step.action),
+                               "component": step.component, "ok": step.ok,
+                               "duration_ms": round(step.duration_s * 1e3, 1),
+                               "error": step.error, "skipped": step.skipped,
+                               "recovery": step.recovery})
+        with self.lock:
+            self.core.repair_done(self.clock(), result.ok,
+                                  {"not_started": list(result.not_started),
+                                   "took_ms": round((self.clock() - t0) * 1e3, 1)})
+
+    def _safe_state(self, comp: str, argv: tuple[str, ...], dry_run: bool) -> None:
+        if dry_run:
+            self.emit("safe state", {"component": comp, "argv": list(argv), "dry_run": True})
+            return
+        try:
+            proc = subprocess.run(list(argv), capture_output=True, text=True, timeout=30)
+            self.emit("safe state", {"component": comp, "argv": list(argv), "exit": proc.returncode})
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            self.emit("safe state failed", {"component": comp, "argv": list(argv), "error": str(exc)})
+
+    def _node_repairer(self, bus: str) -> Any:
+        repairer = self._node_repairers.get(bus)
+        if repairer is None:
+            from ..bus.nodes import NodeRepairer
+            from ..bus.source import open_bus
+
+            repairer = NodeRepairer(self.model, bus, open_bus(self.model.components[bus]),
+                                    expect_bootup=self._expect_bootup)
+            self._node_repairers[bus] = repairer
+        return repairer
+
+    def _expect_bootup(self, node: str, until: float) -> None:
+        with self.lock:
+            for oid, spec in self.model.observers.items():
+                logic = self.logics.get(oid)
+                if isinstance(logic, Heartbeat) and spec.connection == f"{node}.heartbeat":
+                    logic.expect_bootup(until)
+
+    def _reinit(self, step: Any) -> Any:
+        comp = self.model.components[step.component]
+        report = self._node_repairer(comp.params["bus"]).reinit(comp)
+        self.emit("node reinit", {"node": comp.id, "ok": report.ok, **_report_fields(report)})
+        if not report.ok:
+            raise AdapterError(f"node {comp.id} did not come back: {getattr(report, 'failed_step', '?')}")
+        return report
+
+    def _stop_other(self, step: Any) -> None:
+        return None  # a bus is restarted as one step, at its start
+
+    def _start_other(self, step: Any) -> Any:
+        comp = self.model.components[step.component]
+        if comp.kind is not Kind.BUS:
+            raise AdapterError(f"no executor for start of {comp.kind.value} {comp.id}")
+        from ..bus.restart import restart_bus
+
+        report = restart_bus(comp, self.sources.get(comp.id))
+        self.emit("bus restart", {"bus": comp.id, "ok": report.ok, **_report_fields(report)})
+        if not report.ok:
+            raise AdapterError(f"bus {comp.id} restart failed")
+        return report
+
+    # -- the health report -----------------------------------------------------------
+    def report(self) -> dict:
+        now = self.clock()
+        with self.lock:
+            agent = self.core.status()
+            if agent.get("last_diagnosis") and agent["last_diagnosis"].get("at") is not None:
+                agent["last_diagnosis"]["ago_s"] = round(now - agent["last_diagnosis"]["at"], 3)
+            agent["dry_run"] = self.dry_run
+            agent["events"] = self.log.count
+            return build_report(self.model, self.logics, now, routers=self.routers,
+                                samples=self.samples, cpu_percent=self.cpu_percent,
+                                started=self.started, agent=agent,
+                                channel={cid: {"connected": s.connected, "malformed": s.malformed}
+                                         for cid, s in self.sinks.items()})
+
+    def _handle(self, request: dict) -> dict:
+        cmd = request.get("cmd")
+        if cmd == "ping":
+            return {"pong": True}
+        if cmd == "status":
+            return self.report()
+        return {"error": f"unknown command {cmd!r}; known: ping, status"}
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(map(str, value)) or "-"
+    return str(value)
+
+
+def _report_fields(report: Any) -> dict:
+    to_json = getattr(report, "to_json", None)
+    if callable(to_json):
+        return {"report": to_json()}
+    return {}

@@ -1,0 +1,111 @@
+"""``candiag run MODEL``, ``candiag status``, ``candiag check MODEL``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..agent.control import default_socket_path, query
+from ..errors import CandiagError
+from ..model import load_model
+from ..report import render_report
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    run = subparsers.add_parser(
+        "run", help="run the agent: watch, diagnose, repair",
+        description="The paper's loop at runtime: observers watch the buses, the event channel "
+                    "and the processes; once no observer changed for the settle time the kernel "
+                    "diagnoses and the repair plan is executed. Stops cleanly on SIGINT/SIGTERM.")
+    run.add_argument("model", help="model file (YAML)")
+    run.add_argument("--dry-run", action="store_true", help="diagnose and plan, change nothing")
+    run.add_argument("--event-log", default="candiag-events.jsonl",
+                     help="append-only JSON-lines event log (default: ./candiag-events.jsonl)")
+    run.add_argument("--socket", default=None,
+                     help=f"control socket for 'candiag status' (default: {default_socket_path()})")
+    run.add_argument("--log-dir", default="candiag-logs", help="per-service output logs")
+    run.add_argument("--settle-ms", type=float, help="settle time (default: from the observers)")
+    run.add_argument("--launch", action="store_true",
+                     help="start the model's process services that are not running")
+    run.add_argument("--stop-on-exit", action="store_true",
+                     help="stop the services candiag supervises when it exits")
+    run.set_defaults(func=_do_run)
+
+    status = subparsers.add_parser(
+        "status", help="health report of a running agent",
+        description="Ask a running agent. Exit 0 all healthy, 1 faults present, 2 error "
+                    "(no agent, bad arguments).")
+    status.add_argument("--socket", default=None, help="the agent's control socket")
+    status.add_argument("--json", action="store_true", help="print the report object")
+    status.add_argument("--watch", nargs="?", type=float, const=1.0, metavar="S",
+                        help="refresh in place every S seconds (default 1)")
+    status.set_defaults(func=_do_status)
+
+    check = subparsers.add_parser(
+        "check", help="health report without an agent",
+        description="Listen on the model's buses and event channel and sample its processes for "
+                    "S seconds, then report. Nothing is changed. Exit 0 all healthy, 1 faults "
+                    "present, 2 error.")
+    check.add_argument("model", help="model file (YAML)")
+    check.add_argument("--duration", type=float, default=2.0, metavar="S", help="seconds (default 2)")
+    check.add_argument("--json", action="store_true", help="print the report object")
+    check.set_defaults(func=_do_check)
+
+
+def _do_run(args: argparse.Namespace) -> int:
+    from ..agent.runner import Agent
+
+    model = load_model(args.model)
+    agent = Agent(model, event_log=args.event_log, socket_path=args.socket or default_socket_path(),
+                  log_dir=args.log_dir, dry_run=args.dry_run,
+                  settle_s=args.settle_ms / 1e3 if args.settle_ms else None,
+                  launch=args.launch, stop_on_exit=args.stop_on_exit)
+    agent.run()
+    return 0
+
+
+def _do_status(args: argparse.Namespace) -> int:
+    path = args.socket or default_socket_path()
+    if args.watch is not None:
+        try:
+            while True:
+                report = query(path, {"cmd": "status"})
+                sys.stdout.write("\x1b[H\x1b[2J" + render_report(report) + "\n")
+                sys.stdout.flush()
+                time.sleep(max(0.1, args.watch))
+        except KeyboardInterrupt:
+            return 0
+    report = query(path, {"cmd": "status"})
+    if "error" in report:
+        raise CandiagError(f"the agent answered: {report['error']}")
+    _print(report, args.json)
+    return 0 if report.get("healthy") else 1
+
+
+def _do_check(args: argparse.Namespace) -> int:
+    from ..agent.runner import Agent
+
+    if args.duration <= 0:
+        print("error: --duration must be above 0", file=sys.stderr)
+        return 2
+    model = load_model(args.model)
+    with tempfile.TemporaryDirectory(prefix="candiag-check-") as tmp:
+        agent = Agent(model, event_log=Path(tmp) / "events.jsonl", socket_path=None,
+                      log_dir=Path(tmp) / "logs", dry_run=True)
+        agent.run(duration_s=args.duration)
+        report = agent.report()
+    report.pop("agent", None)
+    _print(report, args.json)
+    return 0 if report.get("healthy") else 1
+
+
+def _print(report: dict, as_json: bool) -> None:
+    if as_json:
+        json.dump(report, sys.stdout, indent=2, default=str)
+        print()
+    else:
+        print(render_report(report))
