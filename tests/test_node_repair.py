@@ -248,19 +248,20 @@ def test_sdo_timeout_is_reported_with_the_client_abort(rig: Rig, robot: Model,
 
 
 def test_heartbeat_hook_called_before_the_reset(rig: Rig, robot: Model) -> None:
-    calls: list[tuple[str, float, float, bool]] = []
+    calls: list[tuple[str, float, float, NMTState]] = []
     node = node_like(robot, heartbeat_ms=HB_MS, sdo=CONFIG)
 
-    def hook(comp: Component, until: float) -> None:
-        calls.append((comp.id, time.monotonic(), until, rig.drive.state is NMTState.PRE_OPERATIONAL))
+    def hook(name: str, until: float) -> None:
+        calls.append((name, time.monotonic(), until, rig.drive.state))
 
-    rig.drive.set_value(0x1017, 0, HB_MS)
+    rig.drive.fall_to(NMTState.OPERATIONAL)  # a reset sent before the hook would show pre-op
     with NodeRepairer(model_with(robot, node), "can0", rig.bus, timeouts=FAST,
-                      heartbeat_hook=hook) as repairer:
+                      expect_bootup=hook) as repairer:
+        assert repairer.heartbeat_hook is hook
         report = repairer.reinit("drive")
     assert report.ok
-    [(name, at, until, _)] = calls
-    assert name == "drive"
+    [(name, at, until, state)] = calls
+    assert (name, state) == ("drive", NMTState.OPERATIONAL)  # called before the reset
     assert until - at == pytest.approx(FAST.boot_s + 3 * 0.050 + FAST.margin_s, abs=0.02)
 
 

@@ -49,9 +49,9 @@ from ..model.types import Component, Kind, Model, NMTState, SdoWrite
 logger = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
-#: ``expect_bootup(node, until)``: told before a reset that the node's
-#: boot-up is expected until ``until`` (the repairer's clock).
-ExpectBootup = Callable[[Component, float], None]
+#: ``expect_bootup(node, until)``: told before a reset that the boot-up of
+#: the node named ``node`` is expected until ``until`` (the repairer's clock).
+ExpectBootup = Callable[[str, float], None]
 
 HEARTBEAT_BASE = 0x700
 HEARTBEAT_TIME = 0x1017
@@ -384,7 +384,7 @@ class _Reinit:
         began = self.clock()
         if self.expect_bootup is not None:
             try:
-                self.expect_bootup(self.node, began + self.boot_s + self.operational_s)
+                self.expect_bootup(self.node.id, began + self.boot_s + self.operational_s)
             except Exception:  # noqa: BLE001 - the agent's hook must not stop a repair
                 logger.exception("expect_bootup hook failed: node=%s", self.node.id)
         code = RESET_COMMANDS.get(self.reset)
@@ -548,19 +548,21 @@ class _attached:
 class NodeRepairer:
     """Reinitialises the CANopen nodes of one model bus through one
     canopen Network on ``bus`` (a Bus of its own, see the module doc; it
-    stays open after :meth:`close`). ``heartbeat_hook`` is called as
-    ``heartbeat_hook(node, until)`` before each reset, so that the agent's
-    heartbeat observer takes the boot-up for the expected one (``until`` on
-    ``clock``, the agent's monotonic clock). One reinitialisation at a time."""
+    stays open after :meth:`close`). ``expect_bootup`` (kept as the
+    attribute ``heartbeat_hook``, which may be set later) is called as
+    ``expect_bootup(node_name, until)`` before each reset, so that the
+    agent's heartbeat observer takes the boot-up for the expected one
+    (``until`` on ``clock``, the agent's monotonic clock). One
+    reinitialisation at a time."""
 
     def __init__(self, model: Model, bus_id: str, bus: can.BusABC, *,
-                 heartbeat_hook: ExpectBootup | None = None, clock: Clock = time.monotonic,
+                 expect_bootup: ExpectBootup | None = None, clock: Clock = time.monotonic,
                  timeouts: Timeouts = Timeouts()) -> None:
         if model.components.get(bus_id) is None or model.components[bus_id].kind is not Kind.BUS:
             raise AdapterError(f"no bus {bus_id} in model {model.name}")
         self.model = model
         self.bus_id = bus_id
-        self.heartbeat_hook = heartbeat_hook
+        self.heartbeat_hook = expect_bootup
         self.clock = clock
         self.timeouts = timeouts
         self.nodes: dict[str, Component] = {
