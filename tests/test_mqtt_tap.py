@@ -1,0 +1,481 @@
+"""The MQTT tap against a real broker (mosquitto; amqtt as the fallback):
+events, calls matched by id, malformed calls, only the named topics, the
+broker taken away and brought back, no thread left behind. No mocks; every
+wait is a bounded poll."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any, Callable, Iterator
+
+import paho.mqtt.client as paho
+import pytest
+from paho.mqtt.enums import CallbackAPIVersion
+
+from candiag.errors import AdapterError
+from candiag.model.types import ConnectionType
+from candiag.sources import ChannelSink, ChannelTap, tap_class, watched_topics
+from candiag.sources.broker import (
+    BrokerProcess, MosquittoBroker, find_mosquitto, free_port, make_broker,
+)
+from candiag.sources.channel import call_pair, correlation_id
+from candiag.sources.mqtt import MqttTap
+
+from .mqtt_fixtures import (  # noqa: F401  (fixtures)
+    NO_MOSQUITTO, BrokerAddress, amqtt_broker, mosquitto, mosquitto_restartable,
+)
+
+EVENT = "robot/event/MotionDelta"
+OTHER_EVENT = "robot/event/Odometry"
+CALL = "robot/call/can/drive"
+REQUEST, RESPONSE = call_pair(CALL)
+WAIT_S = 10.0
+
+
+# -- helpers ------------------------------------------------------------------
+class RecordingSink:
+    """Every sink call as a tuple (kind, now, ...), thread-safe, with a
+    bounded wait for a condition on the records."""
+
+    def __init__(self, fail_on: bytes | None = None) -> None:
+        self.records: list[tuple[Any, ...]] = []
+        self.fail_on = fail_on
+        self._cond = threading.Condition()
+
+    def _add(self, *record: Any) -> None:
+        with self._cond:
+            self.records.append(record)
+            self._cond.notify_all()
+
+    def on_event(self, now: float, topic: str, payload: bytes) -> None:
+        self._add("event", now, topic, payload)
+        if self.fail_on is not None and payload == self.fail_on:
+            raise RuntimeError("sink bug")
+
+    def on_call_request(self, now: float, topic: str, corr_id: Any) -> None:
+        self._add("request", now, topic, corr_id)
+
+    def on_call_response(self, now: float, topic: str, corr_id: Any) -> None:
+        self._add("response", now, topic, corr_id)
+
+    def on_channel(self, now: float, connected: bool, reason: str) -> None:
+        self._add("channel", now, connected, reason)
+
+    def on_malformed(self, now: float, topic: str, reason: str) -> None:
+        self._add("malformed", now, topic, reason)
+
+    def of(self, kind: str) -> list[tuple[Any, ...]]:
+        with self._cond:
+            return [r for r in self.records if r[0] == kind]
+
+    def channel(self) -> list[bool]:
+        return [r[2] for r in self.of("channel")]
+
+    def wait(self, predicate: Callable[[RecordingSink], bool], timeout_s: float = WAIT_S) -> None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: predicate(self), timeout_s):
+                raise AssertionError(f"not within {timeout_s} s; records: {self.records}")
+
+
+def poll(predicate: Callable[[], bool], timeout_s: float = WAIT_S, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    step = 0.005
+    while not predicate():
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"not within {timeout_s} s: {what}")
+        time.sleep(step)
+        step = min(step * 2, 0.05)
+
+
+class Publisher:
+    """A service's side: a plain paho client publishing QoS 0."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.client = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+        self.client.reconnect_delay_set(0.05, 0.2)  # type: ignore[arg-type]  (a quick close)
+        self.client.connect(host, port)
+        self.client.loop_start()
+
+    def send(self, topic: str, payload: bytes | str) -> None:
+        self.client.publish(topic, payload).wait_for_publish(WAIT_S)
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+@pytest.fixture
+def publish() -> Iterator[Callable[[Any], Publisher]]:
+    made: list[Publisher] = []
+
+    def make(broker: Any) -> Publisher:
+        made.append(Publisher(broker.host, broker.port))
+        return made[-1]
+
+    yield make
+    for pub in made:
+        pub.close()
+
+
+@pytest.fixture
+def tap_for() -> Iterator[Callable[..., tuple[MqttTap, RecordingSink]]]:
+    """Make a tap on a broker, started and (by default) waited up; stopped
+    at the end of the test."""
+    taps: list[MqttTap] = []
+
+    def make(broker: Any, events: tuple[str, ...] = (EVENT,), calls: tuple[str, ...] = (CALL,),
+             sink: RecordingSink | None = None, wait_up: bool = True,
+             **kwargs: Any) -> tuple[MqttTap, RecordingSink]:
+        sink = sink or RecordingSink()
+        kwargs.setdefault("reconnect_min_s", 0.05)
+        kwargs.setdefault("reconnect_max_s", 0.4)
+        tap = MqttTap(broker.host, broker.port, events, calls, sink, **kwargs)
+        taps.append(tap)
+        tap.start()
+        if wait_up:
+            sink.wait(lambda s: s.channel() == [True])
+        return tap, sink
+
+    yield make
+    for tap in taps:
+        tap.stop()
+
+
+# -- the convention, pure -----------------------------------------------------
+@pytest.mark.parametrize("payload, corr_id", [
+    (b'{"id": "a1", "speed": 3}', "a1"), (b'{"id": 42}', 42), (b'{"id": 0}', 0),
+    ('{"id": "ü"}'.encode(), "ü"),
+])
+def test_correlation_id_is_the_json_objects_id(payload: bytes, corr_id: Any) -> None:
+    assert correlation_id(payload) == corr_id
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"", "not JSON: Expecting value: line 1 column 1 (char 0)"),
+    (b"speed=3", "not JSON: Expecting value: line 1 column 1 (char 0)"),
+    (b"\xff\xfe\xfd", "not JSON:"),
+    (b"[1, 2]", "not a JSON object: list"),
+    (b'"id"', "not a JSON object: str"),
+    (b'{"speed": 3}', "no id"),
+    (b'{"id": null}', "id is neither a string nor an integer: None"),
+    (b'{"id": 1.5}', "id is neither a string nor an integer: 1.5"),
+    (b'{"id": true}', "id is neither a string nor an integer: True"),
+    (b'{"id": {"n": 1}}', "id is neither a string nor an integer: {'n': 1}"),
+])
+def test_correlation_id_refuses_with_the_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(ValueError) as info:
+        correlation_id(payload)
+    assert str(info.value).startswith(reason)
+
+
+def test_call_pair_names_request_and_response() -> None:
+    assert call_pair("robot/call/x") == ("robot/call/x/request", "robot/call/x/response")
+
+
+@pytest.mark.parametrize("events, calls, message", [
+    (["robot/+/x"], [], "bad event topic: expected no wildcard, got 'robot/+/x'"),
+    ([], ["robot/#"], "bad call topic: expected no wildcard, got 'robot/#'"),
+    ([""], [], "bad event topic: expected a non-empty topic, got ''"),
+    ("robot/event/x", [], "bad event topics: expected a list of topics, got 'robot/event/x'"),
+])
+def test_tap_refuses_topics_it_cannot_watch_exactly(events: Any, calls: Any, message: str) -> None:
+    with pytest.raises(AdapterError) as info:
+        MqttTap("127.0.0.1", 1, events, calls, RecordingSink())
+    assert str(info.value) == message
+
+
+def test_tap_subscribes_to_each_named_topic_once() -> None:
+    tap = MqttTap("127.0.0.1", 1, [EVENT, OTHER_EVENT, EVENT], [CALL, CALL], RecordingSink())
+    assert tap.subscriptions == (EVENT, OTHER_EVENT, REQUEST, RESPONSE)
+
+
+def test_tap_and_sink_meet_the_protocols() -> None:
+    sink = RecordingSink()
+    assert isinstance(sink, ChannelSink)
+    assert isinstance(MqttTap("127.0.0.1", 1, [EVENT], [], sink), ChannelTap)
+    assert tap_class("mqtt") is MqttTap
+    with pytest.raises(AdapterError, match=r"unknown middleware: 'corba' \(known: mqtt\)"):
+        tap_class("corba")
+
+
+def test_watched_topics_are_those_the_observers_name(robot) -> None:
+    events, calls = watched_topics(robot)
+    assert "robot/event/MotionDelta" in events and "robot/call/motion" in calls
+    named = {o.connection for o in robot.observers.values()} | {
+        o.params.get("after") for o in robot.observers.values()}
+    for conn in robot.connections.values():
+        if conn.type is ConnectionType.EVENT and conn.topic:
+            assert (conn.topic in events) == (conn.id in named), conn.id
+        if conn.type is ConnectionType.CALL and conn.topic:
+            assert (conn.topic in calls) == (conn.id in named), conn.id
+    assert len(events) == len(set(events)) and len(calls) == len(set(calls))
+    assert watched_topics(robot, broker="mqtt") == (events, calls)
+    assert watched_topics(robot, broker="no-such-broker") == ([], [])
+
+
+# -- against mosquitto --------------------------------------------------------
+def test_a_tap_watches_the_whole_robot_model(mosquitto: BrokerAddress, tap_for, publish,
+                                             robot) -> None:
+    events, calls = watched_topics(robot, broker="mqtt")
+    tap, sink = tap_for(mosquitto, events=events, calls=calls)
+    assert len(tap.subscriptions) == len(events) + 2 * len(calls)
+    pub = publish(mosquitto)
+    for topic in events:
+        pub.send(topic, b"{}")
+    for n, topic in enumerate(calls):
+        pub.send(topic + "/request", json.dumps({"id": n}))
+        pub.send(topic + "/response", json.dumps({"id": n}))
+    sink.wait(lambda s: len(s.of("response")) == len(calls))
+    assert [e[2] for e in sink.of("event")] == events
+    assert [(r[2], r[3]) for r in sink.of("request")] == list(zip(calls, range(len(calls))))
+
+
+def test_events_arrive_with_monotonic_times(mosquitto: BrokerAddress, tap_for, publish) -> None:
+    before = time.monotonic()
+    tap, sink = tap_for(mosquitto)
+    pub = publish(mosquitto)
+    for n in range(20):
+        pub.send(EVENT, json.dumps({"n": n}))
+    sink.wait(lambda s: len(s.of("event")) == 20)
+    after = time.monotonic()
+    events = sink.of("event")
+    assert [json.loads(e[3])["n"] for e in events] == list(range(20))
+    assert {e[2] for e in events} == {EVENT}
+    times = [e[1] for e in events]
+    assert times == sorted(times) and before <= times[0] and times[-1] <= after
+    assert tap.stats()["events"] == 20 and tap.stats()["messages"] == 20
+
+
+def test_the_injected_clock_stamps_everything(mosquitto: BrokerAddress, tap_for, publish) -> None:
+    ticks = iter(range(1000, 100000))
+    tap, sink = tap_for(mosquitto, clock=lambda: float(next(ticks)))
+    publish(mosquitto).send(EVENT, b"x")
+    sink.wait(lambda s: len(s.of("event")) == 1)
+    assert sink.of("channel")[0][1] == 1000.0
+    assert sink.of("event")[0][1] > 1000.0
+
+
+def test_a_call_request_and_its_response_are_matched_by_id(
+        mosquitto: BrokerAddress, tap_for, publish) -> None:
+    tap, sink = tap_for(mosquitto)
+    pub = publish(mosquitto)
+    pub.send(REQUEST, json.dumps({"id": "a1", "speed": 0.5}))
+    pub.send(REQUEST, json.dumps({"id": 7}))
+    pub.send(RESPONSE, json.dumps({"id": 7, "ok": True}))
+    pub.send(RESPONSE, json.dumps({"id": "a1", "ok": False}))
+    sink.wait(lambda s: len(s.of("response")) == 2)
+    requests = {r[3]: r for r in sink.of("request")}
+    responses = {r[3]: r for r in sink.of("response")}
+    assert set(requests) == set(responses) == {"a1", 7}
+    for corr_id in ("a1", 7):
+        assert requests[corr_id][2] == responses[corr_id][2] == CALL
+        assert requests[corr_id][1] <= responses[corr_id][1]
+    assert sink.of("event") == [] and sink.of("malformed") == []
+    assert tap.stats()["requests"] == 2 and tap.stats()["responses"] == 2
+
+
+def test_a_malformed_call_is_counted_and_skipped(mosquitto: BrokerAddress, tap_for,
+                                                publish) -> None:
+    tap, sink = tap_for(mosquitto)
+    pub = publish(mosquitto)
+    pub.send(REQUEST, b"speed=3")
+    pub.send(REQUEST, json.dumps({"speed": 3}))
+    pub.send(RESPONSE, b"[7]")
+    pub.send(REQUEST, json.dumps({"id": 8}))
+    sink.wait(lambda s: len(s.of("request")) == 1)
+    assert [(m[2], m[3]) for m in sink.of("malformed")] == [
+        (REQUEST, "not JSON: Expecting value: line 1 column 1 (char 0)"),
+        (REQUEST, "no id"),
+        (RESPONSE, "not a JSON object: list")]
+    assert [r[3] for r in sink.of("request")] == [8] and sink.of("response") == []
+    stats = tap.stats()
+    assert (stats["malformed"], stats["requests"], stats["messages"], stats["sink_errors"]) == \
+        (3, 1, 4, 0)
+
+
+def test_only_the_named_topics_are_delivered(mosquitto: BrokerAddress, tap_for, publish) -> None:
+    tap, sink = tap_for(mosquitto)
+    pub = publish(mosquitto)
+    for topic in ("robot/event", EVENT + "X", EVENT + "/sub", OTHER_EVENT, CALL,
+                  CALL + "/request/x", CALL + "/reply", "robot/call/can/drive2/request"):
+        pub.send(topic, json.dumps({"id": 1}))
+    pub.send(EVENT, b"sentinel")  # one publisher: delivered in order
+    sink.wait(lambda s: len(s.of("event")) == 1)
+    assert [r[0] for r in sink.records] == ["channel", "event"]
+    assert tap.stats()["messages"] == 1
+
+
+def test_the_tap_never_publishes(mosquitto: BrokerAddress, tap_for, publish) -> None:
+    seen: list[str] = []
+    spy = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+    subscribed = threading.Event()
+    spy.on_message = lambda _c, _u, m: seen.append(m.topic)
+    spy.on_subscribe = lambda *_a: subscribed.set()
+    spy.on_connect = lambda c, *_a: c.subscribe("#", 0)
+    spy.connect(mosquitto.host, mosquitto.port)
+    spy.loop_start()
+    try:
+        assert subscribed.wait(WAIT_S)
+        tap, sink = tap_for(mosquitto)
+        pub = publish(mosquitto)
+        pub.send(REQUEST, json.dumps({"id": 1}))
+        pub.send(EVENT, b"x")
+        sink.wait(lambda s: len(s.of("event")) == 1)
+        poll(lambda: len(seen) >= 2, what="the spy saw the two messages")
+        tap.stop()
+        assert seen == [REQUEST, EVENT]
+    finally:
+        spy.disconnect()
+        spy.loop_stop()
+
+
+def test_sink_exceptions_are_logged_counted_and_kept_from_paho(
+        mosquitto: BrokerAddress, tap_for, publish, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    tap, sink = tap_for(mosquitto, sink=RecordingSink(fail_on=b"boom"))
+    pub = publish(mosquitto)
+    pub.send(EVENT, b"boom")
+    pub.send(EVENT, b"boom")
+    pub.send(EVENT, b"fine")
+    sink.wait(lambda s: len(s.of("event")) == 3)
+    assert tap.stats()["sink_errors"] == 2 and tap.connected
+    failures = [r for r in caplog.records if r.getMessage().startswith("sink failed:")]
+    assert len(failures) == 1  # at most one ERROR line per sink_error_log_s
+    assert failures[0].levelno == logging.ERROR and failures[0].exc_info is not None
+    assert "RuntimeError: sink bug" in caplog.text
+
+
+def test_nothing_per_message_is_logged_above_debug(
+        mosquitto: BrokerAddress, tap_for, publish, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="candiag")
+    tap, sink = tap_for(mosquitto)
+    pub = publish(mosquitto)
+    for _ in range(10):
+        pub.send(EVENT, b"x")
+        pub.send(REQUEST, b"x")
+    sink.wait(lambda s: len(s.of("malformed")) == 10 and len(s.of("event")) == 10)
+    assert [r.getMessage() for r in caplog.records] == [
+        f"channel up: broker={mosquitto.host}:{mosquitto.port} topics=3"]
+
+
+@pytest.mark.parametrize("how", ["terminate", "kill"])
+def test_broker_loss_is_reported_once_and_the_tap_reconnects_by_itself(
+        mosquitto_restartable: MosquittoBroker, tap_for, publish, how: str,
+        caplog: pytest.LogCaptureFixture) -> None:
+    broker = mosquitto_restartable
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    tap, sink = tap_for(broker)
+    publish(broker).send(EVENT, b"before")
+    sink.wait(lambda s: len(s.of("event")) == 1)
+
+    broker.stop() if how == "terminate" else broker.kill()
+    sink.wait(lambda s: s.channel() == [True, False])
+    poll(lambda: tap.stats()["connect_failures"] >= 3, what="three failed reconnects")
+    assert sink.channel() == [True, False] and not tap.connected
+    assert sink.of("channel")[1][3] == "connection lost"
+
+    broker.start()  # the same port
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    publish(broker).send(EVENT, b"after")
+    sink.wait(lambda s: len(s.of("event")) == 2)
+    assert sink.of("event")[1][3] == b"after"
+    assert sink.channel() == [True, False, True]
+    stats = tap.stats()
+    assert (stats["ups"], stats["losses"]) == (2, 1)
+    address = f"broker={broker.host}:{broker.port}"
+    lines = [r.getMessage() for r in caplog.records if r.name == "candiag.sources.mqtt"]
+    assert lines == [f"channel up: {address} topics=3",
+                     f"channel lost: {address} reason=connection lost",
+                     f"channel up: {address} topics=3"]
+
+
+def test_a_broker_down_from_the_start_is_reported_once_then_up(tmp_path, tap_for, publish) -> None:
+    if find_mosquitto() is None:
+        pytest.skip(NO_MOSQUITTO)
+    broker = MosquittoBroker(workdir=tmp_path)  # not started yet
+    tap, sink = tap_for(broker, wait_up=False)
+    try:
+        sink.wait(lambda s: s.channel() == [False])
+        poll(lambda: tap.stats()["connect_failures"] >= 2, what="two failed connects")
+        assert sink.of("channel")[0][3] == "connect failed"
+        broker.start()
+        sink.wait(lambda s: s.channel() == [False, True])
+        publish(broker).send(REQUEST, json.dumps({"id": "late"}))
+        sink.wait(lambda s: len(s.of("request")) == 1)
+    finally:
+        tap.stop()
+        broker.close()
+
+
+def test_stop_leaves_no_thread_behind(mosquitto_restartable: MosquittoBroker) -> None:
+    before = set(threading.enumerate())
+    sink = RecordingSink()
+    up = MqttTap(mosquitto_restartable.host, mosquitto_restartable.port, [EVENT], [CALL], sink)
+    up.start()
+    sink.wait(lambda s: s.channel() == [True])
+    assert len(set(threading.enumerate()) - before) == 1  # paho's network loop
+    up.stop()
+    assert set(threading.enumerate()) == before
+    up.stop()  # idempotent
+
+    # and while waiting to reconnect to a broker that is gone
+    mosquitto_restartable.stop()
+    sink = RecordingSink()
+    down = MqttTap(mosquitto_restartable.host, mosquitto_restartable.port, [EVENT], [], sink,
+                   reconnect_min_s=2.0, reconnect_max_s=2.0)
+    down.start()
+    sink.wait(lambda s: s.channel() == [False])
+    t0 = time.monotonic()
+    down.stop()
+    assert time.monotonic() - t0 < 1.5
+    assert set(threading.enumerate()) == before
+    assert sink.channel() == [False]  # stop() reports nothing
+
+
+def test_make_broker_prefers_mosquitto(tmp_path) -> None:
+    if find_mosquitto() is None:
+        pytest.skip(NO_MOSQUITTO)
+    broker = make_broker(workdir=tmp_path)
+    assert broker.name == "mosquitto" and not broker.is_running()
+
+
+def test_a_port_in_use_is_refused_before_starting(mosquitto: BrokerAddress, tmp_path) -> None:
+    with pytest.raises(AdapterError, match=r"port in use: broker=127\.0\.0\.1:\d+ accepts"):
+        MosquittoBroker(port=mosquitto.port, workdir=tmp_path).start()
+
+
+def test_a_broker_that_cannot_start_says_why(tmp_path) -> None:
+    if find_mosquitto() is None:
+        pytest.skip(NO_MOSQUITTO)
+    broker = MosquittoBroker(port=free_port(), workdir=tmp_path)
+    bad = "no_such_option 1\n"
+    broker.write_config = lambda: broker.config_path.write_text(bad)  # type: ignore
+    with pytest.raises(AdapterError, match=r"(?s)mosquitto exited: broker=127\.0\.0\.1:\d+ "
+                                           r"exit=\d+\n.*no_such_option"):
+        broker.start()
+    broker.close()
+
+
+# -- the fallback -------------------------------------------------------------
+def test_amqtt_fallback_serves_the_tap(amqtt_broker: BrokerProcess, tap_for, publish) -> None:
+    broker = amqtt_broker
+    assert broker.name == "amqtt"
+    tap, sink = tap_for(broker)
+    pub = publish(broker)
+    pub.send(OTHER_EVENT, b"unnamed")
+    pub.send(REQUEST, json.dumps({"id": 3}))
+    pub.send(RESPONSE, b"{}")
+    pub.send(EVENT, b"x")
+    sink.wait(lambda s: len(s.of("event")) == 1)
+    assert [r[0] for r in sink.records] == ["channel", "request", "malformed", "event"]
+
+    broker.stop()
+    sink.wait(lambda s: s.channel() == [True, False])
+    broker.start()
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    publish(broker).send(EVENT, b"again")
+    sink.wait(lambda s: len(s.of("event")) == 2)
+
