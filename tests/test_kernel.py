@@ -279,6 +279,8 @@ def test_kernel_agrees_with_brute_force(seed):
     if result.unexplained:
         assert expected == []
         return
-    got = sorted(d.components for d in result.diagnoses(None))
+    listed = result.diagnoses(None)
+    got = sorted(d.components for d in listed)
     assert got == sorted(expected)
+    assert result.first() == listed[0]  # the eager best is the stream's first
     assert result.count == len(expected)

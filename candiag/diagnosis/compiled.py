@@ -42,6 +42,8 @@ class CompiledModel:
             for c in comps:
                 self.direct_outputs[c].append(j)
 
+        #: the cone of a connection whose inputs are all observed ok
+        self.conn_cone0: list[frozenset[int]] = [frozenset(c) for c in self.conn_comps]
         self.strong_fault: list[bool] = [
             model.components[cid].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
             for cid in self.comp_ids

@@ -45,11 +45,20 @@ class Propagation:
 def _cone(cm: CompiledModel, start: int, status: list[int], extra: tuple[int, ...]) -> frozenset[int] | None:
     """Components in the cone of connection ``start``; None if the cone
     reaches a connection observed violated (the conflict is not minimal)."""
+    inputs = cm.conn_inputs
+    slow = False
+    for x in inputs[start]:
+        st = status[x]
+        if st == VIOLATED:
+            return None
+        if st != OK:
+            slow = True
+    if not slow:  # every input observed ok (or none): the cone is the clause itself
+        return frozenset(cm.conn_comps[start] + extra) if extra else cm.conn_cone0[start]
     comps: set[int] = set(extra)
     comps.update(cm.conn_comps[start])
     seen = {start}
     stack = [start]
-    inputs = cm.conn_inputs
     conn_comps = cm.conn_comps
     while stack:
         j = stack.pop()
@@ -67,8 +76,7 @@ def _cone(cm: CompiledModel, start: int, status: list[int], extra: tuple[int, ..
 
 def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
     """``states``: observer index -> OK or VIOLATED (unknown ones absent)."""
-    n_conn = len(cm.conn_ids)
-    status = [UNKNOWN] * n_conn
+    status = [UNKNOWN] * len(cm.conn_ids)
     plain_violated: dict[int, list[int]] = {}  # conn -> violated observers w/o extras
     extra_violated: list[int] = []
     comp_violated: dict[int, list[int]] = {}
@@ -106,61 +114,80 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
                 exonerated.add(c)
                 break
 
-    raw: list[ConflictSet] = []
+    # raw conflicts as (components, observers) pairs, equal ones merged
+    raw: dict[frozenset[int], list[int]] = {}
     for c, observers in comp_violated.items():
-        raw.append(ConflictSet(frozenset((c,)), list(observers)))
+        raw[frozenset((c,))] = list(observers)
+    cone_of = _cone
     for j, observers in plain_violated.items():
         if status[j] != VIOLATED:
             continue
-        cone = _cone(cm, j, status, ())
+        cone = cone_of(cm, j, status, ())
         if cone is not None:
-            raw.append(ConflictSet(cone, list(observers)))
+            known = raw.get(cone)
+            if known is None:
+                raw[cone] = list(observers)
+            else:
+                known.extend(observers)
     for o in extra_violated:
-        j = cm.obs_conn[o]
-        if status[j] == VIOLATED:
+        j = obs_conn[o]
+        st = status[j]
+        if st == VIOLATED:
             continue  # superset of that connection's own conflict
-        if status[j] == OK:
-            cone: frozenset[int] | None = frozenset(cm.obs_extra[o])
-        else:
-            cone = _cone(cm, j, status, cm.obs_extra[o])
+        cone = frozenset(obs_extra[o]) if st == OK else cone_of(cm, j, status, obs_extra[o])
         if cone is not None:
-            raw.append(ConflictSet(cone, [o]))
+            known = raw.get(cone)
+            if known is None:
+                raw[cone] = [o]
+            else:
+                known.append(o)
 
     if exonerated:
-        pruned = []
-        for conflict in raw:
-            comps = conflict.comps - exonerated
-            if comps:
-                pruned.append(ConflictSet(comps, conflict.observers))
+        pruned: dict[frozenset[int], list[int]] = {}
+        for comps, observers in raw.items():
+            rest = comps - exonerated
+            if not rest:
+                unexplained.extend(observers)
+            elif rest in pruned:
+                pruned[rest].extend(observers)
             else:
-                unexplained.extend(conflict.observers)
+                pruned[rest] = observers
         raw = pruned
     return Propagation(_minimal(raw), sorted(set(unexplained)), sorted(exonerated))
 
 
-def _minimal(conflicts: list[ConflictSet]) -> list[ConflictSet]:
-    """Merge equal conflicts and drop supersets (they add nothing)."""
-    by_set: dict[frozenset[int], ConflictSet] = {}
-    for conflict in conflicts:
-        known = by_set.get(conflict.comps)
-        if known is None:
-            by_set[conflict.comps] = ConflictSet(conflict.comps, list(conflict.observers))
-        else:
-            known.observers.extend(conflict.observers)
-    ordered = sorted(by_set.values(), key=lambda c: len(c.comps))
+def _minimal(raw: dict[frozenset[int], list[int]]) -> list[ConflictSet]:
+    """Drop conflicts that are supersets of others (they add nothing)."""
+    if len(raw) <= 1:
+        return [ConflictSet(comps, observers) for comps, observers in raw.items()]
+    frequency: dict[int, int] = {}
+    get = frequency.get
+    for comps in raw:
+        for c in comps:
+            frequency[c] = get(c, 0) + 1
     kept: list[ConflictSet] = []
-    # index kept conflicts by element: a superset must contain every element
-    # of a kept subset, so only conflicts sharing its rarest element are tested
-    by_elem: dict[int, list[int]] = {}
-    for conflict in ordered:
-        comps = conflict.comps
-        candidates: set[int] = set()
+    # a kept subset K of C has its rarest element in C: index each kept
+    # conflict under its rarest element only, and look up C's elements
+    by_rarest: dict[int, list[frozenset[int]]] = {}
+    lookup = by_rarest.get
+    freq = frequency.__getitem__
+    for comps in sorted(raw, key=len):
+        superset = False
         for c in comps:
-            candidates.update(by_elem.get(c, ()))
-        if any(kept[k].comps <= comps for k in candidates):
+            candidates = lookup(c)
+            if candidates is not None:
+                for other in candidates:
+                    if other <= comps:
+                        superset = True
+                        break
+                if superset:
+                    break
+        if superset:
             continue
-        index = len(kept)
-        kept.append(conflict)
-        for c in comps:
-            by_elem.setdefault(c, []).append(index)
+        rarest = min(comps, key=freq) if len(comps) > 1 else next(iter(comps))
+        if rarest in by_rarest:
+            by_rarest[rarest].append(comps)
+        else:
+            by_rarest[rarest] = [comps]
+        kept.append(ConflictSet(comps, raw[comps]))
     return kept

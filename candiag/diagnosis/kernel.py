@@ -6,9 +6,10 @@ result, in the same order, every time.
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass, field
 from math import prod
-from typing import Iterable, Mapping
+from typing import Callable, Iterable, Mapping
 
 from ..errors import ObservationError
 from ..model.types import Model, ObserverState
@@ -55,7 +56,9 @@ class DiagnosisResult:
     conflicts: tuple[Conflict, ...]
     unexplained: tuple[str, ...]
     exonerated: tuple[str, ...]
-    _stream: Stream | None = field(default=None, repr=False, compare=False)
+    best: Diagnosis | None = None
+    _make_stream: Callable[[], Stream] | None = field(default=None, repr=False, compare=False)
+    _streams: list[Stream] = field(default_factory=list, repr=False, compare=False)
 
     @property
     def fault(self) -> bool:
@@ -69,12 +72,15 @@ class DiagnosisResult:
     def diagnoses(self, limit: int | None = 100) -> list[Diagnosis]:
         """The ranked diagnoses (size, then prior, then name), at most
         ``limit`` of them (None: all ``count``)."""
-        if self._stream is None:
+        if self._make_stream is None:
             return [Diagnosis((), 0.0)] if not self.conflicts else []
+        if not self._streams:
+            self._streams.append(self._make_stream())  # built on first use only
+        stream = self._streams[0]
         out = []
         i = 0
         while limit is None or i < limit:
-            item = self._stream.get(i)
+            item = stream.get(i)
             if item is None:
                 break
             out.append(Diagnosis(item[1], -item[0] / SCORE_SCALE))
@@ -82,6 +88,9 @@ class DiagnosisResult:
         return out
 
     def first(self) -> Diagnosis:
+        """The top-ranked diagnosis (computed with the result)."""
+        if self.best is not None:
+            return self.best
         found = self.diagnoses(1)
         return found[0] if found else Diagnosis((), 0.0)
 
@@ -121,44 +130,81 @@ class Kernel:
 
     # -- diagnosis ----------------------------------------------------------
     def diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
+        # the kernel makes many small objects at once: a collection in the
+        # middle would cost more than the diagnosis, so it waits until after
+        paused = gc.isenabled()
+        gc.disable()
+        try:
+            return self._diagnose(observations)
+        finally:
+            if paused:
+                gc.enable()
+
+    def _diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
         cm = self.compiled
         prop = cf.propagate(cm, self._states(observations))
         ids, obs_ids = cm.comp_ids, cm.obs_ids
-        conflicts = tuple(
-            Conflict(tuple(sorted(ids[c] for c in k.comps)),
-                     tuple(sorted(obs_ids[o] for o in k.observers)))
-            for k in prop.conflicts)
-        conflicts = tuple(sorted(conflicts, key=lambda k: (len(k.components), k.components)))
+        named = [(len(k.comps), tuple(sorted([ids[c] for c in k.comps])), k.observers)
+                 for k in prop.conflicts]
+        named.sort()
+        conflicts = tuple(Conflict(comps, tuple(sorted([obs_ids[o] for o in observers])))
+                          for _, comps, observers in named)
         unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
         exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
         if not prop.conflicts:
             return DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None)
 
         sets = [k.comps for k in prop.conflicts]
+        common = frozenset.intersection(*sets) if len(sets) > 1 else sets[0]
+        if common:
+            # single faults: the components in every conflict, one class
+            members = self._sorted_members(tuple(common))
+            top = cm.comp_index[members[0]]
+            best = Diagnosis((members[0],), cm.score[top] / SCORE_SCALE)
+            score = cm.score
+            return DiagnosisResult(1, len(common), ((members,),), conflicts, unexplained,
+                                   exonerated, best,
+                                   lambda: ListStream([(-score[c], (ids[c],)) for c in common]))
         classes = classes_of(sets)
         class_conflicts = classes.conflicts
         per_part: list[list[tuple[int, ...]]] = []
         for part in parts_of(class_conflicts, len(classes.members)):
             per_part.append(min_card_part([class_conflicts[k] for k in part]))
 
-        members = [self._sorted_members(m) for m in classes.members]
+        sizes = [len(m) for m in classes.members]
         cardinality = sum(len(sols[0]) for sols in per_part)
-        count = prod(sum(prod(len(members[c]) for c in sol) for sol in sols) for sols in per_part)
-        class_streams = [ListStream([(-cm.score[c], (ids[c],)) for c in m]) for m in classes.members]
-        part_streams = [
-            MergeStream([ProductStream([class_streams[c] for c in sol]) for sol in sols])
-            for sols in per_part]
-        stream = part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
+        count = prod(sum(prod(sizes[c] for c in sol) for sol in sols) for sols in per_part)
+        used = sorted({c for sols in per_part for sol in sols for c in sol})
+        members = {c: self._sorted_members(classes.members[c]) for c in used}
+        score, index = cm.score, cm.comp_index
+        best_names: list[str] = []
+        best_score = 0
+        for sols in per_part:  # the best of a product is the product of the bests
+            choice = min(((-sum(score[index[members[c][0]]] for c in sol),
+                           tuple(sorted(members[c][0] for c in sol))) for sol in sols))
+            best_score -= choice[0]
+            best_names.extend(choice[1])
+        best = Diagnosis(tuple(sorted(best_names)), best_score / SCORE_SCALE)
+        all_members = classes.members
+
+        def make_stream() -> Stream:
+            class_streams = {c: ListStream([(-score[m], (ids[m],)) for m in all_members[c]])
+                             for c in used}
+            part_streams = [
+                MergeStream([ProductStream([class_streams[c] for c in sol]) for sol in sols])
+                for sols in per_part]
+            return part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
 
         groups = self._groups(per_part, members)
-        return DiagnosisResult(cardinality, count, groups, conflicts, unexplained, exonerated, stream)
+        return DiagnosisResult(cardinality, count, groups, conflicts, unexplained, exonerated,
+                               best, make_stream)
 
     def _sorted_members(self, comps: tuple[int, ...]) -> tuple[str, ...]:
         cm = self.compiled
         return tuple(cm.comp_ids[c] for c in sorted(comps, key=lambda c: (-cm.score[c], cm.comp_ids[c])))
 
     @staticmethod
-    def _groups(per_part: list[list[tuple[int, ...]]], members: list[tuple[str, ...]],
+    def _groups(per_part: list[list[tuple[int, ...]]], members: Mapping[int, tuple[str, ...]],
                 limit: int = 1000) -> tuple[tuple[tuple[str, ...], ...], ...]:
         """Groups as products of the parts' solutions (at most ``limit``)."""
         groups: list[tuple[tuple[str, ...], ...]] = [()]
