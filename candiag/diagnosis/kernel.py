@@ -52,13 +52,21 @@ class DiagnosisResult:
 
     cardinality: int
     count: int
-    groups: tuple[tuple[tuple[str, ...], ...], ...]
+    _groups: tuple[tuple[tuple[str, ...], ...], ...] | Callable[[], tuple]
     conflicts: tuple[Conflict, ...]
     unexplained: tuple[str, ...]
     exonerated: tuple[str, ...]
     best: Diagnosis | None = None
     _make_stream: Callable[[], Stream] | None = field(default=None, repr=False, compare=False)
     _streams: list[Stream] = field(default_factory=list, repr=False, compare=False)
+
+    @property
+    def groups(self) -> tuple[tuple[tuple[str, ...], ...], ...]:
+        """The full set of minimal-cardinality diagnoses, as groups (at
+        most 1000 groups; ``count`` is always exact)."""
+        if callable(self._groups):
+            object.__setattr__(self, "_groups", self._groups())  # computed once, on demand
+        return self._groups  # type: ignore[return-value]
 
     @property
     def fault(self) -> bool:
@@ -147,7 +155,8 @@ class Kernel:
         named = [(len(k.comps), tuple(sorted([ids[c] for c in k.comps])), k.observers)
                  for k in prop.conflicts]
         named.sort()
-        conflicts = tuple(Conflict(comps, tuple(sorted([obs_ids[o] for o in observers])))
+        conflicts = tuple(Conflict(comps, (obs_ids[observers[0]],) if len(observers) == 1
+                                   else tuple(sorted([obs_ids[o] for o in observers])))
                           for _, comps, observers in named)
         unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
         exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
@@ -195,30 +204,12 @@ class Kernel:
                 for sols in per_part]
             return part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
 
-        groups = self._groups(per_part, members)
-        return DiagnosisResult(cardinality, count, groups, conflicts, unexplained, exonerated,
-                               best, make_stream)
+        return DiagnosisResult(cardinality, count, lambda: _group_list(per_part, members),
+                               conflicts, unexplained, exonerated, best, make_stream)
 
     def _sorted_members(self, comps: tuple[int, ...]) -> tuple[str, ...]:
         cm = self.compiled
         return tuple(cm.comp_ids[c] for c in sorted(comps, key=lambda c: (-cm.score[c], cm.comp_ids[c])))
-
-    @staticmethod
-    def _groups(per_part: list[list[tuple[int, ...]]], members: Mapping[int, tuple[str, ...]],
-                limit: int = 1000) -> tuple[tuple[tuple[str, ...], ...], ...]:
-        """Groups as products of the parts' solutions (at most ``limit``)."""
-        groups: list[tuple[tuple[str, ...], ...]] = [()]
-        for sols in per_part:
-            nxt = []
-            for group in groups:
-                for sol in sols:
-                    nxt.append(group + tuple(members[c] for c in sol))
-                    if len(nxt) >= limit:
-                        break
-                if len(nxt) >= limit:
-                    break
-            groups = nxt
-        return tuple(tuple(sorted(g)) for g in groups)
 
     def subset_minimal(self, observations: Mapping[str, ObserverState | str],
                        max_size: int) -> list[tuple[str, ...]]:
@@ -236,6 +227,23 @@ class Kernel:
                 combos = [c + (cm.comp_ids[m],) for c in combos for m in classes.members[cls]]
             found.update(tuple(sorted(c)) for c in combos)
         return sorted(found, key=lambda s: (len(s), s))
+
+
+def _group_list(per_part: list[list[tuple[int, ...]]], members: Mapping[int, tuple[str, ...]],
+                limit: int = 1000) -> tuple[tuple[tuple[str, ...], ...], ...]:
+    """Groups as products of the parts' solutions (at most ``limit``)."""
+    groups: list[tuple[tuple[str, ...], ...]] = [()]
+    for sols in per_part:
+        nxt = []
+        for group in groups:
+            for sol in sols:
+                nxt.append(group + tuple(members[c] for c in sol))
+                if len(nxt) >= limit:
+                    break
+            if len(nxt) >= limit:
+                break
+        groups = nxt
+    return tuple(tuple(sorted(g)) for g in groups)
 
 
 def diagnose(model: Model, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
