@@ -34,6 +34,7 @@ class Faults:
         self._on_change = on_change
         self._lock = threading.Lock()
         self._silent = False
+        self._muted = False
         self._heartbeat_off = False
         self._ignore_nmt = False
         self._babble: Babble | None = None
@@ -44,6 +45,11 @@ class Faults:
     def silent(self) -> bool:
         """Nothing sent, nothing answered (a powered-off device)."""
         return self._silent
+
+    @property
+    def muted(self) -> bool:
+        """Nothing sent, but NMT still heard: a reset cures it."""
+        return self._muted
 
     @property
     def heartbeat_off(self) -> bool:
@@ -68,6 +74,13 @@ class Faults:
         ignored. Off again, the node goes on where it was (no boot-up; for a
         power cycle, follow it with :meth:`EmulatedNode.power_cycle`)."""
         self._set("silent", "_silent", on)
+
+    def mute(self, on: bool = True) -> None:
+        """A transmit path that hung: nothing is sent (heartbeats, PDOs, SDO
+        answers) while frames are still received; an NMT reset node or reset
+        communication reinitialises the controller and clears it (the fault
+        a real device shows when its CAN stack wedges)."""
+        self._set("muted", "_muted", on)
 
     def stop_heartbeat(self, on: bool = True) -> None:
         """Stop the heartbeat only; everything else works."""
@@ -113,6 +126,7 @@ class Faults:
     def clear(self) -> None:
         """Every switch off."""
         self.silence(False)
+        self.mute(False)
         self.stop_heartbeat(False)
         self.ignore_nmt(False)
         self.stop_babble()
@@ -125,6 +139,8 @@ class Faults:
             found: dict[str, object] = {}
             if self._silent:
                 found["silent"] = True
+            if self._muted:
+                found["muted"] = True
             if self._heartbeat_off:
                 found["heartbeat_off"] = True
             if self._ignore_nmt:

@@ -195,8 +195,10 @@ class EmulatedNode:
             logger.debug("nmt ignored: node=%s command=%s", self.name, command.name)
             return
         if command is NMTCommand.RESET_NODE:
+            self.faults.mute(False)  # the reset reinitialises the CAN controller
             self._boot("reset_node", communication_only=False)
         elif command is NMTCommand.RESET_COMMUNICATION:
+            self.faults.mute(False)
             self._boot("reset_communication", communication_only=True)
         else:
             self._set_state(TARGET_STATE[command])
@@ -427,6 +429,6 @@ class EmulatedNode:
 
     # -- frames out ---------------------------------------------------------------------------------
     def _send(self, cob_id: int, data: bytes) -> None:
-        if self.faults.silent:
+        if self.faults.silent or self.faults.muted:
             return
         self._port.send(cob_id, data)
