@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/candiag demo models/robot.yaml
+	$(BIN)/candiag demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

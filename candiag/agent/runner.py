@@ -14,7 +14,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from ..bus.source import FrameSource
 from ..errors import AdapterError, CandiagError
@@ -38,7 +38,8 @@ class Agent:
                  verify_s: float | None = None, tick_s: float = 0.01, sample_s: float = 0.1,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
-                 on_event: Callable[[dict], None] | None = None) -> None:
+                 on_event: Callable[[dict], None] | None = None,
+                 ready_checks: Mapping[str, Callable[[], bool]] | None = None) -> None:
         from ..supervisor import Supervisor
 
         self.model = model
@@ -48,6 +49,7 @@ class Agent:
         self.lock = threading.Lock()
         self.log = EventLog(event_log)
         self.on_event = on_event
+        self.ready_checks = dict(ready_checks or {})
         self.monitor = Monitor(model, settle_s)
         self.logics = self.monitor.logics
         history = repair_history(event_log, time.time(), clock())
@@ -112,7 +114,7 @@ class Agent:
                 if comp.kind in (Kind.BROKER, Kind.SERVICE) and comp.restartable and \
                         comp.params.get("run") and not self.supervisor.is_running(cid):
                     try:
-                        self.supervisor.start(cid)
+                        self.supervisor.start(cid, ready=self.ready_checks.get(cid))
                         self.emit("launched", {"component": cid, "pid": self.supervisor.pid(cid)})
                     except CandiagError as exc:
                         self.emit("launch failed", {"component": cid, "error": str(exc)})
@@ -200,7 +202,7 @@ class Agent:
         plan = decision.plan
         t0 = self.clock()
         try:
-            result = self.supervisor.execute(plan)
+            result = self.supervisor.execute(plan, ready=self.ready_checks.get)
         except Exception as exc:  # noqa: BLE001 - report, never die
             logger.exception("repair crashed")
             with self.lock:

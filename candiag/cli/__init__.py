@@ -15,12 +15,12 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import CandiagError, ModelError
-from . import demo, diagnose, emulate, model, replay
+from . import agent, demo, diagnose, emulate, inject, model, replay
 
 EXIT_OK, EXIT_FAULT, EXIT_ERROR = 0, 1, 2
 
 #: subcommand modules, in the order ``--help`` lists them
-SUBCOMMANDS = (model, diagnose, replay, demo, emulate)
+SUBCOMMANDS = (model, diagnose, replay, agent, demo, inject, emulate)
 
 
 class _Parser(argparse.ArgumentParser):

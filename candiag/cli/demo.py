@@ -1,8 +1,7 @@
-"""``candiag demo [MODEL] [--offline] [--json]``: the paper's scenarios on a
-model. This is the offline demo: each fault is simulated over the model,
-diagnosed and planned, and the table compares with what the paper reports.
-(The live demo on the emulated robot replaces it as the default once the
-agent exists; ``--offline`` keeps this one.)"""
+"""``candiag demo [--faults a,b] [--json]``: the whole mission live on the
+emulated robot (nodes, services, broker, agent) on the embedded default bus;
+``candiag demo --offline [MODEL]``: the paper's scenarios simulated over a
+model, diagnosed and planned, without a robot."""
 
 from __future__ import annotations
 
@@ -20,18 +19,58 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "robot.yaml"
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("demo", help="run the paper's fault scenarios on a model")
+    from ..demo.robot import FAULTS
+
+    parser = subparsers.add_parser(
+        "demo", help="the emulated robot live: faults pulled, diagnosed, repaired",
+        description="Starts the emulated robot of models/robot.yaml (CANopen drive and sonar, "
+                    "the paper's services, an MQTT broker) on vcan0, or else in a private network "
+                    "namespace with python-can's udp_multicast, starts the agent, and pulls the "
+                    "faults one after another: " + ", ".join(f.name for f in FAULTS) + ". "
+                    "Exit 0 when every fault was diagnosed correctly and recovered.")
     parser.add_argument("model", nargs="?", default=str(DEFAULT_MODEL),
-                        help="model file (default: the paper's robot, models/robot.yaml)")
+                        help="with --offline: the model (default: models/robot.yaml)")
     parser.add_argument("--offline", action="store_true",
-                        help="simulate, diagnose and plan without a robot (the default for now)")
+                        help="no robot: simulate each scenario over the model, diagnose, plan")
     parser.add_argument("--faults", type=lambda s: [x for x in s.split(",") if x],
-                        help="only these scenarios (comma separated)")
+                        help="only these faults (comma separated; 'none' for none)")
+    parser.add_argument("--keep-running", action="store_true",
+                        help="after the faults, keep the robot running for candiag inject")
+    parser.add_argument("--settle-ms", type=float, help="the agent's settle time")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=_do_demo)
 
 
 def _do_demo(args: argparse.Namespace) -> int:
+    if args.offline:
+        return _do_offline(args)
+    import sys
+
+    from ..demo import environment
+    from ..demo.robot import FAULTS, FAULTS_BY_NAME
+    from ..demo.run import run_demo
+
+    faults = [f.name for f in FAULTS] if args.faults is None else [f for f in args.faults if f != "none"]
+    unknown = [f for f in faults if f not in FAULTS_BY_NAME]
+    if unknown:
+        print(f"error: unknown fault {', '.join(unknown)}; known faults: "
+              f"{', '.join(FAULTS_BY_NAME)}", file=sys.stderr)
+        return 2
+    bus = environment.choose()
+    if bus is None:
+        reason = environment.can_unshare()
+        if reason is not None:
+            print(environment.missing_message(reason), file=sys.stderr)
+            return 2
+        return environment.reexec_in_netns(sys.argv[1:] if sys.argv[1:] and sys.argv[1] == "demo"
+                                           else ["demo", *sys.argv[1:]])
+    if environment.in_private_netns():
+        environment.setup_loopback()
+    return run_demo(bus, faults, as_json=args.json, keep_running=args.keep_running,
+                    settle_s=args.settle_ms / 1e3 if args.settle_ms else None)
+
+
+def _do_offline(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     kernel = Kernel(model)
     scenarios = scenarios_for(model)

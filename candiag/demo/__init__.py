@@ -1,0 +1,1 @@
+"""The demo: the emulated robot of models/robot.yaml, live, with the agent."""
