@@ -1,0 +1,243 @@
+"""Bus-level diagnosis through the core, live, on the robot model
+(models/robot.yaml): the emulated drive and sonar on a python-can
+``virtual`` bus, a SYNC producer thread standing in for the CAN service
+(20 ms period, and the NMT start of the nodes), the agent's FrameSource
+reading the bus into the bus-level observers, a Monitor ticked every 10 ms
+and the Kernel on its first stable snapshot. Software observers are not fed
+(they stay unknown, out of the snapshot). Real time; each scenario is short.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import can
+import can.interfaces.virtual
+import pytest
+
+from candiag.bus.source import FrameSource
+from candiag.diagnosis import Kernel
+from candiag.emulate import EmulatedNetwork, NodeSpec, run_nodes
+from candiag.model import parse_model
+from candiag.model.types import Model, ObserverState, ObserverType
+from candiag.monitor import Monitor
+from candiag.observers import build_observer
+from candiag.observers.frames import routers_for
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
+                       ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE})
+SYNC_PERIOD_S = 0.020
+TICK_S = 0.010
+HEALTHY_WITHIN_S = 1.0
+DIAGNOSED_WITHIN_S = 1.5
+
+
+class SyncProducer:
+    """The CAN service's part of the bus: NMT start (all nodes) once, then
+    SYNC every 20 ms from a Bus of its own."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="test-sync", daemon=True)
+
+    def start(self) -> None:
+        self.bus.send(can.Message(arbitration_id=0x000, data=b"\x01\x00", is_extended_id=False))
+        self._thread.start()
+
+    def _run(self) -> None:
+        sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            self.bus.send(sync)
+            next_at += SYNC_PERIOD_S
+            self._stop.wait(max(0.0, next_at - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def close(self) -> None:
+        self.stop()
+        self.bus.shutdown()
+
+
+@dataclass
+class Outcome:
+    diagnosis: tuple[str, ...]
+    violated: list[str]
+    states: dict[str, ObserverState]
+    after_s: float  # from the fault to the diagnosis
+
+
+class Robot:
+    """The robot's bus, live."""
+
+    def __init__(self, model: Model, unfed: frozenset[str] = frozenset()) -> None:
+        self.model = model
+        self.channel = f"diag-{uuid.uuid4().hex}"
+        nodes = [c for c in model.components.values() if c.params.get("emulate")]
+        self.emu_bus = can.Bus(interface="virtual", channel=self.channel)
+        self.emu: EmulatedNetwork = run_nodes(
+            [NodeSpec(c.id, int(c.params["node_id"]), str(c.params["eds"]),
+                      int(c.params["heartbeat_ms"]), c.id) for c in nodes], self.emu_bus)
+        self.sync = SyncProducer(self.channel)
+        self.sync.start()
+        self.logics = {oid: build_observer(spec) for oid, spec in model.observers.items()
+                       if spec.type in BUS_LEVEL and oid not in unfed}
+        windows = [model.observers[oid].window_ms for oid in self.logics]
+        self.monitor = Monitor(model, max(windows) * 1.25 / 1e3, self.logics)
+        self.kernel = Kernel(model)
+        self.lock = threading.Lock()
+        router = routers_for(model, self.logics)["can0"]
+        self.source = FrameSource(model, "can0", router, self.lock,
+                                  factory=lambda **kw: can.Bus(**{**kw, "channel": self.channel}))
+        self.source.start()
+        with self.lock:
+            self.monitor.reset(time.monotonic())
+
+    def close(self) -> None:
+        self.source.stop()
+        self.sync.close()
+        self.emu.stop()
+        self.emu_bus.shutdown()
+
+    def _tick(self) -> float:
+        now = time.monotonic()
+        with self.lock:
+            self.monitor.tick(now)
+        return now
+
+    def healthy(self) -> None:
+        """Tick until every bus-level observer is ok."""
+        deadline = time.monotonic() + HEALTHY_WITHIN_S
+        while time.monotonic() < deadline:
+            self._tick()
+            if self.monitor.all_ok():
+                return
+            time.sleep(TICK_S)
+        states = {o: s.value for o, s in self.monitor.states().items() if s is not ObserverState.OK}
+        raise AssertionError(f"not healthy after {HEALTHY_WITHIN_S} s: {states}")
+
+    def diagnose_after(self, fault: Callable[[], None], within_s: float = DIAGNOSED_WITHIN_S) -> Outcome:
+        """Inject ``fault``, tick until the snapshot is stable with a
+        violation (or ``within_s`` passes), diagnose it."""
+        t0 = time.monotonic()
+        fault()
+        while True:
+            now = self._tick()
+            if self.monitor.violated() and self.monitor.stable(now):
+                break
+            if now - t0 > within_s:
+                break
+            time.sleep(TICK_S)
+        with self.lock:
+            states = {oid: logic.state for oid, logic in self.logics.items()
+                      if logic.state is not ObserverState.UNKNOWN}
+            violated = self.monitor.violated()
+        result = self.kernel.diagnose(states)
+        top = result.first().components if result.conflicts else ()
+        return Outcome(top, violated, states, now - t0)
+
+
+@pytest.fixture(autouse=True)
+def no_leaks() -> Iterator[None]:
+    before = set(threading.enumerate())
+    channels_before = set(can.interfaces.virtual.channels)
+    yield
+    deadline = time.monotonic() + 2.0
+    while set(threading.enumerate()) - before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not set(threading.enumerate()) - before, f"leaked: {set(threading.enumerate()) - before}"
+    assert set(can.interfaces.virtual.channels) <= channels_before, "leaked a virtual channel"
+
+
+@pytest.fixture
+def live(robot: Model) -> Iterator[Robot]:
+    r = Robot(robot)
+    try:
+        r.healthy()
+        yield r
+    finally:
+        r.close()
+
+
+def every_sender_stops(live: Robot) -> Callable[[], None]:
+    def fault() -> None:
+        live.sync.stop()
+        for node in live.emu:
+            node.faults.silence()
+    return fault
+
+
+def test_healthy_bus_diagnoses_nothing(live: Robot) -> None:
+    outcome = live.diagnose_after(lambda: None, within_s=0.5)
+    assert outcome.violated == []
+    assert outcome.diagnosis == ()
+
+
+def test_silent_drive(live: Robot) -> None:
+    outcome = live.diagnose_after(live.emu["drive"].faults.silence)
+    assert outcome.diagnosis == ("drive",), outcome
+    assert outcome.violated == ["drive_heartbeat", "drive_tpdo1"]
+    assert outcome.states["sonar_heartbeat"] is ObserverState.OK  # the bus carries frames
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "drive_tpdo1 (conditional frame after SYNC) stays ok when SYNC stops: with no trigger "
+    "its last answer is stale, yet ok(drive.tpdo1) exonerates can0 (all_outputs_fail); the "
+    "kernel then blames CAN, drive and sonar. Reported to the lead (observer logic)."))
+def test_dead_bus(live: Robot) -> None:
+    outcome = live.diagnose_after(every_sender_stops(live))
+    assert outcome.diagnosis == ("can0",), outcome
+
+
+def test_dead_bus_without_the_stale_conditional_observer(robot: Model) -> None:
+    """The same dead bus with drive_tpdo1 left unfed (unknown): {can0}."""
+    live = Robot(robot, unfed=frozenset({"drive_tpdo1"}))
+    try:
+        live.healthy()
+        outcome = live.diagnose_after(every_sender_stops(live))
+    finally:
+        live.close()
+    assert outcome.diagnosis == ("can0",), outcome
+    assert set(outcome.violated) == {"can0_state", "drive_heartbeat", "sonar_heartbeat",
+                                     "sonar_tpdo1", "sync"}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the robot model cannot tell a babbler on 0x182: drive_tpdo1 is a conditional frame "
+    "(more answers only satisfy it), no observer bounds the rate of drive.tpdo1 and can0_state "
+    "bounds error frames, not load; nothing is violated. Reported to the lead."))
+def test_babbling_drive(live: Robot) -> None:
+    outcome = live.diagnose_after(lambda: live.emu["drive"].faults.babble(0x182), within_s=1.0)
+    assert outcome.diagnosis == ("drive",), outcome
+
+
+def test_babbling_drive_with_a_rate_bound_on_its_tpdo1(robot: Model) -> None:
+    """What the model would need: a periodic frame observer on drive.tpdo1
+    with a min_gap_ms (as ``sync`` has) catches the babbler and blames the
+    drive. It stands in for drive_tpdo1 here: with both fed, the rate's
+    violation and the conditional's ok on the one connection contradict each
+    other and the kernel reports the observation as unexplained."""
+    text = (MODELS / "robot.yaml").read_text()
+    extra = ("  drive_tpdo1_rate:  {type: periodic_frame, frame: drive.tpdo1, max_gap_ms: 60, "
+             "min_gap_ms: 10}\n")
+    anchor = "  sonar_tpdo1:"
+    assert anchor in text
+    model = parse_model(text.replace(anchor, extra + anchor, 1), "robot+rate.yaml", MODELS)
+    live = Robot(model, unfed=frozenset({"drive_tpdo1"}))
+    try:
+        live.healthy()
+        outcome = live.diagnose_after(lambda: live.emu["drive"].faults.babble(0x182), within_s=1.0)
+    finally:
+        live.close()
+    assert outcome.diagnosis == ("drive",), outcome
+    assert outcome.violated == ["drive_tpdo1_rate"]
