@@ -118,7 +118,7 @@ class Rig:
     channel."""
 
     def __init__(self) -> None:
-        channel = f"nodes-{uuid.uuid4().hex}"
+        self.channel = channel = f"nodes-{uuid.uuid4().hex}"
         self.emu_bus = can.Bus(interface="virtual", channel=channel)
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.emu = run_nodes([NodeSpec("drive", 2, DRIVE_EDS, HB_MS, "drive")], self.emu_bus)
@@ -288,6 +288,46 @@ def test_unknown_node_and_closed_repairer(rig: Rig, repairer: NodeRepairer) -> N
     repairer.close()
     with pytest.raises(AdapterError, match="closed"):
         repairer.reinit("drive")
+
+
+class FlakyBus(can.BusABC):
+    """A virtual Bus whose next recv fails once when told (an interface
+    taken down under the reader)."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel=channel)
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.channel_info = f"flaky {channel}"
+        self.fail = threading.Event()
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.fail.is_set():
+            self.fail.clear()
+            raise can.CanOperationError("Network is down", error_code=100)
+        return self.inner.recv(timeout), False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_dead_reader_is_restarted(rig: Rig, robot: Model, caplog: pytest.LogCaptureFixture) -> None:
+    bus = FlakyBus(rig.channel)
+    try:
+        model = model_with(robot, node_like(robot, heartbeat_ms=HB_MS, sdo=CONFIG))
+        with NodeRepairer(model, "can0", bus, timeouts=FAST) as repairer:
+            bus.fail.set()
+            assert wait_until(lambda: repairer.network.notifier.exception is not None)
+            with caplog.at_level(logging.WARNING, logger="candiag.bus.nodes"):
+                report = repairer.reinit("drive")
+            assert report.ok, report.describe()
+            assert "reader restarted: bus=can0 error=Network is down" in caplog.text
+    finally:
+        bus.shutdown()
 
 
 def test_round_trip_time(rig: Rig, robot: Model, capsys: pytest.CaptureFixture[str]) -> None:

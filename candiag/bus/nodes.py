@@ -483,13 +483,13 @@ def reinitialise(node: Component, network_or_bus: canopen.Network | can.BusABC, 
     if node.kind is not Kind.CANOPEN_NODE:
         raise AdapterError(f"{node.id} is a {node.kind.value}, not a canopen_node")
     if isinstance(network_or_bus, canopen.Network):
-        with _attached(network_or_bus, node) as (remote, watch):
+        with _Attached(network_or_bus, node) as (remote, watch):
             return _Reinit(node, remote, watch, clock, timeouts, expect_bootup).run()
-    with _network(network_or_bus) as network, _attached(network, node) as (remote, watch):
+    with _OwnNetwork(network_or_bus) as network, _Attached(network, node) as (remote, watch):
         return _Reinit(node, remote, watch, clock, timeouts, expect_bootup).run()
 
 
-class _network:
+class _OwnNetwork:
     """A Network with its own Notifier on a Bus it does not own."""
 
     def __init__(self, bus: can.BusABC, cycle_s: float = 0.1) -> None:
@@ -519,13 +519,15 @@ def _stop_network(network: canopen.Network) -> None:
     network.bus = None
 
 
-class _attached:
+class _Attached:
     """The node's RemoteNode on ``network`` (the one already there, or a
     new one removed afterwards) and a FrameWatch on its Notifier."""
 
     def __init__(self, network: canopen.Network, node: Component) -> None:
         if network.notifier is None:
             raise AdapterError("the canopen Network is not connected")
+        if network.notifier.exception is not None:
+            raise AdapterError(f"the canopen Network's reader stopped: {network.notifier.exception}")
         self.network = network
         node_id = int(node.params["node_id"])
         existing = network.nodes.get(node_id)
@@ -571,7 +573,7 @@ class NodeRepairer:
         self._by_id = {int(c.params["node_id"]): c for c in self.nodes.values()}
         self._remotes: dict[str, canopen.RemoteNode] = {}
         self._lock = threading.Lock()
-        self._owner = _network(bus)
+        self._owner = _OwnNetwork(bus)
         self.network = self._owner.network
         self.watch = FrameWatch()
         assert self.network.notifier is not None
@@ -599,13 +601,24 @@ class NodeRepairer:
         """Reinitialise a node of this bus, by name, node id or component."""
         comp = self._component(node)
         with self._lock:
-            notifier = self.network.notifier
-            if notifier is None:
+            if self.network.notifier is None:
                 raise AdapterError(f"node repairer of {self.bus_id} is closed")
-            if notifier.exception is not None:
-                raise AdapterError(f"bus reader of {self.bus_id} stopped: {notifier.exception}")
+            self._check_reader()
             return _Reinit(comp, self._remote(comp), self.watch, self.clock, self.timeouts,
                            self.heartbeat_hook).run()
+
+    def _check_reader(self) -> None:
+        """A Notifier's reader dies at a bus error (an interface taken down,
+        say) and only records it: start a new one on the same Bus."""
+        notifier = self.network.notifier
+        if notifier is None or notifier.exception is None:
+            return
+        logger.warning("reader restarted: bus=%s error=%s", self.bus_id, notifier.exception)
+        notifier.stop(self.network.NOTIFIER_CYCLE * 5 + 1.0)
+        bus = self.network.bus
+        assert bus is not None
+        self.network.notifier = can.Notifier(bus, [*self.network.listeners, self.watch],
+                                             self.network.NOTIFIER_CYCLE)
 
     def execute(self, step: Any) -> NodeRepairReport:
         """The Supervisor's executor for ``reinit`` steps: the report, or
