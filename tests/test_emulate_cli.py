@@ -59,7 +59,12 @@ class Emulator:
 
     def line(self, which: str = "out") -> str | None:
         q = self.out if which == "out" else self.err
-        return q.get(timeout=LINE_TIMEOUT_S)
+        try:
+            return q.get(timeout=LINE_TIMEOUT_S)
+        except queue.Empty:
+            pending = {name: list(other.queue) for name, other in (("out", self.out), ("err", self.err))}
+            raise AssertionError(f"no line on std{which} within {LINE_TIMEOUT_S} s; exit "
+                                 f"{self.proc.poll()}; unread: {pending}") from None
 
     def rest(self, which: str = "out") -> list[str]:
         """Every further line until the stream closes."""
@@ -177,7 +182,7 @@ def test_parse_control_defaults_and_arguments() -> None:
     ("[1]", "expected a JSON object, got [1]"),
     ('{"node": "laser", "fault": "silence"}', 'unknown node "laser" (running: drive, sonar)'),
     ('{"fault": "silence"}', "unknown node null (running: drive, sonar)"),
-    ('{"node": "drive", "fault": "melt"}', 'unknown fault "melt" (known: silence, stop_heartbeat, '
+    ('{"node": "drive", "fault": "melt"}', 'unknown fault "melt" (known: silence, mute, stop_heartbeat, '
      'ignore_nmt, babble, preop, stopped, emcy, clear, corrupt_pdo)'),
     ('{"node": "drive", "fault": "silence", "on": 1}', "on must be true or false, got 1"),
     ('{"node": "drive", "fault": "stopped", "on": false}',
@@ -220,6 +225,7 @@ def test_apply_control_pulls_the_switches(nodes: dict) -> None:
     drive, sonar = nodes["drive"], nodes["sonar"]
     assert apply('{"node": "drive", "fault": "silence"}', nodes) == \
         "applied: node=drive fault=silence on=true"
+    apply('{"node": "drive", "fault": "mute"}', nodes)
     apply('{"node": "drive", "fault": "stop_heartbeat"}', nodes)
     apply('{"node": "drive", "fault": "ignore_nmt"}', nodes)
     assert apply('{"node": "drive", "fault": "babble", "rate_hz": 10}', nodes) == \
@@ -227,7 +233,8 @@ def test_apply_control_pulls_the_switches(nodes: dict) -> None:
     assert apply('{"node": "drive", "fault": "corrupt_pdo", "dlc": 4}', nodes) == \
         "applied: node=drive fault=corrupt_pdo on=true tpdo=1 dlc=4"
     active = drive.faults.active()
-    assert {k for k in active} == {"silent", "heartbeat_off", "ignore_nmt", "babble", "tpdo1_dlc"}
+    assert {k for k in active} == {"silent", "muted", "heartbeat_off", "ignore_nmt", "babble",
+                                        "tpdo1_dlc"}
     assert active["babble"].cob_id == 0x182 and active["tpdo1_dlc"] == 4
     assert apply('{"node": "drive", "fault": "babble", "on": false}', nodes) == \
         "applied: node=drive fault=babble on=false"

@@ -181,6 +181,13 @@ def test_reset_communication_keeps_application_values(rig: Rig, robot: Model) ->
     assert rig.drive.state is NMTState.OPERATIONAL
 
 
+def test_muted_node_is_cured_by_its_reset(rig: Rig, repairer: NodeRepairer) -> None:
+    rig.drive.faults.mute()  # a wedged transmit path: hears NMT, sends nothing
+    report = repairer.reinit("drive")
+    assert report.ok, report.describe()
+    assert not rig.drive.faults.muted
+
+
 def test_node_that_ignores_nmt_fails_at_boot_up(rig: Rig, repairer: NodeRepairer) -> None:
     rig.drive.faults.ignore_nmt()
     report = repairer.reinit(2)  # by node id

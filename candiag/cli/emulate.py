@@ -43,6 +43,7 @@ from ..model.types import Component, Kind, Model, NMTState
 #: fault -> its arguments and their defaults (None: worked out per node)
 FAULTS: Mapping[str, Mapping[str, object]] = MappingProxyType({
     "silence": {},
+    "mute": {},
     "stop_heartbeat": {},
     "ignore_nmt": {},
     "babble": {"cob_id": None, "rate_hz": BABBLE_RATE_HZ},  # cob_id: the node's TPDO1 (0x180+id)
@@ -142,6 +143,8 @@ def apply_control(command: ControlCommand, nodes: Mapping[str, EmulatedNode]) ->
     shown = dict(a)
     if fault == "silence":
         faults.silence(on)
+    elif fault == "mute":
+        faults.mute(on)
     elif fault == "stop_heartbeat":
         faults.stop_heartbeat(on)
     elif fault == "ignore_nmt":
