@@ -1,0 +1,322 @@
+"""The process source: one :class:`ProcessSample` per service per tick.
+
+:class:`ProcessSource` finds each service's process and samples it for the
+process observers (alive, threads, progress, memory).
+
+Finding, in this order, each tick:
+
+1. ``pid_of(service)``: the pid the supervisor knows (it also finds a
+   service restarted outside candiag again by its command line);
+2. the component's ``pid_file``, if it names a live process;
+3. the process found by an earlier scan, while it lives;
+4. a scan of every process (psutil), by the component's ``match``, else its
+   ``run`` argv, else its id as the process name (the rule of
+   :func:`candiag.supervisor.observe.find_process`). One scan serves every
+   service missing at that tick, and scans are at most ``rescan_s`` apart:
+   a scan costs milliseconds, a sample microseconds.
+
+Sampling, one of two readers (``reader=``):
+
+- ``proc`` (the default on Linux): one ``pread`` of ``/proc/PID/stat``,
+  kept open from the first sample, gives the state (zombie or not), the
+  thread count and the resident memory; the open file fails with ESRCH once
+  the process is gone, even if its pid is reused meanwhile.
+- ``psutil`` (anywhere psutil runs): ONE ``psutil.Process.oneshot()`` per
+  process per tick (status, thread count; every ``rss_every`` ticks the
+  resident memory and a pid-reuse check).
+
+On this project's 2-core machine, 20 processes at 10 Hz cost about 0.3 %
+of a core with ``proc`` and 1.1 % with ``psutil`` (two file opens a sample
+and psutil's wrappers): ``benchmarks/processes.py`` prints both.
+
+The CPU time (user + system) is read, by either reader, from the process's
+CPU clock (``clock_gettime`` on the clock id of the pid,
+``CPUCLOCK_SCHED``: the kernel's nanosecond runtime of the whole thread
+group), because the utime/stime of /proc and psutil's ``cpu_times`` have the
+10 ms granularity of clock ticks: a healthy service using 1 % of a core
+advances them only about once a second, so a 500 ms progress observer would
+flap. Where the clock cannot be read (not Linux, another pid namespace) the
+ticks are used. With a nanosecond clock any wake-up counts as progress: a
+deadlock shows as such only when every thread of the process blocks.
+
+``sample(now)`` takes the time as an argument (it only paces the scans) and
+returns ``{service: ProcessSample | None}``; None means no process found.
+Log lines: ``found: service=... pid=... by=...``, ``lost: service=...
+pid=...``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import psutil
+
+from ..model.types import Component, Kind, Model, ObserverType
+from ..observers.process import ProcessSample
+from ..supervisor.observe import find_process
+from ..supervisor.os_effects import ProcInfo
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PROCESS_OBSERVERS", "READERS", "ProcessSource", "cpu_clock_id"]
+
+#: Observers that are fed with process samples.
+PROCESS_OBSERVERS = frozenset({ObserverType.ALIVE, ObserverType.THREADS, ObserverType.PROGRESS,
+                               ObserverType.MEMORY})
+
+_CPUCLOCK_SCHED = 2
+_MB = 1024 * 1024
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+PROC = "/proc"
+#: The samplers: ``proc`` (Linux: one pread of /proc/PID/stat, kept open)
+#: and ``psutil`` (one oneshot(); anywhere psutil runs).
+READERS = ("proc", "psutil")
+
+
+def cpu_clock_id(pid: int) -> int:
+    """The clock id of process ``pid``'s CPU clock (Linux's
+    ``MAKE_PROCESS_CPUCLOCK(pid, CPUCLOCK_SCHED)``, what
+    ``clock_getcpuclockid`` returns)."""
+    return ((~pid) << 3) | _CPUCLOCK_SCHED
+
+
+@dataclass
+class _Tracked:
+    pid: int
+    proc: psutil.Process | None   # reader "psutil"
+    by: str
+    clock: int | None            # the CPU clock id, None: not readable
+    fd: int | None = None        # /proc/PID/stat, kept open (reader "proc")
+    rss_mb: float = 0.0
+    ticks: int = 0
+
+
+class ProcessSource:
+    """Samples the processes of ``model``'s services (and of any component
+    a process observer names). ``pid_of`` returns the supervisor's pid of a
+    service, or None; it may be left out (observe-only)."""
+
+    def __init__(self, model: Model, pid_of: Callable[[str], int | None] | None = None, *,
+                 rescan_s: float = 1.0, rss_every: int = 10, reader: str | None = None,
+                 processes: Callable[[], Iterable[ProcInfo]] | None = None) -> None:
+        if reader is None:
+            reader = "proc" if os.path.isdir(f"{PROC}/self/task") else "psutil"
+        if reader not in READERS:
+            raise ValueError(f"unknown reader {reader!r} (known: {', '.join(READERS)})")
+        self.reader = reader
+        ids = [c.id for c in model.components.values() if c.kind is Kind.SERVICE]
+        ids += [o.component for o in model.observers.values()
+                if o.type in PROCESS_OBSERVERS and o.component is not None]
+        self.components: dict[str, Component] = {
+            cid: model.components[cid] for cid in dict.fromkeys(ids)}
+        self.pid_of = pid_of
+        self.rescan_s = rescan_s
+        self.rss_every = max(1, rss_every)
+        self._processes = processes or _all_processes
+        self._tracked: dict[str, _Tracked] = {}
+        self._scanned: dict[str, int] = {}  # found by a scan: service -> pid
+        self._last_scan: float | None = None
+        self.scans = 0
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        return tuple(self.components)
+
+    # -- one tick -------------------------------------------------------------
+    def sample(self, now: float) -> dict[str, ProcessSample | None]:
+        found: dict[str, ProcessSample | None] = {}
+        missing: list[str] = []
+        for sid in self.components:
+            pid, by = self._known(sid)
+            sample = self._sample(sid, pid, by) if pid is not None else None
+            if sample is None or not sample.alive:
+                missing.append(sid)  # a zombie is reported until a live one is found
+            found[sid] = sample
+        if missing and (self._last_scan is None or now - self._last_scan >= self.rescan_s):
+            self._last_scan = now
+            for sid, pid in self._scan(missing).items():
+                sample = self._sample(sid, pid, self._scan_kind(sid))
+                if sample is not None:
+                    found[sid] = sample
+        for sid in missing:
+            if found[sid] is None:
+                self._forget(sid)
+        return found
+
+    def _known(self, sid: str) -> tuple[int | None, str]:
+        if self.pid_of is not None:
+            try:
+                pid = self.pid_of(sid)
+            except Exception:  # the supervisor's trouble is not ours to raise
+                logger.exception("pid_of failed: service=%s", sid)
+                pid = None
+            if pid is not None:
+                return pid, "supervisor"
+        pid_file = self.components[sid].params.get("pid_file")
+        if pid_file:
+            pid = _read_pid(str(pid_file))
+            if pid is not None and psutil.pid_exists(pid):
+                return pid, "pid_file"
+        pid = self._scanned.get(sid)
+        return (pid, self._scan_kind(sid)) if pid is not None else (None, "")
+
+    def _scan_kind(self, sid: str) -> str:
+        params = self.components[sid].params
+        return "match" if params.get("match") else "cmdline" if params.get("run") else "name"
+
+    def _scan(self, sids: list[str]) -> dict[str, int]:
+        self.scans += 1
+        procs = list(self._processes())
+        hits: dict[str, int] = {}
+        for sid in sids:
+            params = self.components[sid].params
+            match = params.get("match")
+            run = params.get("run")
+            info = find_process(procs, argv=tuple(run) if run else None,  # type: ignore[arg-type]
+                                match=str(match) if match else None,
+                                name=sid if not match and not run else None)
+            if info is not None:
+                hits[sid] = info.pid
+                self._scanned[sid] = info.pid
+        return hits
+
+    # -- one process ------------------------------------------------------------
+    def _track(self, sid: str, pid: int, by: str) -> _Tracked | None:
+        tracked = self._tracked.get(sid)
+        if tracked is not None and tracked.pid == pid:
+            return tracked
+        proc = None
+        if self.reader == "psutil":
+            try:
+                proc = psutil.Process(pid)
+            except psutil.Error:
+                return None
+        clock: int | None = cpu_clock_id(pid)
+        try:
+            time.clock_gettime(clock)  # type: ignore[arg-type]
+        except (OSError, OverflowError, AttributeError):
+            clock = None
+        fd = None
+        if self.reader == "proc":
+            try:
+                fd = os.open(f"{PROC}/{pid}/stat", os.O_RDONLY | os.O_CLOEXEC)
+            except OSError:
+                return None
+        if tracked is not None:
+            self._close(tracked)
+            logger.info("lost: service=%s pid=%d", sid, tracked.pid)
+        logger.info("found: service=%s pid=%d by=%s", sid, pid, by)
+        tracked = self._tracked[sid] = _Tracked(pid, proc, by, clock, fd)
+        return tracked
+
+    def _forget(self, sid: str) -> None:
+        self._scanned.pop(sid, None)
+        tracked = self._tracked.pop(sid, None)
+        if tracked is not None:
+            self._close(tracked)
+            logger.info("lost: service=%s pid=%d", sid, tracked.pid)
+
+    @staticmethod
+    def _close(tracked: _Tracked) -> None:
+        if tracked.fd is not None:
+            os.close(tracked.fd)
+            tracked.fd = None
+
+    def close(self) -> None:
+        """Close the files kept open on /proc (idempotent)."""
+        for tracked in self._tracked.values():
+            self._close(tracked)
+        self._tracked.clear()
+
+    def __enter__(self) -> ProcessSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _sample(self, sid: str, pid: int, by: str) -> ProcessSample | None:
+        tracked = self._track(sid, pid, by)
+        if tracked is None:
+            return None
+        if tracked.fd is not None:
+            return self._sample_stat(tracked)
+        return self._sample_psutil(tracked)
+
+    def _sample_stat(self, tracked: _Tracked) -> ProcessSample | None:
+        """One ``pread`` of /proc/PID/stat, kept open: it fails with ESRCH
+        once the process is gone, even if its pid has been reused."""
+        try:
+            data = os.pread(tracked.fd, 2048, 0)  # type: ignore[arg-type]
+            fields = data[data.rindex(b")") + 2:].split()
+            state = fields[0]
+            if state in (b"Z", b"X", b"x"):
+                return ProcessSample(tracked.pid, alive=False, zombie=state == b"Z")
+            threads, rss_pages = int(fields[17]), int(fields[21])
+            if tracked.clock is not None:
+                cpu = time.clock_gettime(tracked.clock)
+            else:
+                cpu = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+        except (OSError, ValueError, IndexError):
+            return None
+        return ProcessSample(tracked.pid, alive=True, zombie=False, threads=threads, cpu_s=cpu,
+                             rss_mb=rss_pages * _PAGE / _MB)
+
+    def _sample_psutil(self, tracked: _Tracked) -> ProcessSample | None:
+        """ONE ``psutil.Process.oneshot()``: status, threads, and every
+        ``rss_every`` ticks the resident memory and a pid-reuse check."""
+        proc, pid = tracked.proc, tracked.pid
+        assert proc is not None
+        due = tracked.ticks % self.rss_every == 0
+        tracked.ticks += 1
+        cpu: float | None = None
+        try:
+            with proc.oneshot():
+                status = proc.status()
+                if status in (psutil.STATUS_ZOMBIE, psutil.STATUS_DEAD):
+                    return ProcessSample(pid, alive=False, zombie=status == psutil.STATUS_ZOMBIE)
+                threads = proc.num_threads()
+                if due:
+                    if tracked.ticks > 1 and not proc.is_running():  # the pid was reused
+                        return None
+                    tracked.rss_mb = proc.memory_info().rss / _MB
+                if tracked.clock is None:
+                    times = proc.cpu_times()
+                    cpu = times.user + times.system
+        except psutil.ZombieProcess:
+            return ProcessSample(pid, alive=False, zombie=True)
+        except psutil.NoSuchProcess:
+            return None
+        except psutil.AccessDenied:
+            return ProcessSample(pid, alive=True, threads=0, rss_mb=tracked.rss_mb)
+        if cpu is None:
+            try:
+                cpu = time.clock_gettime(tracked.clock)  # type: ignore[arg-type]
+            except OSError:
+                return None  # ended since the oneshot
+        return ProcessSample(pid, alive=True, zombie=False, threads=threads, cpu_s=cpu,
+                             rss_mb=tracked.rss_mb)
+
+
+def _read_pid(path: str) -> int | None:
+    try:
+        with open(path, encoding="ascii", errors="replace") as f:
+            pid = int(f.read(64).split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pid if pid > 0 else None
+
+
+def _all_processes() -> Iterable[ProcInfo]:
+    """Every live process but this one, as the supervisor's search sees it."""
+    own = psutil.Process().pid
+    for proc in psutil.process_iter(["pid", "ppid", "name", "cmdline", "status"]):
+        info = proc.info
+        if info["pid"] == own or info["status"] == psutil.STATUS_ZOMBIE:
+            continue
+        yield ProcInfo(info["pid"], info["ppid"] or 0, info["name"] or "",
+                       tuple(info["cmdline"] or ()))
