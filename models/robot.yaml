@@ -104,6 +104,7 @@ observers:
   # --- bus level ---------------------------------------------------------------
   sync:              {type: periodic_frame, frame: SYNC, max_gap_ms: 60, min_gap_ms: 5, dlc: 0}
   drive_tpdo1:       {type: conditional_frame, frame: drive.tpdo1, after: SYNC, within_ms: 20, pair: node}
+  drive_tpdo1_rate:  {type: periodic_frame, frame: drive.tpdo1, max_gap_ms: 60, min_gap_ms: 10, dlc: 8}
   sonar_tpdo1:       {type: periodic_frame, frame: sonar.tpdo1, max_gap_ms: 60}
   drive_heartbeat:   {type: heartbeat, node: drive, mandatory: true}
   sonar_heartbeat:   {type: heartbeat, node: sonar, mandatory: true}

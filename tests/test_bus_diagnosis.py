@@ -23,7 +23,6 @@ import pytest
 from candiag.bus.source import FrameSource
 from candiag.diagnosis import Kernel
 from candiag.emulate import EmulatedNetwork, NodeSpec, run_nodes
-from candiag.model import parse_model
 from candiag.model.types import Model, ObserverState, ObserverType
 from candiag.monitor import Monitor
 from candiag.observers import build_observer
@@ -186,58 +185,19 @@ def test_healthy_bus_diagnoses_nothing(live: Robot) -> None:
 def test_silent_drive(live: Robot) -> None:
     outcome = live.diagnose_after(live.emu["drive"].faults.silence)
     assert outcome.diagnosis == ("drive",), outcome
-    assert outcome.violated == ["drive_heartbeat", "drive_tpdo1"]
+    assert outcome.violated == ["drive_heartbeat", "drive_tpdo1", "drive_tpdo1_rate"]
     assert outcome.states["sonar_heartbeat"] is ObserverState.OK  # the bus carries frames
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "drive_tpdo1 (conditional frame after SYNC) stays ok when SYNC stops: with no trigger "
-    "its last answer is stale, yet ok(drive.tpdo1) exonerates can0 (all_outputs_fail); the "
-    "kernel then blames CAN, drive and sonar. Reported to the lead (observer logic)."))
 def test_dead_bus(live: Robot) -> None:
     outcome = live.diagnose_after(every_sender_stops(live))
     assert outcome.diagnosis == ("can0",), outcome
+    # with SYNC gone, the conditional observer of drive.tpdo1 has nothing to judge
+    assert outcome.states.get("drive_tpdo1") is not ObserverState.OK
 
 
-def test_dead_bus_without_the_stale_conditional_observer(robot: Model) -> None:
-    """The same dead bus with drive_tpdo1 left unfed (unknown): {can0}."""
-    live = Robot(robot, unfed=frozenset({"drive_tpdo1"}))
-    try:
-        live.healthy()
-        outcome = live.diagnose_after(every_sender_stops(live))
-    finally:
-        live.close()
-    assert outcome.diagnosis == ("can0",), outcome
-    assert set(outcome.violated) == {"can0_state", "drive_heartbeat", "sonar_heartbeat",
-                                     "sonar_tpdo1", "sync"}
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "the robot model cannot tell a babbler on 0x182: drive_tpdo1 is a conditional frame "
-    "(more answers only satisfy it), no observer bounds the rate of drive.tpdo1 and can0_state "
-    "bounds error frames, not load; nothing is violated. Reported to the lead."))
 def test_babbling_drive(live: Robot) -> None:
     outcome = live.diagnose_after(lambda: live.emu["drive"].faults.babble(0x182), within_s=1.0)
     assert outcome.diagnosis == ("drive",), outcome
-
-
-def test_babbling_drive_with_a_rate_bound_on_its_tpdo1(robot: Model) -> None:
-    """What the model would need: a periodic frame observer on drive.tpdo1
-    with a min_gap_ms (as ``sync`` has) catches the babbler and blames the
-    drive. It stands in for drive_tpdo1 here: with both fed, the rate's
-    violation and the conditional's ok on the one connection contradict each
-    other and the kernel reports the observation as unexplained."""
-    text = (MODELS / "robot.yaml").read_text()
-    extra = ("  drive_tpdo1_rate:  {type: periodic_frame, frame: drive.tpdo1, max_gap_ms: 60, "
-             "min_gap_ms: 10}\n")
-    anchor = "  sonar_tpdo1:"
-    assert anchor in text
-    model = parse_model(text.replace(anchor, extra + anchor, 1), "robot+rate.yaml", MODELS)
-    live = Robot(model, unfed=frozenset({"drive_tpdo1"}))
-    try:
-        live.healthy()
-        outcome = live.diagnose_after(lambda: live.emu["drive"].faults.babble(0x182), within_s=1.0)
-    finally:
-        live.close()
-    assert outcome.diagnosis == ("drive",), outcome
-    assert outcome.violated == ["drive_tpdo1_rate"]
+    # the rate bound sees it; the conditional observer (answered in time) does not
+    assert "drive_tpdo1_rate" in outcome.violated

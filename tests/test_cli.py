@@ -22,7 +22,7 @@ def run(capsys, *argv):
 
 def test_model_check_good_and_broken(capsys):
     code, out, _ = run(capsys, "model", "check", ROBOT)
-    assert code == 0 and out == f"{ROBOT}: ok (13 components, 17 connections, 31 observers)\n"
+    assert code == 0 and out == f"{ROBOT}: ok (13 components, 17 connections, 32 observers)\n"
     code, out, err = run(capsys, "model", "check", BROKEN)
     assert code == 2 and out == ""
     lines = err.splitlines()

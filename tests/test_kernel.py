@@ -114,9 +114,9 @@ def test_inconsistent_observations_are_named_not_a_crash():
     result = kernel.diagnose({"ox": "ok", "oy": "violated", "alive_b": "violated"})
     assert result.inconsistent and result.unexplained == ("oy",)
     assert [d.components for d in result.diagnoses()] == [("B",)]
-    # two observers of one connection disagree
+    # two observers of one connection disagree: the violation wins
     result = kernel.diagnose({"ox": "ok", "ox2": "violated"})
-    assert result.unexplained == ("ox2",) and result.fault and not result.conflicts
+    assert result.unexplained == () and [d.components for d in result.diagnoses()] == [("A",)]
 
 
 def test_ties_broken_by_prior_then_name():
@@ -209,8 +209,10 @@ def brute_force(model: Model, obs: dict[str, str]) -> list[tuple[str, ...]]:
 
 
 def consistent(model: Model, ab: set[str], obs: dict[str, str]) -> bool:
+    not_ok = {model.observers[o].connection for o, s in obs.items()
+              if s == "violated" and model.observers[o].connection and not model.observers[o].extra}
     ok_fact = {model.observers[o].connection for o, s in obs.items()
-               if s == "ok" and model.observers[o].connection}
+               if s == "ok" and model.observers[o].connection} - not_ok
     # forced not ok by fault modes
     for c in ab:
         if model.components[c].fault_mode is FaultMode.ALL_OUTPUTS_FAIL:

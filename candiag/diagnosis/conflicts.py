@@ -13,6 +13,10 @@ conflict contains that one's and is not minimal, so it is dropped. Over a
 feedback loop the cone is read as the greatest fixpoint: a loop whose members
 are all normal is expected to work.
 
+Several observers of one connection watch different aspects of it (a
+response time, a rate, a DLC): the connection is not ok if any of them is
+violated, and ok only if none is violated and one is satisfied.
+
 Fault modes exonerate: a component with ``all_outputs_fail`` whose direct
 output is observed ok is not abnormal, so it leaves every conflict; a
 conflict left empty is an observation no diagnosis can explain.
@@ -100,12 +104,10 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
             plain_violated[j] = [o]
 
     unexplained: list[int] = []
-    for j, observers in plain_violated.items():
-        if status[j] == OK:
-            # one observer says ok(y), another not ok(y): no diagnosis helps
-            unexplained.extend(observers)
-        else:
-            status[j] = VIOLATED
+    for j in plain_violated:
+        # a violation wins over a satisfied observer of another aspect of
+        # the same connection (a babbler keeps a conditional observer happy)
+        status[j] = VIOLATED
 
     exonerated: set[int] = set()
     for c in cm.strong_fault_comps:

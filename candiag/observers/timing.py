@@ -93,6 +93,10 @@ class Conditional(ObserverLogic):
     def __init__(self, spec: Observer, what: str = "event") -> None:
         super().__init__(spec)
         self.within = float(spec.params["within_ms"]) / 1e3
+        stale = spec.params.get("stale_ms")
+        #: with no trigger for this long there is nothing to judge: unknown
+        #: again (an old "ok" must not exonerate a bus that went silent)
+        self.stale = float(stale) / 1e3 if stale else max(10 * self.within, 0.5)
         self.what = what
         self.after = spec.params.get("after")
         self._reset(0.0)
@@ -102,8 +106,10 @@ class Conditional(ObserverLogic):
         self.answered = 0
         self.late: float | None = None  # latency of the last late answer
         self.last_answer: float | None = None
+        self.last_trigger: float | None = None
 
     def trigger(self, now: float, key: Hashable = None) -> None:
+        self.last_trigger = now
         if key not in self.pending:
             self.pending[key] = now
             if len(self.pending) > MAX_PENDING:
@@ -133,6 +139,9 @@ class Conditional(ObserverLogic):
         if self.late is not None:
             return VIOLATED, f"{self.what} {ms(self.late)} after {self.after} (max {ms(self.within)})", \
                 self.last_answer or now
+        if self.last_trigger is not None and now - self.last_trigger > self.stale:
+            return UNKNOWN, f"no {self.after} for {ms(now - self.last_trigger)}", \
+                self.last_trigger + self.stale
         if self.answered:
             return OK, f"{self.answered} answered in time", self.last_answer or now
         return UNKNOWN, f"waiting for {self.after}", now
