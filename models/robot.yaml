@@ -6,7 +6,10 @@ name: robot
 
 defaults:
   repair:
-    stop_delays_s: [5, 5]        # SIGINT -> SIGTERM -> SIGKILL (the paper)
+    # SIGINT, then SIGTERM after 0.5 s, then SIGKILL after 0.5 s more. The
+    # paper waited 5 s and 5 s (candiag's default when a model says nothing);
+    # these services exit on SIGINT in ~50 ms, so only a hung one waits.
+    stop_delays_s: [0.5, 0.5]
     start_timeout_s: 10
     rate_limit: {burst: 3, interval_s: 300}
 

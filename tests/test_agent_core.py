@@ -109,7 +109,8 @@ def test_a_persisting_fault_tries_the_next_ranked_diagnosis(robot):
     h.core.repair_done(h.now, ok=True)
     h.set_all(OK)
     h.set({"motion_calls": VIOLATED})  # it comes back
-    second = h.run(0.5)
+    assert h.run(1.2) == []  # what was restarted gets its grace time to come up
+    second = h.run(1.0)
     assert len(second) == 1
     persisted = h.verbs("persisted")
     assert persisted and persisted[-1][1]["next"] == ranked[1]

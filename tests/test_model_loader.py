@@ -187,7 +187,7 @@ def test_defaults_and_kinds(robot):
     assert robot.components["can0"].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
     assert robot.components["mqtt"].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
     assert robot.components["Motion"].fault_mode is FaultMode.WEAK
-    assert robot.components["Motion"].repair.stop_delays_s == (5.0, 5.0)
+    assert robot.components["Motion"].repair.stop_delays_s == (0.5, 0.5)
     assert robot.components["Motion"].params["run"][-1] == "motion"
     assert robot.connections["CAN_2"].type is ConnectionType.CALL and robot.connections["CAN_2"].strong
     assert not robot.connections["MotionDelta"].strong

@@ -64,7 +64,8 @@ class RepairRecord:
 
 class AgentCore:
     def __init__(self, model: Model, monitor: Monitor, emit: Emit, *, verify_s: float | None = None,
-                 dry_run: bool = False, history: dict[str, list[float]] | None = None) -> None:
+                 dry_run: bool = False, history: dict[str, list[float]] | None = None,
+                 grace_s: float | None = None) -> None:
         self.model = model
         self.monitor = monitor
         self.kernel = Kernel(model)
@@ -83,6 +84,10 @@ class AgentCore:
         self._diagnosed_violations: tuple[str, ...] = ()
         self._first_violation_at: float | None = None
         self._verify_deadline = 0.0
+        self._grace_until = 0.0
+        #: after a repair, what was restarted gets this long to come up (and
+        #: reconnect) before a violation is diagnosed again
+        self.grace_s = grace_s if grace_s is not None else max(2 * monitor.settle_s, 1.5)
         self._announced_given_up: tuple[str, ...] = ()
 
     # -- the loop ---------------------------------------------------------------
@@ -126,7 +131,8 @@ class AgentCore:
                                     "recover_ms": round((now - record.fault_at) * 1e3, 1)})
             self._finish_verify()
             return None
-        if violated and self.monitor.stable(now) and violated != self._diagnosed_violations:
+        if violated and self.monitor.stable(now) and violated != self._diagnosed_violations \
+                and now >= self._grace_until:
             return self._diagnose_and_plan(now, violated)
         if now >= self._verify_deadline:
             self.emit("not recovered", {"components": list(record.diagnosis),
@@ -232,6 +238,7 @@ class AgentCore:
         self.monitor.reset(now)
         self.phase = Phase.VERIFYING
         self._verify_deadline = now + self.verify_s
+        self._grace_until = now + self.grace_s
         self._diagnosed_violations = ()
         self._first_violation_at = None
 

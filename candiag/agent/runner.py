@@ -72,6 +72,7 @@ class Agent:
         self.started = clock()
         self._stop = threading.Event()
         self._node_repairers: dict[str, Any] = {}
+        self._repair_buses: list[Any] = []
 
     # -- events ----------------------------------------------------------------
     def emit(self, verb: str, fields: dict) -> None:
@@ -135,9 +136,12 @@ class Agent:
         for source in self.sources.values():
             source.stop()
         for repairer in self._node_repairers.values():
-            close = getattr(repairer, "close", None)
-            if close:
-                close()
+            repairer.close()
+        for can_bus in self._repair_buses:
+            try:
+                can_bus.shutdown()
+            except Exception:  # noqa: BLE001 - closing down
+                logger.debug("repair bus shutdown failed", exc_info=True)
         if self.stop_on_exit:
             self.supervisor.stop_all()
         if self.control is not None:
@@ -235,8 +239,9 @@ class Agent:
             from ..bus.nodes import NodeRepairer
             from ..bus.source import open_bus
 
-            repairer = NodeRepairer(self.model, bus, open_bus(self.model.components[bus]),
-                                    expect_bootup=self._expect_bootup)
+            can_bus = open_bus(self.model.components[bus])  # its own: two readers split frames
+            self._repair_buses.append(can_bus)
+            repairer = NodeRepairer(self.model, bus, can_bus, expect_bootup=self._expect_bootup)
             self._node_repairers[bus] = repairer
         return repairer
 
@@ -252,7 +257,7 @@ class Agent:
         report = self._node_repairer(comp.params["bus"]).reinit(comp)
         self.emit("node reinit", {"node": comp.id, "ok": report.ok, **_report_fields(report)})
         if not report.ok:
-            raise AdapterError(f"node {comp.id} did not come back: {getattr(report, 'failed_step', '?')}")
+            raise AdapterError(f"node {comp.id} did not come back: {report.describe()}")
         return report
 
     def _stop_other(self, step: Any) -> None:

@@ -103,6 +103,7 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
              out: TextIO = sys.stdout, settle_s: float | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="candiag-demo-"))
     show = None if as_json else out
+    _log_to_file(workdir / "candiag.log")
     timeline = Timeline(show)
     robot = DemoRobot(bus, workdir, timeline.on_event, settle_s=settle_s)
     server = ControlServer(DEMO_SOCKET, lambda req: _control(robot, req))
@@ -151,6 +152,21 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
         server.stop()
         robot.close()
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+def _log_to_file(path: Path) -> None:
+    """The timeline is the demo's console; log lines go to a file (errors
+    still reach the console)."""
+    import logging
+
+    root = logging.getLogger()
+    for handler in root.handlers:
+        if handler.level < logging.ERROR and root.level > logging.DEBUG:
+            handler.setLevel(logging.ERROR)
+    file_handler = logging.FileHandler(path)
+    file_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root.addHandler(file_handler)
+    root.setLevel(min(root.level, logging.INFO))
 
 
 def _control(robot: DemoRobot, request: dict) -> dict:

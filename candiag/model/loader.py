@@ -47,7 +47,7 @@ _POS_INT = integer(1)
 OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dict[str, Check]]] = {
     ObserverType.PERIODIC_EVENT: ("event", True, (ConnectionType.EVENT,), {"max_gap_ms": POS_MS}, {}),
     ObserverType.CONDITIONAL_EVENT: ("event", True, (ConnectionType.EVENT,),
-                                     {"after": TEXT, "within_ms": POS_MS}, {}),
+                                     {"after": TEXT, "within_ms": POS_MS}, {"stale_ms": POS_MS}),
     ObserverType.PERIODIC_CALL: ("call", True, (ConnectionType.CALL,),
                                  {"client": TEXT, "max_gap_ms": POS_MS},
                                  {"answer_within_ms": POS_MS}),
@@ -56,7 +56,7 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
                                   {"min_gap_ms": POS_MS, "dlc": integer(0, 64, "a DLC")}),
     ObserverType.CONDITIONAL_FRAME: ("frame", True, (ConnectionType.FRAME,),
                                      {"after": TEXT, "within_ms": POS_MS},
-                                     {"pair": choice(["none", "node", "sdo"])}),
+                                     {"pair": choice(["none", "node", "sdo"]), "stale_ms": POS_MS}),
     ObserverType.HEARTBEAT: ("node", False, (Kind.CANOPEN_NODE,), {},
                              {"states": NAMES, "consumer_ms": POS_MS, "mandatory": FLAG}),
     ObserverType.EMCY: ("node", False, (Kind.CANOPEN_NODE,), {}, {}),

@@ -95,8 +95,10 @@ class Conditional(ObserverLogic):
         self.within = float(spec.params["within_ms"]) / 1e3
         stale = spec.params.get("stale_ms")
         #: with no trigger for this long there is nothing to judge: unknown
-        #: again (an old "ok" must not exonerate a bus that went silent)
-        self.stale = float(stale) / 1e3 if stale else max(10 * self.within, 0.5)
+        #: again (an old "ok" must not exonerate a bus or broker that went
+        #: silent). Default: three trigger periods (learnt) plus the window;
+        #: before a period is known, ten windows (at least 0.5 s).
+        self.stale_fixed = float(stale) / 1e3 if stale else None
         self.what = what
         self.after = spec.params.get("after")
         self._reset(0.0)
@@ -107,8 +109,22 @@ class Conditional(ObserverLogic):
         self.late: float | None = None  # latency of the last late answer
         self.last_answer: float | None = None
         self.last_trigger: float | None = None
+        self.trigger_gap: float | None = None
+
+    @property
+    def stale(self) -> float:
+        if self.stale_fixed is not None:
+            return self.stale_fixed
+        if self.trigger_gap is None:
+            return max(10 * self.within, 0.5)
+        return 3 * self.trigger_gap + self.within
 
     def trigger(self, now: float, key: Hashable = None) -> None:
+        last = self.last_trigger
+        if last is not None and now > last:
+            gap = now - last
+            self.trigger_gap = gap if self.trigger_gap is None else \
+                self.trigger_gap + _EWMA * (gap - self.trigger_gap)
         self.last_trigger = now
         if key not in self.pending:
             self.pending[key] = now
