@@ -254,7 +254,7 @@ def test_export_of_the_robot_keeps_the_software_level(robot):
         "<!-- exported by candiag from " + robot.source + "; left out, as the format cannot say "
         "them: 1 broker, 1 bus, 2 CANopen nodes, 6 frame connections, 9 alive observers, "
         "1 bus_state observer, 1 conditional_frame observer, 2 emcy observers, "
-        "2 heartbeat observers, 2 periodic_frame observers, 2 progress observers -->")
+        "2 heartbeat observers, 3 periodic_frame observers, 2 progress observers -->")
     model = imported(xml_text)
     services = [c.id for c in robot.components.values() if c.kind is Kind.SERVICE]
     assert list(model.components) == services
