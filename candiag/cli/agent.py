@@ -33,6 +33,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                      help="start the model's process services that are not running")
     run.add_argument("--stop-on-exit", action="store_true",
                      help="stop the services candiag supervises when it exits")
+    _set_option(run)
     run.set_defaults(func=_do_run)
 
     status = subparsers.add_parser(
@@ -53,13 +54,26 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     check.add_argument("model", help="model file (YAML)")
     check.add_argument("--duration", type=float, default=2.0, metavar="S", help="seconds (default 2)")
     check.add_argument("--json", action="store_true", help="print the report object")
+    _set_option(check)
     check.set_defaults(func=_do_check)
+
+
+def _set_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--set", action="append", default=[], metavar="COMPONENT.PARAM=VALUE",
+                        help="override a bus's interface/channel/bitrate or a broker's host/port "
+                             "(e.g. --set can0.interface=socketcan --set can0.channel=vcan0)")
+
+
+def _model(args: argparse.Namespace):
+    from ..model.overrides import apply_overrides
+
+    return apply_overrides(load_model(args.model), args.set)
 
 
 def _do_run(args: argparse.Namespace) -> int:
     from ..agent.runner import Agent
 
-    model = load_model(args.model)
+    model = _model(args)
     agent = Agent(model, event_log=args.event_log, socket_path=args.socket or default_socket_path(),
                   log_dir=args.log_dir, dry_run=args.dry_run,
                   settle_s=args.settle_ms / 1e3 if args.settle_ms else None,
@@ -92,7 +106,7 @@ def _do_check(args: argparse.Namespace) -> int:
     if args.duration <= 0:
         print("error: --duration must be above 0", file=sys.stderr)
         return 2
-    model = load_model(args.model)
+    model = _model(args)
     with tempfile.TemporaryDirectory(prefix="candiag-check-") as tmp:
         agent = Agent(model, event_log=Path(tmp) / "events.jsonl", socket_path=None,
                       log_dir=Path(tmp) / "logs", dry_run=True)

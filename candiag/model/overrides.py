@@ -1,0 +1,44 @@
+"""``--set COMPONENT.PARAM=VALUE``: change a loaded model's component
+settings from the command line (the bus a robot's CAN is on today, the port
+of a test broker) without editing the file."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from types import MappingProxyType
+from typing import Iterable
+
+from ..errors import ModelError
+from .types import Model
+
+#: the settings that may be changed this way, by component kind
+SETTABLE = {"bus": ("interface", "channel", "bitrate"), "broker": ("host", "port")}
+
+
+def apply_overrides(model: Model, items: Iterable[str]) -> Model:
+    problems = []
+    components = dict(model.components)
+    for item in items:
+        target, eq, value = item.partition("=")
+        cid, dot, param = target.rpartition(".")
+        if not eq or not dot:
+            problems.append(f"--set {item}: expected COMPONENT.PARAM=VALUE, got {item!r}")
+            continue
+        comp = components.get(cid)
+        if comp is None:
+            problems.append(f"--set {item}: expected one of the known components "
+                            f"({', '.join(sorted(components))}), got {cid!r}")
+            continue
+        allowed = SETTABLE.get(comp.kind.value, ())
+        if param not in allowed:
+            problems.append(f"--set {item}: expected one of {', '.join(allowed) or 'nothing'} for "
+                            f"{comp.kind.value} {cid}, got {param!r}")
+            continue
+        converted: object = int(value) if value.isdigit() and param in ("bitrate", "port") else value
+        if param in ("bitrate", "port") and not isinstance(converted, int):
+            problems.append(f"--set {item}: expected an integer, got {value!r}")
+            continue
+        components[cid] = replace(comp, params=MappingProxyType({**comp.params, param: converted}))
+    if problems:
+        raise ModelError(problems)
+    return replace(model, components=MappingProxyType(components))

@@ -1,0 +1,26 @@
+from __future__ import annotations
+
+import pytest
+
+from candiag.errors import ModelError
+from candiag.model.overrides import apply_overrides
+
+
+def test_overrides_change_bus_and_broker(robot):
+    model = apply_overrides(robot, ["can0.interface=socketcan", "can0.channel=vcan0", "mqtt.port=18830"])
+    assert model.components["can0"].params["interface"] == "socketcan"
+    assert model.components["can0"].params["channel"] == "vcan0"
+    assert model.components["mqtt"].params["port"] == 18830
+    assert robot.components["can0"].params["interface"] == "virtual"  # the original is untouched
+
+
+def test_bad_overrides_are_all_reported(robot):
+    with pytest.raises(ModelError) as info:
+        apply_overrides(robot, ["can0", "warp.port=1", "Motion.run=x", "mqtt.port=high"])
+    assert info.value.problems == [
+        "--set can0: expected COMPONENT.PARAM=VALUE, got 'can0'",
+        "--set warp.port=1: expected one of the known components (BehaviorEngine, CAN, GoalLocator, "
+        "Laser, Motion, Planner, Sonar, Vision, WorldModel, can0, drive, mqtt, sonar), got 'warp'",
+        "--set Motion.run=x: expected one of nothing for service Motion, got 'run'",
+        "--set mqtt.port=high: expected an integer, got 'high'",
+    ]
