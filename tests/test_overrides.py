@@ -21,6 +21,7 @@ def test_bad_overrides_are_all_reported(robot):
         "--set can0: expected COMPONENT.PARAM=VALUE, got 'can0'",
         "--set warp.port=1: expected one of the known components (BehaviorEngine, CAN, GoalLocator, "
         "Laser, Motion, Planner, Sonar, Vision, WorldModel, can0, drive, mqtt, sonar), got 'warp'",
-        "--set Motion.run=x: expected one of nothing for service Motion, got 'run'",
+        "--set Motion.run=x: expected a bus's interface, channel or bitrate or a broker's host or "
+        "port, got 'run'",
         "--set mqtt.port=high: expected an integer, got 'high'",
     ]

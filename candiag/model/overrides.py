@@ -31,8 +31,9 @@ def apply_overrides(model: Model, items: Iterable[str]) -> Model:
             continue
         allowed = SETTABLE.get(comp.kind.value, ())
         if param not in allowed:
-            problems.append(f"--set {item}: expected one of {', '.join(allowed) or 'nothing'} for "
-                            f"{comp.kind.value} {cid}, got {param!r}")
+            what = (f"one of {', '.join(allowed)} for {comp.kind.value} {cid}" if allowed else
+                    "a bus's interface, channel or bitrate or a broker's host or port")
+            problems.append(f"--set {item}: expected {what}, got {param!r}")
             continue
         converted: object = int(value) if value.isdigit() and param in ("bitrate", "port") else value
         if param in ("bitrate", "port") and not isinstance(converted, int):
