@@ -192,20 +192,13 @@ class FrameSource:
                 continue
             try:
                 msg = bus.recv(timeout=self.POLL_S)
-            except can.CanOperationError as exc:
-                self.errors += 1
-                if getattr(exc, "error_code", None) == errno.ENETDOWN:
-                    self._set_down(True)
-                    self._stop.wait(self.DOWN_POLL_S)
-                    continue
-                self._report("bus lost", {"bus": self.component.id, "error": exc, "retry_s": backoff})
-                self._close()
-                self.reopens += 1
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, self.BACKOFF_MAX_S)
-                continue
             except (can.CanError, OSError, ValueError) as exc:
                 self.errors += 1
+                if getattr(exc, "error_code", None) == errno.ENETDOWN:
+                    self._set_down(True)  # the socket stays bound: poll slowly until it is up
+                    self._stop.wait(self.DOWN_POLL_S)
+                    continue
+                # ENODEV (adapter gone) and anything else: a new Bus, with backoff
                 self._report("bus lost", {"bus": self.component.id, "error": exc, "retry_s": backoff})
                 self._close()
                 self.reopens += 1

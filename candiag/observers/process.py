@@ -65,20 +65,31 @@ class Alive(ProcessObserver):
         return OK, f"pid {self.sample.pid}", now
 
 
-class Threads(ProcessObserver):
-    def __init__(self, spec: Observer) -> None:
-        self.min = int(spec.params["min"])
-        super().__init__(spec)
+class _Bound(ProcessObserver):
+    """A sampled quantity must stay on one side of a bound."""
+
+    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+        raise NotImplementedError
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         gone = self._gone()
         if gone is not None:
             return gone
         assert self.sample is not None
-        n = self.sample.threads
+        ok, detail = self._judge(self.sample)
+        return (OK, detail, now) if ok else (VIOLATED, detail, self.sampled_at or now)
+
+
+class Threads(_Bound):
+    def __init__(self, spec: Observer) -> None:
+        self.min = int(spec.params["min"])
+        super().__init__(spec)
+
+    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+        n = sample.threads
         if n < self.min:
-            return VIOLATED, f"{n} threads, expected at least {self.min}", self.sampled_at or now
-        return OK, f"{n} threads", now
+            return False, f"{n} threads, expected at least {self.min}"
+        return True, f"{n} threads"
 
 
 class Progress(ProcessObserver):
@@ -114,17 +125,13 @@ class Progress(ProcessObserver):
         return OK, f"CPU {self.cpu:.2f} s", now
 
 
-class Memory(ProcessObserver):
+class Memory(_Bound):
     def __init__(self, spec: Observer) -> None:
         self.max_mb = float(spec.params["max_mb"])
         super().__init__(spec)
 
-    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
-        gone = self._gone()
-        if gone is not None:
-            return gone
-        assert self.sample is not None
-        rss = self.sample.rss_mb
+    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+        rss = sample.rss_mb
         if rss > self.max_mb:
-            return VIOLATED, f"{rss:.0f} MB resident (max {self.max_mb:g})", self.sampled_at or now
-        return OK, f"{rss:.0f} MB resident", now
+            return False, f"{rss:.0f} MB resident (max {self.max_mb:g})"
+        return True, f"{rss:.0f} MB resident"
