@@ -54,4 +54,8 @@ def service_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
 
 
-__all__ = ["SERVICES", "service_class"]
+__all__ = [
+    "CALL_CAN_DRIVE", "CALL_CAN_SONAR", "CALL_GOAL", "CALL_LASER", "CALL_MOTION", "CALL_RANGESENSOR",
+    "EVENT_BEHAVIOR", "EVENT_MOTION_DELTA", "EVENT_OBJECT_MEASUREMENT", "EVENT_PLAN",
+    "EVENT_WORLD_STATE", "SERVICES", "service_class",
+]
