@@ -212,6 +212,9 @@ class MosquittoBroker(BrokerProcess):
             f"listener {self.port} {self.host}\n"
             "allow_anonymous true\n"
             "persistence false\n"
+            # no Nagle delay: a message right after another to the same
+            # subscriber would otherwise wait ~40 ms (and look like a late event)
+            "set_tcp_nodelay true\n"
             "log_dest stderr\n"
             "log_type error\nlog_type warning\nlog_type notice\nlog_type information\n")
 
