@@ -9,8 +9,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "candiag"
 CORE = [*sorted((ROOT / "diagnosis").glob("*.py")), *sorted((ROOT / "repair").glob("*.py")),
-        ROOT / "simulate.py", ROOT / "scenarios.py", ROOT / "errors.py",
-        *sorted((ROOT / "model").glob("*.py"))]
+        *sorted((ROOT / "observers").glob("*.py")), *sorted((ROOT / "model").glob("*.py")),
+        ROOT / "simulate.py", ROOT / "scenarios.py", ROOT / "errors.py", ROOT / "monitor.py",
+        ROOT / "report.py", ROOT / "agent" / "core.py"]
 ALLOWED_THIRD_PARTY = {"located.py": {"yaml"}, "loader.py": {"yaml"}}
 
 
