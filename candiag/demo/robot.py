@@ -88,7 +88,6 @@ class DemoRobot:
         self.bus = bus
         self.workdir = workdir
         port = free_port()
-        (workdir / "broker").mkdir(parents=True, exist_ok=True)
         self.broker = make_broker(port, workdir / "broker")
         self.broker.write_config()
         self.model = demo_model(bus, self.broker.argv(), port)
