@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(find_mosquitto() is None, reason="needs mosquitt
                                 "(apt-get install mosquitto)")
 
 
-def cpu_ns(pid: int) -> float:
+def cpu_s(pid: int) -> float:
     times = psutil.Process(pid).cpu_times()
     return times.user + times.system
 
@@ -49,9 +49,9 @@ def test_deadlocked_motion_restarts_behaviorengine_and_motion_only(tmp_path):
         time.sleep(0.5)  # every service connected
         client.publish("candiag/inject/Motion", json.dumps({"fault": "deadlock"}), qos=1).wait_for_publish(2)
         time.sleep(0.3)
-        stuck = cpu_ns(before["Motion"])
+        stuck = cpu_s(before["Motion"])
         time.sleep(0.4)
-        assert cpu_ns(before["Motion"]) == stuck  # really deadlocked: no CPU progress
+        assert cpu_s(before["Motion"]) == stuck  # really deadlocked: no CPU progress
 
         plan = plan_repair(model, ["Motion"])
         result = sup.execute(plan)
