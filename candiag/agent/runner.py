@@ -144,6 +144,13 @@ class Agent:
                 logger.debug("repair bus shutdown failed", exc_info=True)
         if self.stop_on_exit:
             self.supervisor.stop_all()
+        else:  # what the model says: services with on_agent_exit: stop
+            for cid, comp in self.model.components.items():
+                if comp.params.get("on_agent_exit") == "stop" and comp.restartable:
+                    try:
+                        self.supervisor.stop(cid)
+                    except CandiagError as exc:
+                        logger.warning("stop on exit failed: service=%s error=%s", cid, exc)
         if self.control is not None:
             self.control.stop()
         self.emit("stopped", {})
