@@ -28,7 +28,7 @@ def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path):
     again.append("started", {})
     again.close()
     events = list(read_events(path))
-    assert [e["event"] for e in events] == ["violated", "plan"]  # the torn line swallowed the next
+    assert [e["event"] for e in events] == ["violated", "plan", "started"]  # only the torn line is lost
     assert events[0] == {"wall": 1000.0, "t": 5.0, "event": "violated", "observer": "motion_delta"}
 
 

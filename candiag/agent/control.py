@@ -31,12 +31,13 @@ class ControlServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._bound = False
 
     def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists():
             if _answers(self.path):
-                raise CandiagError(f"another agent is running on {self.path}")
+                raise CandiagError(f"another agent (or demo) answers on {self.path}")
             self.path.unlink()
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         old = os.umask(0o177)  # born 0600: never world- or group-writable
@@ -48,6 +49,7 @@ class ControlServer:
         sock.listen(8)
         sock.settimeout(0.2)
         self._sock = sock
+        self._bound = True
         self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
         self._thread.start()
 
@@ -57,10 +59,12 @@ class ControlServer:
             self._thread.join(timeout=2.0)
         if self._sock is not None:
             self._sock.close()
-        try:
-            self.path.unlink()
-        except FileNotFoundError:
-            pass
+        if self._bound:  # never remove the socket of another agent
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+            self._bound = False
 
     def _serve(self) -> None:
         assert self._sock is not None

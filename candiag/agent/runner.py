@@ -35,7 +35,7 @@ logger = logging.getLogger(__name__)
 class Agent:
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
-                 verify_s: float | None = None, tick_s: float = 0.01, sample_s: float = 0.1,
+                 verify_s: float | None = None, tick_s: float = 0.025, sample_s: float = 0.1,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -291,11 +291,15 @@ class Agent:
                 agent["last_diagnosis"]["ago_s"] = round(now - agent["last_diagnosis"]["at"], 3)
             agent["dry_run"] = self.dry_run
             agent["events"] = self.log.count
-            return build_report(self.model, self.logics, now, routers=self.routers,
+            report = build_report(self.model, self.logics, now, routers=self.routers,
                                 samples=self.samples, cpu_percent=self.cpu_percent,
                                 started=self.started, agent=agent,
                                 channel={cid: {"connected": s.connected, "malformed": s.malformed}
                                          for cid, s in self.sinks.items()})
+        # during a repair and its verification the robot is not healthy yet,
+        # even where the reset observers have nothing to say so far
+        report["healthy"] = report["healthy"] and agent["phase"] == "watching"
+        return report
 
     def _handle(self, request: dict) -> dict:
         cmd = request.get("cmd")

@@ -68,7 +68,11 @@ def choose() -> BusChoice | None:
 def reexec_in_netns(argv: list[str]) -> int:
     """Run this demo again inside ``unshare --net``; its exit status."""
     env = dict(os.environ, **{NETNS_ENV: "1"})
-    cmd = ["unshare", "--net", "--", sys.executable, "-m", "candiag", *argv]
+    # a private network namespace (the bus) and PID namespace: the demo
+    # sees only its own robot (no other robot's processes to adopt), and when
+    # it ends, everything it started ends with it
+    cmd = ["unshare", "--net", "--pid", "--fork", "--mount-proc", "--kill-child", "--",
+           sys.executable, "-m", "candiag", *argv]
     try:
         return subprocess.call(cmd, env=env)
     except KeyboardInterrupt:

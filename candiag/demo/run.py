@@ -90,7 +90,7 @@ def measure(fault: str, expected: tuple[str, ...], t0: float, events: list[dict]
         "expected": list(expected),
         "diagnosis": diagnosis,
         "final_diagnosis": final,
-        "correct": diagnosis == list(expected) and bool(recovered),
+        "correct": diagnosis == list(expected) and bool(recovered) and len(plans) == 1,
         "detect_ms": round((min(e.get("at", e["t"]) for e in violated) - t0) * 1e3, 1) if violated else None,
         "diagnosis_ms": round((first_diag["t"] - t0) * 1e3, 1) if first_diag else None,
         "recover_ms": round((recovered[0]["t"] - t0) * 1e3, 1) if recovered else None,
@@ -109,11 +109,11 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
     server = ControlServer(DEMO_SOCKET, lambda req: _control(robot, req))
     rows: list[dict] = []
     try:
+        server.start()  # first: a second demo must fail before it starts a robot
         if show:
             print(f"candiag demo: the robot of models/robot.yaml on {bus.where}; broker "
                   f"{robot.broker.name} on 127.0.0.1:{robot.port}; logs in {workdir}", file=show)
         robot.start()
-        server.start()
         if not wait_for(robot.healthy, START_TIMEOUT_S, 0.1):
             report = robot.agent.report()
             print(f"error: the robot did not come up healthy within {START_TIMEOUT_S:g} s; "
