@@ -183,7 +183,13 @@ class Agent:
                 if self.notify.watchdog_s and now >= next_watchdog:
                     self.notify.watchdog()
                     next_watchdog = now + self.notify.watchdog_s / 2
-                self._stop.wait(self.tick_s)
+                # wake at the tick, or exactly when the settle time runs out
+                # (a diagnosis is due then, not up to a tick later)
+                wait = self.tick_s
+                due = self.monitor.last_change + self.monitor.settle_s - self.clock()
+                if 0 < due < wait:
+                    wait = due
+                self._stop.wait(wait)
         finally:
             self.close()
 
