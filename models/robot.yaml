@@ -85,7 +85,7 @@ observers:
   motion_threads:    {type: threads, service: Motion, min: 6}
   # --- more of the software level ----------------------------------------
   object_measurement: {type: periodic_event, event: ObjectMeasurement, max_gap_ms: 300}
-  plan:              {type: periodic_event, event: Plan, max_gap_ms: 600}
+  plan:              {type: periodic_event, event: Plan, max_gap_ms: 400}
   behavior:          {type: periodic_event, event: Behavior, max_gap_ms: 300}
   motion_calls:      {type: periodic_call, call: MotionControl, client: BehaviorEngine, max_gap_ms: 300, answer_within_ms: 100}
   goal_calls:        {type: periodic_call, call: Goal, client: BehaviorEngine, max_gap_ms: 300, answer_within_ms: 100}

@@ -103,7 +103,7 @@ class Agent:
                 continue
             sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
-                          clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=1.0, keepalive_s=2)
+                          clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
 

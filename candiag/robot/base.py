@@ -3,7 +3,7 @@
 A :class:`RobotService` is one process of the robot's control software. It
 talks MQTT 3.1.1 (paho) to the broker at ``CANDIAG_MQTT_HOST`` /
 ``CANDIAG_MQTT_PORT`` (default ``127.0.0.1:1883``); paho's network thread
-connects in the background and reconnects by itself (0.1 s doubling to 2 s),
+connects in the background and reconnects by itself (0.05 s doubling to 0.5 s),
 subscribing again on every connect. The call convention is candiag's
 (:mod:`candiag.sources.channel`): an event is a publish on its topic; a call
 is a JSON object ``{"id": ID, ...}`` on ``<topic>/request`` answered on
@@ -252,7 +252,9 @@ class RobotService:
         client = paho.Client(CallbackAPIVersion.VERSION2,
                              client_id=f"robot-{self.name}-{os.getpid()}",
                              protocol=paho.MQTTv311, clean_session=True)
-        client.reconnect_delay_set(0.1, 2.0)  # type: ignore[arg-type]  (floats work)
+        # back within half a second of the broker: a repair of the broker must
+        # not look like a fault of the services that are still backing off
+        client.reconnect_delay_set(0.05, 0.5)  # type: ignore[arg-type]  (floats work)
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
