@@ -114,6 +114,18 @@ def test_calls_gap_unanswered_and_late():
     assert o.tick(0.8).state is VIOLATED and o.detail == "no call for 400 ms (max 300 ms)"
 
 
+def test_a_lost_call_does_not_hold_the_observer_violated():
+    o = Calls(spec(ObserverType.PERIODIC_CALL, max_gap_ms=300, answer_within_ms=100, client="BE"))
+    o.reset(0.0)
+    o.request(0.10, "lost")  # its response never comes (dropped in a reconnect)
+    o.request(0.15, 2)
+    o.response(0.16, 2)
+    assert o.tick(0.4).state is OK and not o.pending
+    # but a server that answers nothing keeps it violated
+    o.request(0.5, 3)
+    assert o.tick(0.7).state is VIOLATED
+
+
 def heartbeat(mandatory=True, states=("operational",)):
     return Heartbeat(Observer("hb", ObserverType.HEARTBEAT, connection="drive.heartbeat",
                               params=MappingProxyType({"consumer_ms": 300, "states": states,

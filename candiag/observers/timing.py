@@ -16,6 +16,17 @@ _EWMA = 0.3
 MAX_PENDING = 1024
 
 
+def _drop_older(pending: "OrderedDict[Hashable, float]", than: float) -> None:
+    """A later request was answered: earlier ones still pending were lost on
+    the way (a message dropped during a reconnect), not left unanswered by a
+    stuck server; they must not hold the observer violated for ever."""
+    while pending:
+        key, sent = next(iter(pending.items()))
+        if sent >= than:  # sent at the same time: a concurrent request, keep it
+            break
+        del pending[key]
+
+
 class Periodic(ObserverLogic):
     """Something must be seen at least every ``max_gap_ms``; optionally not
     faster than ``min_gap_ms`` on average (a babbling producer) and always
@@ -141,6 +152,7 @@ class Conditional(ObserverLogic):
             oldest = self.pending.pop(key, None)
             if oldest is None:
                 return
+            _drop_older(self.pending, oldest)
         latency = now - oldest
         self.late = latency if latency > self.within else None
         self.answered += 1
@@ -195,6 +207,7 @@ class Calls(ObserverLogic):
         sent = self.pending.pop(corr_id, None)
         if sent is None:
             return
+        _drop_older(self.pending, sent)  # answered later calls: the older ones were lost
         latency = now - sent
         self.late = latency if self.answer_within is not None and latency > self.answer_within else None
         self.last_answer = now
