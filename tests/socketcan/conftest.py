@@ -10,7 +10,10 @@ there, so a VM run cannot pass without having run the tier.
 
 Timings: the guest is a software-emulated CPU, many times slower than the
 host. Tests multiply every timeout by ``CANDIAG_TIME_SCALE`` (1 on the host;
-the VM runner sets it) through the ``timeout`` fixture, one factor for all.
+the VM runner sets it) through the ``timeout`` fixture, one factor for all;
+``eventually`` polls a condition within such a scaled bound, and ``robot_on``
+gives models/robot.yaml on a socketcan channel, its observer windows optionally
+stretched by the same factor (``scaled_model``).
 """
 
 from __future__ import annotations
@@ -159,3 +162,90 @@ def scratch_iface(ip) -> Iterator[str]:
         yield SCRATCH_IFACE
     finally:
         ip("link", "del", "dev", SCRATCH_IFACE)
+
+
+# -- the robot model on a vcan interface -------------------------------------------------------
+
+#: Observer parameters that are time windows (ms): what ``scaled_model`` stretches.
+#: ``min_gap_ms`` is not one of them: it bounds how FAST a producer may be (a
+#: babbler), and the producers (services, emulated nodes, the kernel's broadcast
+#: manager) keep their own real-time periods in the guest.
+WINDOW_KEYS = ("max_gap_ms", "within_ms", "consumer_ms", "answer_within_ms", "silent_ms",
+               "stale_ms")
+
+
+def on_bus(model, interface: str, channel: str):
+    """``model`` with every bus component set to python-can ``interface``/``channel``
+    (dataclasses.replace of the params, as candiag.demo.robot.demo_model does)."""
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    from candiag.model.types import Kind
+
+    components = {
+        cid: replace(comp, params=MappingProxyType({**comp.params, "interface": interface,
+                                                     "channel": channel}))
+        if comp.kind is Kind.BUS else comp
+        for cid, comp in model.components.items()}
+    return replace(model, components=MappingProxyType(components))
+
+
+def without_observers(model, *observer_ids: str):
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    missing = set(observer_ids) - set(model.observers)
+    assert not missing, f"no such observers: {missing}"
+    return replace(model, observers=MappingProxyType(
+        {oid: spec for oid, spec in model.observers.items() if oid not in observer_ids}))
+
+
+def scaled_model(model, factor: float):
+    """``model`` with every observer's time window (WINDOW_KEYS) and the model's own
+    ``settle_ms``, if it has one, multiplied by ``factor``. The heartbeat observers'
+    ``consumer_ms`` is already derived from the nodes' heartbeat period at load time
+    (3 x heartbeat_ms), so it is scaled here with the rest; the nodes' own heartbeat
+    period (what they are configured to send) is not."""
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    if factor == 1:
+        return model
+    observers = {}
+    for oid, spec in model.observers.items():
+        params = {key: (value * factor if key in WINDOW_KEYS and isinstance(value, (int, float))
+                        and not isinstance(value, bool) else value)
+                  for key, value in spec.params.items()}
+        observers[oid] = replace(spec, params=MappingProxyType(params))
+    settle = model.settle_ms * factor if model.settle_ms is not None else None
+    return replace(model, observers=MappingProxyType(observers), settle_ms=settle)
+
+
+@pytest.fixture(scope="session")
+def robot_on(robot) -> Callable[..., object]:
+    """``robot_on(channel, without=(), scale=1)``: models/robot.yaml with its bus on
+    socketcan ``channel``, some observers left out, the windows scaled."""
+
+    def make(channel: str, without: tuple[str, ...] = (), scale: float = 1):
+        return scaled_model(without_observers(on_bus(robot, "socketcan", channel), *without),
+                            scale)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def eventually(timeout) -> Callable[..., None]:
+    """``eventually(cond, seconds, what)``: poll ``cond`` until true within
+    ``timeout(seconds)``; fail with ``what`` (a string or a callable giving one)."""
+    import time
+
+    def wait(cond: Callable[[], object], seconds: float, what: object = "condition",
+             poll_s: float = 0.01) -> None:
+        deadline = time.monotonic() + timeout(seconds)
+        while not cond():
+            if time.monotonic() > deadline:
+                text = what() if callable(what) else what
+                pytest.fail(f"not within {timeout(seconds):g} s: {text}", pytrace=False)
+            time.sleep(poll_s)
+
+    return wait
