@@ -188,7 +188,7 @@ class Agent:
                 wait = self.tick_s
                 due = self.monitor.last_change + self.monitor.settle_s - self.clock()
                 if 0 < due < wait:
-                    wait = due
+                    wait = due + 0.0005  # a wait may end a hair early: not before it is due
                 self._stop.wait(wait)
         finally:
             self.close()
