@@ -29,6 +29,7 @@ def cpu_s(pid: int) -> float:
 def test_deadlocked_motion_restarts_behaviorengine_and_motion_only(tmp_path):
     import paho.mqtt.client as mqtt
 
+    before_children = {p.pid for p in psutil.Process().children(recursive=True)}
     port = free_port()
     broker = MosquittoBroker(port, tmp_path / "broker")
     broker.write_config()
@@ -82,5 +83,5 @@ def test_deadlocked_motion_restarts_behaviorengine_and_motion_only(tmp_path):
             client.disconnect()
         sup.stop_all()
     leftovers = [p for p in psutil.Process().children(recursive=True) if p.is_running()
-                 and p.status() != psutil.STATUS_ZOMBIE]
+                 and p.pid not in before_children and p.status() != psutil.STATUS_ZOMBIE]
     assert leftovers == []
