@@ -166,12 +166,15 @@ def scratch_iface(ip) -> Iterator[str]:
 
 # -- the robot model on a vcan interface -------------------------------------------------------
 
-#: Observer parameters that are time windows (ms): what ``scaled_model`` stretches.
-#: ``min_gap_ms`` is not one of them: it bounds how FAST a producer may be (a
-#: babbler), and the producers (services, emulated nodes, the kernel's broadcast
-#: manager) keep their own real-time periods in the guest.
+#: Observer parameters that are time windows (ms) bounding how LATE something may
+#: be: what ``scaled_model`` stretches (multiplies).
 WINDOW_KEYS = ("max_gap_ms", "within_ms", "consumer_ms", "answer_within_ms", "silent_ms",
                "stale_ms")
+#: ... and the ones bounding how FAST a producer may be (a babbler): these it
+#: divides. The producers (services, emulated nodes, the kernel's broadcast
+#: manager) keep their real-time periods in the guest, but a starved reader takes
+#: queued frames in bursts, whose gaps look short.
+MIN_GAP_KEYS = ("min_gap_ms",)
 
 
 def on_bus(model, interface: str, channel: str):
@@ -201,11 +204,13 @@ def without_observers(model, *observer_ids: str):
 
 
 def scaled_model(model, factor: float):
-    """``model`` with every observer's time window (WINDOW_KEYS) and the model's own
-    ``settle_ms``, if it has one, multiplied by ``factor``. The heartbeat observers'
+    """``model`` with every observer's tolerance widened by ``factor``: the time
+    windows (WINDOW_KEYS) and the model's own ``settle_ms``, if it has one,
+    multiplied, the minimum gaps (MIN_GAP_KEYS) divided. The heartbeat observers'
     ``consumer_ms`` is already derived from the nodes' heartbeat period at load time
     (3 x heartbeat_ms), so it is scaled here with the rest; the nodes' own heartbeat
-    period (what they are configured to send) is not."""
+    period (what they are configured to send) is not. The agent derives its settle,
+    grace and verify times from the windows: they follow."""
     from dataclasses import replace
     from types import MappingProxyType
 
@@ -213,9 +218,14 @@ def scaled_model(model, factor: float):
         return model
     observers = {}
     for oid, spec in model.observers.items():
-        params = {key: (value * factor if key in WINDOW_KEYS and isinstance(value, (int, float))
-                        and not isinstance(value, bool) else value)
-                  for key, value in spec.params.items()}
+        params = dict(spec.params)
+        for key, value in spec.params.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if key in WINDOW_KEYS:
+                params[key] = value * factor
+            elif key in MIN_GAP_KEYS:
+                params[key] = value / factor
         observers[oid] = replace(spec, params=MappingProxyType(params))
     settle = model.settle_ms * factor if model.settle_ms is not None else None
     return replace(model, observers=MappingProxyType(observers), settle_ms=settle)

@@ -258,16 +258,19 @@ def test_interface_down_is_reported_and_monitoring_resumes_when_it_is_up(
 
     down = ip("link", "set", scratch_iface, "down")
     assert down.returncode == 0, down.stderr
-    eventually(lambda: w.source.down, 3, "the source did not notice the interface going down")
+    eventually(lambda: "interface down" in w.verbs(), 3,
+               lambda: f"the source did not report the interface down: {w.verbs()}")
+    assert w.source.down
     assert w.observed() == (VIOLATED, "interface down")
-    assert "interface down" in w.verbs()
     assert w.source.bus is not None, "the Bus stays open while the interface is down"
     counted = w.frames()
 
     up = ip("link", "set", scratch_iface, "up")
     assert up.returncode == 0, up.stderr
-    eventually(lambda: not w.source.down, 3, "the source did not notice the interface coming up")
-    assert "interface up" in w.verbs()
+    # (source.down is cleared before the report is made: wait for the report.)
+    eventually(lambda: "interface up" in w.verbs(), 3,
+               lambda: f"the source did not report the interface up: {w.verbs()}")
+    assert not w.source.down
     eventually(lambda: w.frames() >= counted + 3, 3,
                lambda: f"frames counted {w.frames()}, not more than {counted} after up")
     eventually(lambda: w.observed()[0] is OK, 3, lambda: f"bus state {w.observed()}")
