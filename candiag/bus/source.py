@@ -172,10 +172,10 @@ class FrameSource:
     def _set_down(self, down: bool) -> None:
         if down == self.down:
             return
-        self.down = down
         with self.lock:
             self.router.interface_down(self.clock(), down)
         self._report("interface down" if down else "interface up", {"bus": self.component.id})
+        self.down = down  # last: whoever polls it sees the observers already told
 
     def _run(self) -> None:
         backoff = self.BACKOFF_MIN_S

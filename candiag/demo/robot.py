@@ -81,7 +81,10 @@ class DemoRobot:
     """Everything the demo starts; :meth:`close` ends all of it."""
 
     def __init__(self, bus: BusChoice, workdir: Path, on_event: Callable[[dict], None],
-                 settle_s: float | None = None) -> None:
+                 settle_s: float | None = None,
+                 adapt: Callable[[Model], Model] | None = None) -> None:
+        """``adapt`` changes the demo model before it is used (the VM tests
+        widen the observers' windows for a slower machine)."""
         from ..agent.runner import Agent
         from ..sources.broker import accepts, free_port, make_broker
 
@@ -91,6 +94,8 @@ class DemoRobot:
         self.broker = make_broker(port, workdir / "broker")
         self.broker.write_config()
         self.model = demo_model(bus, self.broker.argv(), port)
+        if adapt is not None:
+            self.model = adapt(self.model)
         self.port = port
         host = "127.0.0.1"
         self.agent = Agent(self.model, event_log=workdir / "events.jsonl",

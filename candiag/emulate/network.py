@@ -128,9 +128,13 @@ class EmulatedNetwork:
             try:
                 msg = self.bus.recv(self.poll_s)
             except can.CanError as exc:
-                if not self._stopping.is_set():
-                    logger.error("reader stopped: bus=%s error=%s", self.bus.channel_info, exc)
-                return
+                if self._stopping.is_set():
+                    return
+                # a device keeps listening: an interface that went down (ENETDOWN)
+                # comes back, so wait and read again instead of going deaf for good
+                logger.warning("reader error: bus=%s error=%s", self.bus.channel_info, exc)
+                self._stopping.wait(max(self.poll_s, 0.05))
+                continue
             if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
             data = bytes(msg.data)

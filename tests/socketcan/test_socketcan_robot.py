@@ -12,9 +12,8 @@ in the VM, 1 on a host with vcan0), stretches the wait bounds (run_demo's
 START_TIMEOUT_S and RECOVER_TIMEOUT_S) and every observer window of the model
 the agent runs (``scaled_model`` in conftest.py); the settle, grace and verify
 times the agent derives from the windows follow. The robot itself (services,
-emulated nodes) keeps its real-time periods. DemoRobot builds its model itself
-and takes none, so the scaled model goes in through
-``candiag.demo.robot.demo_model``, monkeypatched for this test only.
+emulated nodes) keeps its real-time periods. The scaled model goes in through
+``DemoRobot(adapt=...)``.
 
 Measured in the VM (2 TCG vCPUs, saturated by the robot): up in about 30 s,
 the deadlock diagnosed about 23 s and recovered about 34 s after the fault; the
@@ -32,7 +31,6 @@ from typing import Any
 import psutil
 import pytest
 
-import candiag.demo.robot as demo_robot
 from candiag.demo.environment import BusChoice
 from candiag.demo.robot import FAULTS_BY_NAME, DemoRobot, wait_for
 from candiag.demo.run import RECOVER_TIMEOUT_S, START_TIMEOUT_S, Timeline, measure
@@ -53,16 +51,13 @@ def _not_ok(robot: DemoRobot) -> list[tuple[str, str, str]]:
             if o["state"] != "ok"]
 
 
-def run_scenario(bus: BusChoice, workdir: Path, scale: float, monkeypatch: Any) -> dict:
+def run_scenario(bus: BusChoice, workdir: Path, scale: float) -> dict:
     """run_demo's flow for one fault; measure()'s row plus what the test reports."""
-    if scale != 1:
-        original = demo_robot.demo_model
-        monkeypatch.setattr(demo_robot, "demo_model",
-                            lambda *args, **kw: scaled_model(original(*args, **kw), scale))
     out = io.StringIO()
     timeline = Timeline(out)
     began = time.monotonic()
-    robot = DemoRobot(bus, workdir, timeline.on_event)
+    robot = DemoRobot(bus, workdir, timeline.on_event,
+                      adapt=(lambda model: scaled_model(model, scale)) if scale != 1 else None)
     try:
         robot.start()
         if not wait_for(robot.healthy, START_TIMEOUT_S * scale, 0.1):
@@ -101,10 +96,9 @@ def _left_over() -> list[str]:
     return left
 
 
-def test_deadlocked_can_service_is_diagnosed_and_repaired(tmp_path, channel, timeout, capsys,
-                                                          monkeypatch):
+def test_deadlocked_can_service_is_diagnosed_and_repaired(tmp_path, channel, timeout, capsys):
     scale = timeout(1)
-    row = run_scenario(BusChoice("socketcan", channel, channel), tmp_path, scale, monkeypatch)
+    row = run_scenario(BusChoice("socketcan", channel, channel), tmp_path, scale)
     with capsys.disabled():
         print(f"\nrobot on {channel}: up in {row['up_s']} s (diagnoses on the way up: "
               f"{row['startup_diagnoses'] or 'none'}), settle {row['settle_s']:.2f} s, "
