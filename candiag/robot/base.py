@@ -334,6 +334,16 @@ class RobotService:
             fault = doc.get("fault") if isinstance(doc, dict) else None
             if fault not in FAULTS:
                 raise ValueError(f"unknown fault {fault!r} (known: {', '.join(FAULTS)})")
+            if fault == "deadlock":
+                # ack first: once the workers lock each other, the io lock a
+                # publish needs may be held for ever
+                if len(self._workers) < 2:
+                    raise ValueError("a deadlock needs two workers")
+                logger.warning("fault injected: service=%s fault=deadlock", self.name)
+                self._mqtt_send(self.inject_topic + "/ack",
+                                {"fault": fault, "ok": True, "pid": os.getpid()})
+                self.faults.deadlock = True
+                return
             self._apply(fault, doc)
         except (ValueError, TypeError, AttributeError) as exc:
             logger.warning("fault refused: service=%s error=%s", self.name, exc)
