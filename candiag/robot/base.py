@@ -361,10 +361,6 @@ class RobotService:
             if "code" in doc:
                 os._exit(int(doc["code"]))
             os.kill(os.getpid(), signal.SIGKILL)
-        elif fault == "deadlock":
-            if len(self._workers) < 2:
-                raise ValueError("a deadlock needs two workers")
-            f.deadlock = True
         elif fault == "hang_thread":
             name = doc.get("thread", self._workers[0].name if self._workers else None)
             if name not in {w.name for w in self._workers}:
