@@ -384,8 +384,11 @@ def write_job(results: Path, python: str, pytest_args: list[str], time_scale: fl
         "CANDIAG_TIME_SCALE": f"{time_scale:g}",
     }
     if not tmpfs_tmp:
-        (results / "tmp").mkdir()
-        env["TMPDIR"] = str(results / "tmp")
+        # /tmp stays the host's (the project or its Python lives there), so the
+        # tests' temporary files go to the guest's own tmpfs on /dev/shm: not
+        # the 9p results share, where a Unix socket (a special file) makes
+        # qemu drop the share as a "broken or compromised client"
+        env["TMPDIR"] = "/dev/shm"
     for item in extra_env:
         key, _, value = item.partition("=")
         env[key] = value
