@@ -45,7 +45,7 @@ def big_model(channel: str = "bench"):
     text = text.replace("connections:\n", "connections:\n" + "".join(
         f"  x{i}: {{type: frame, from: aux, bus: can0, cob_id: {EXTRA_IDS[i]}}}\n" for i in range(EXTRA)), 1)
     text = text.replace("services:\n", "can_nodes:\n  aux: {bus: can0}\nservices:\n", 1)
-    return parse_model(text, "robot+200")
+    return parse_model(text, "robot+200", ROBOT.parent)
 
 
 def recorded(n: int) -> list[can.Message]:
@@ -139,6 +139,7 @@ def bench_live(seconds: float, rate: float = 8500.0) -> dict:
     reader = source._thread
     assert reader is not None
     reader_cpu0 = _thread_cpu(reader.native_id)
+    ticker_cpu0 = _thread_cpu(tick_thread.native_id)
     proc0 = time.process_time()
     t0 = time.perf_counter()
     for i, msg in enumerate(frames):
@@ -150,6 +151,7 @@ def bench_live(seconds: float, rate: float = 8500.0) -> dict:
     sent_wall = time.perf_counter() - t0
     time.sleep(0.3)
     reader_cpu = _thread_cpu(reader.native_id) - reader_cpu0
+    ticker_cpu = _thread_cpu(tick_thread.native_id) - ticker_cpu0
     stop.set()
     tick_thread.join()
     proc = time.process_time() - proc0
@@ -159,6 +161,8 @@ def bench_live(seconds: float, rate: float = 8500.0) -> dict:
     return {"sent": len(frames), "received": received, "lost": len(frames) - received,
             "rate_fps": round(len(frames) / sent_wall),
             "reader_cpu_percent": round(100 * reader_cpu / sent_wall, 1) if reader_cpu >= 0 else None,
+            "ticker_cpu_percent": round(100 * ticker_cpu / sent_wall, 1) if ticker_cpu >= 0 else None,
+            "source_and_observers_cpu_percent": round(100 * (reader_cpu + ticker_cpu) / sent_wall, 1),
             "process_cpu_percent_incl_sender": round(100 * proc / sent_wall, 1)}
 
 
@@ -197,8 +201,10 @@ def main() -> int:
     print(f"live at {live['rate_fps']:,} frames/s on a virtual bus: sent {live['sent']}, received "
           f"{live['received']}, lost {live['lost']} (goal 0)  "
           f"[{'pass' if live['lost'] == 0 else 'FAIL'}]")
-    print(f"  reader thread (source + observers): {live['reader_cpu_percent']} % of one core "
-          f"(goal < 15)  [{'pass' if (live['reader_cpu_percent'] or 99) < 15 else 'FAIL'}]; "
+    both = live["source_and_observers_cpu_percent"]
+    print(f"  source + observers: {both} % of one core (goal < 15)  "
+          f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
+          f"{live['reader_cpu_percent']} %, observer ticks (100 Hz) {live['ticker_cpu_percent']} %; "
           f"whole process incl. the sender: {live['process_cpu_percent_incl_sender']} %")
     return 0
 

@@ -1,0 +1,16 @@
+"""The benchmarks keep running as the code changes (tiny sizes; the figures
+themselves are the scripts' business, not the tests')."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from .conftest import ROOT
+
+
+def test_frames_benchmark_runs():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "frames.py"), "--frames", "3000",
+                           "--live-s", "0.3", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert '"replay"' in proc.stdout and '"live"' in proc.stdout
