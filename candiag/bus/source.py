@@ -182,7 +182,7 @@ class FrameSource:
         route, clock, lock = self.router.route, self.clock, self.lock
         while not self._stop.is_set():
             try:
-                bus = self._open()
+                bus = self.bus or self._open()  # the lock only when (re)opening, not per frame
             except AdapterError as exc:
                 self.errors += 1
                 self._report("bus open failed", {"bus": self.component.id, "error": exc,

@@ -124,8 +124,8 @@ class DemoRobot:
             try:
                 self._publisher.loop_stop()
                 self._publisher.disconnect()
-            except Exception:  # noqa: BLE001 - closing down, report nothing
-                pass
+            except Exception:  # noqa: BLE001 - closing down: say so, go on
+                logger.debug("demo publisher close failed", exc_info=True)
         if self.emulator is not None and self.emulator.poll() is None:
             try:
                 self.emulator.send_signal(signal.SIGINT)
