@@ -335,3 +335,9 @@ def test_monitor_settles_only_after_no_change():
     mon.tick(0.3)  # mandatory-less heartbeat etc. stay unknown; periodic ones go violated
     assert mon.violated() == ["ext", "sync"]
     assert not mon.stable(0.6) and mon.stable(0.8)
+
+
+def test_every_observer_type_has_its_logic():
+    from candiag.observers import _LOGIC
+
+    assert set(_LOGIC) == set(ObserverType)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 from ..model.types import Model, Observer, ObserverType
 from .base import Notice, ObserverLogic, Transition
 from .busstate import BusState, ErrorFrame, decode_error_frame
@@ -16,33 +18,24 @@ __all__ = [
 ]
 
 
+_LOGIC: dict[ObserverType, Callable[[Observer], ObserverLogic]] = {
+    ObserverType.PERIODIC_EVENT: lambda spec: Periodic(spec, "event"),
+    ObserverType.PERIODIC_FRAME: lambda spec: Periodic(spec, "frame"),
+    ObserverType.CONDITIONAL_EVENT: lambda spec: Conditional(spec, "event"),
+    ObserverType.CONDITIONAL_FRAME: lambda spec: Conditional(spec, "frame"),
+    ObserverType.PERIODIC_CALL: Calls,
+    ObserverType.HEARTBEAT: Heartbeat,
+    ObserverType.EMCY: Emcy,
+    ObserverType.BUS_STATE: BusState,
+    ObserverType.ALIVE: Alive,
+    ObserverType.THREADS: Threads,
+    ObserverType.PROGRESS: Progress,
+    ObserverType.MEMORY: Memory,
+}
+
+
 def build_observer(spec: Observer) -> ObserverLogic:
-    t = spec.type
-    if t is ObserverType.PERIODIC_EVENT:
-        return Periodic(spec, "event")
-    if t is ObserverType.PERIODIC_FRAME:
-        return Periodic(spec, "frame")
-    if t is ObserverType.CONDITIONAL_EVENT:
-        return Conditional(spec, "event")
-    if t is ObserverType.CONDITIONAL_FRAME:
-        return Conditional(spec, "frame")
-    if t is ObserverType.PERIODIC_CALL:
-        return Calls(spec)
-    if t is ObserverType.HEARTBEAT:
-        return Heartbeat(spec)
-    if t is ObserverType.EMCY:
-        return Emcy(spec)
-    if t is ObserverType.BUS_STATE:
-        return BusState(spec)
-    if t is ObserverType.ALIVE:
-        return Alive(spec)
-    if t is ObserverType.THREADS:
-        return Threads(spec)
-    if t is ObserverType.PROGRESS:
-        return Progress(spec)
-    if t is ObserverType.MEMORY:
-        return Memory(spec)
-    raise ValueError(f"no logic for observer type {t}")  # pragma: no cover
+    return _LOGIC[spec.type](spec)
 
 
 def build_observers(model: Model) -> dict[str, ObserverLogic]:
