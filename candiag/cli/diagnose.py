@@ -56,10 +56,6 @@ def gather_observations(model: Model, args: argparse.Namespace) -> dict[str, Obs
                 raise ObservationError(f"failure mode of {comp}: expected crash, hang or "
                                        f"silent, got {mode!r}") from None
         obs.update({k: ObserverState(v) for k, v in simulated(model, faults).items()})
-    unknown = sorted(o for o in (*args.violated, *args.ok) if o not in model.observers)
-    if unknown:
-        raise ObservationError(f"unknown observer {', '.join(unknown)}; known observers: "
-                               f"{', '.join(sorted(model.observers))}")
     if args.rest_ok:
         obs.update({o: ObserverState.OK for o in model.observers})
     obs.update({o: ObserverState.OK for o in args.ok})
