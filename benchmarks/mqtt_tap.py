@@ -2,7 +2,9 @@
 from one local publisher.
 
     .venv/bin/python benchmarks/mqtt_tap.py [--seconds 3] [--broker mosquitto|amqtt]
-                                            [--paced 1000] [--runs events,calls,paced] [--json]
+                                            [--paced 1000] [--runs events,calls,paced,cpu]
+                                            [--cpu-rate 200] [--cpu-seconds 10]
+                                            [--coalesce 0,0.02] [--json]
 
 A broker is started on 127.0.0.1 (candiag.sources.broker: mosquitto, or
 amqtt where there is none). One paho publisher, in a process of its own,
@@ -16,6 +18,15 @@ every 100th event, records the latency from the publisher's
 clock for the whole machine). Reported per run: sent, delivered (QoS 0: a
 broker may drop under overload), delivered/s from the first send to the
 last delivery, latency p50/p99 (under saturation this is queueing).
+
+The ``cpu`` run is the robot's load: the topics the robot model's observers
+name (``models/robot.yaml``: its events and both topics of its calls, a
+request then its response), published round-robin at a steady
+``--cpu-rate`` messages/s, once per ``--coalesce`` value. After one second
+of warm-up, the tap's thread (the one thread ``start()`` adds) is measured
+for ``--cpu-seconds`` on its own CPU clock (``pthread_getcpuclockid``, the
+clock ``time.thread_time`` reads inside the thread): its CPU time over the
+wall time, in % of one core.
 """
 
 from __future__ import annotations
@@ -28,18 +39,23 @@ import statistics
 import sys
 import threading
 import time
+from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import paho.mqtt.client as paho  # noqa: E402
 from paho.mqtt.enums import CallbackAPIVersion  # noqa: E402
 
+from candiag.model import load_model  # noqa: E402
 from candiag.sources.broker import make_broker  # noqa: E402
+from candiag.sources.channel import watched_topics  # noqa: E402
 from candiag.sources.mqtt import MqttTap  # noqa: E402
 
 EVENT = "bench/event/tick"
 CALL = "bench/call/step"
 SAMPLE_EVERY = 100
+ROBOT_MODEL = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
+WARMUP_S = 1.0
 
 
 class CountingSink:
@@ -99,6 +115,86 @@ def publish(host: str, port: int, topic: str, seconds: float, burst: int, rate: 
     out.put((sent, t0, t1))
 
 
+def publish_mix(host: str, port: int, topics: list[tuple[str, bool]], seconds: float,
+                rate: float, out: "multiprocessing.Queue[tuple[int, float, float]]") -> None:
+    """The publisher process of the ``cpu`` run: ``topics`` (topic, is a
+    call message) round-robin at ``rate`` messages/s, robot-like JSON."""
+    pub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+    pub.connect(host, port)
+    pub.loop_start()
+    sent = 0
+    t0 = time.monotonic()
+    end = t0 + seconds
+    while (now := time.monotonic()) < end:
+        due = t0 + sent / rate
+        if due > now:
+            time.sleep(due - now)
+        topic, is_call = topics[sent % len(topics)]
+        doc: dict[str, object] = {"seq": sent, "t": time.monotonic(), "v": 0.25, "w": -0.1}
+        if is_call:
+            doc["id"] = f"bench-{sent // 2}"
+        pub.publish(topic, json.dumps(doc)).wait_for_publish(10)
+        sent += 1
+    t1 = time.monotonic()
+    pub.disconnect()
+    pub.loop_stop()
+    out.put((sent, t0, t1))
+
+
+def thread_cpu_s(threads: list[threading.Thread]) -> float:
+    """CPU seconds the ``threads`` have used, on their own clocks."""
+    total = 0.0
+    for thread in threads:
+        assert thread.ident is not None
+        total += time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+    return total
+
+
+def run_cpu(host: str, port: int, seconds: float, rate: float,
+            coalesce_s: float) -> dict[str, object]:
+    """The robot's topics at a steady ``rate``: the tap thread's CPU."""
+    model = load_model(ROBOT_MODEL)
+    events, calls = watched_topics(model, broker="mqtt")
+    topics = [(topic, False) for topic in events]
+    for call in calls:
+        topics += [(call + "/request", True), (call + "/response", True)]
+    sink = CountingSink()
+    before = set(threading.enumerate())
+    kwargs = {"coalesce_s": coalesce_s} if coalesce_s else {}
+    tap = MqttTap(host, port, events, calls, sink, **kwargs)
+    tap.start()
+    if not sink.up.wait(10):
+        raise SystemExit("the tap did not come up")
+    threads = [t for t in threading.enumerate() if t not in before]
+    out: multiprocessing.Queue[tuple[int, float, float]] = multiprocessing.Queue()
+    proc = multiprocessing.Process(target=publish_mix, args=(
+        host, port, topics, WARMUP_S + seconds + 0.5, rate, out))
+    proc.start()
+    time.sleep(WARMUP_S)
+    cpu0, wall0, n0 = thread_cpu_s(threads), time.monotonic(), sink.delivered
+    time.sleep(seconds)
+    cpu1, wall1, n1 = thread_cpu_s(threads), time.monotonic(), sink.delivered
+    sent, _t0, _t1 = out.get(timeout=seconds + 30)
+    proc.join()
+    deadline = time.monotonic() + 2
+    while sink.delivered < sent and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stats = tap.stats()
+    tap.stop()
+    lat = sorted(sink.latencies)
+    result: dict[str, object] = {
+        "kind": f"robot mix at {rate:g}/s" + (f", coalesce {coalesce_s:g} s" if coalesce_s else ""),
+        "sent": sent, "delivered": sink.delivered, "threads": len(threads),
+        "measured_s": round(wall1 - wall0, 3), "measured_messages": n1 - n0,
+        "cpu_percent": round((cpu1 - cpu0) / (wall1 - wall0) * 100, 3),
+        "sink_errors": stats["sink_errors"], "malformed": stats["malformed"],
+    }
+    if lat:
+        result["latency_p50_ms"] = round(statistics.median(lat) * 1e3, 2)
+        result["latency_p99_ms"] = round(lat[min(len(lat) - 1, int(len(lat) * 0.99))] * 1e3, 2)
+    return result
+
+
 def run(host: str, port: int, kind: str, seconds: float, burst: int,
         rate: float = 0.0) -> dict[str, object]:
     sink = CountingSink()
@@ -148,11 +244,17 @@ def main() -> int:
     parser.add_argument("--broker", choices=["mosquitto", "amqtt"])
     parser.add_argument("--paced", type=float, default=1000.0,
                         help="rate (messages/s) of the latency run")
-    parser.add_argument("--runs", default="events,calls,paced",
-                        help="which runs, in order (comma-separated: events, calls, paced)")
+    parser.add_argument("--runs", default="events,calls,paced,cpu",
+                        help="which runs, in order (comma-separated: events, calls, paced, cpu)")
+    parser.add_argument("--cpu-rate", type=float, default=200.0,
+                        help="rate (messages/s) of the cpu run")
+    parser.add_argument("--cpu-seconds", type=float, default=10.0,
+                        help="how long the cpu run measures")
+    parser.add_argument("--coalesce", default="0,0.02",
+                        help="the tap's coalesce_s for the cpu run (comma-separated; one run each)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    unknown = set(args.runs.split(",")) - {"events", "calls", "paced"}
+    unknown = set(args.runs.split(",")) - {"events", "calls", "paced", "cpu"}
     if unknown:
         parser.error(f"unknown runs: {', '.join(sorted(unknown))}")
     prefer = (args.broker,) if args.broker else ("mosquitto", "amqtt")
@@ -163,6 +265,10 @@ def main() -> int:
             if name == "paced":
                 results.append(run(broker.host, broker.port, "events", args.seconds,
                                    args.burst, rate=args.paced))
+            elif name == "cpu":
+                for coalesce_s in (float(c) for c in args.coalesce.split(",")):
+                    results.append(run_cpu(broker.host, broker.port, args.cpu_seconds,
+                                           args.cpu_rate, coalesce_s))
             else:
                 results.append(run(broker.host, broker.port, name, args.seconds, args.burst))
     if args.json:
@@ -172,6 +278,11 @@ def main() -> int:
     for r in results:
         latency = (f"  latency p50={r['latency_p50_ms']} ms p99={r['latency_p99_ms']} ms"
                    if "latency_p50_ms" in r else "")
+        if "cpu_percent" in r:
+            print(f"{r['kind']} sent={r['sent']} delivered={r['delivered']} "
+                  f"-> tap thread {r['cpu_percent']:.2f} % of a core "
+                  f"({r['measured_messages']} messages in {r['measured_s']} s){latency}")
+            continue
         print(f"{r['kind']:15s} sent={r['sent']} delivered={r['delivered']} "
               f"-> {r['delivered_per_s']} msg/s{latency}")
     return 0
