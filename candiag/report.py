@@ -58,7 +58,7 @@ def _bus(model: Model, cid: str, logics, router: FrameRouter | None, now: float,
     out: dict[str, Any] = {"id": cid, "interface": comp.params["interface"],
                            "channel": comp.params["channel"], "bitrate": comp.params["bitrate"],
                            "state": state.state.value if state else ObserverState.UNKNOWN.value,
-                           "detail": state.detail if state else ""}
+                           "detail": state.current_detail(now) if state else ""}
     if router is not None and elapsed:
         stats = router.stats
         out.update({

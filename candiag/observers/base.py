@@ -6,11 +6,25 @@ every call.
 Feeding methods only record; :meth:`ObserverLogic.tick` evaluates. A state
 change carries the time it really happened (a deadline that passed between
 two ticks is reported at the deadline, not at the tick).
+
+Ticks are cheap where nothing can change: an evaluation leaves in ``due``
+the earliest time at which the state could change without new input (the
+next deadline; ``inf`` where only input can change it; 0 where it must be
+looked at on every tick), and a tick before ``due`` returns at once. A feed
+that may change the state on its own account (the first event, a wrong
+DLC, a late answer, an EMCY) or bring a deadline forward sets ``due`` back;
+an ordinary feed in time only moves deadlines later, which a ``due`` from
+before still covers (the observer is evaluated early, finds nothing, and
+sets the later ``due``). ``tests/test_observer_due.py`` checks that this
+gives exactly the transitions of evaluating on every tick. The ``detail``
+shown between transitions is refreshed by :meth:`ObserverLogic.status`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+INF = float("inf")
 
 from ..model.types import Observer, ObserverState
 
@@ -48,6 +62,8 @@ class ObserverLogic:
         self.detail = "not started"
         self.started = 0.0
         self.notices: list[Notice] = []
+        #: no tick evaluates before this time (see the module's docstring)
+        self.due = 0.0
 
     def reset(self, now: float) -> None:
         """Back to ``unknown``, watching afresh from ``now``."""
@@ -55,6 +71,7 @@ class ObserverLogic:
         self.state = UNKNOWN
         self.since = now
         self.detail = "started"
+        self.due = 0.0
         self._reset(now)
 
     def _reset(self, now: float) -> None:
@@ -65,6 +82,9 @@ class ObserverLogic:
         raise NotImplementedError
 
     def tick(self, now: float) -> Transition | None:
+        if now < self.due:
+            return None
+        self.due = 0.0  # evaluate() sets the next one where it knows it
         state, detail, at = self.evaluate(now)
         if state is self.state:
             self.detail = detail
@@ -77,10 +97,18 @@ class ObserverLogic:
         notices, self.notices = self.notices, []
         return notices
 
+    def current_detail(self, now: float) -> str:
+        """The detail at ``now`` (ticks skipped while nothing could change
+        leave ``detail`` as it was at the last evaluation)."""
+        due = self.due
+        state, detail, _ = self.evaluate(now)
+        self.due = due  # a look, not a tick: the next tick still evaluates when due
+        return detail if state is self.state else self.detail
+
     def status(self, now: float) -> dict:
         """What the health report shows of this observer."""
         return {"id": self.id, "type": self.spec.type.value, "state": self.state.value,
-                "since_s": round(now - self.since, 3), "detail": self.detail}
+                "since_s": round(now - self.since, 3), "detail": self.current_detail(now)}
 
 
 def ms(seconds: float) -> str:

@@ -14,7 +14,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from ..model.types import Observer, ObserverState
-from .base import OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
 
 # error classes (CAN id of an error frame)
 CAN_ERR_TX_TIMEOUT = 0x001
@@ -97,12 +97,14 @@ class BusState(ObserverLogic):
         self.down_since: float | None = None  # the interface is down (ENETDOWN)
 
     def frame(self, now: float) -> None:
+        self.due = 0.0
         self.last_frame = now
         if self.bus_off_at is not None and now > self.bus_off_at:
             self.bus_off_at = None  # frames flow again: the controller recovered
 
     def error_frame(self, now: float, err: ErrorFrame) -> None:
         self.error_frames += 1
+        self.due = 0.0
         for name in err.classes:
             self.by_class[name] = self.by_class.get(name, 0) + 1
         self.errors.append(now)
@@ -121,6 +123,7 @@ class BusState(ObserverLogic):
     def interface_down(self, now: float, down: bool) -> None:
         """The frame source reports the interface down (ENETDOWN) or up."""
         self.down_since = now if down else None
+        self.due = 0.0
 
     def rate(self, now: float) -> float:
         errors = self.errors
@@ -129,9 +132,13 @@ class BusState(ObserverLogic):
         return len(errors) / self.WINDOW_S
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        # The frame router sets last_frame itself, without a call: wherever
+        # a frame could change the state, every tick looks (due 0).
         if self.down_since is not None:
+            self.due = INF  # until the source says it is up
             return VIOLATED, "interface down", self.down_since
         if self.bus_off_at is not None:
+            self.due = INF  # until a frame (frame()) or a restart error frame
             return VIOLATED, "bus-off", self.bus_off_at
         rate = self.rate(now)
         if rate > self.max_rate:
@@ -150,5 +157,7 @@ class BusState(ObserverLogic):
                 return VIOLATED, f"bus silent for {ms(now - last)}", last + self.silent
         elif self.last_frame is None and not self.error_frames:
             return UNKNOWN, "waiting for frames", now
+        if not self.errors and self.passive_at is None:  # errors age out: look every tick
+            self.due = INF if self.silent is None else self.last_frame + self.silent  # type: ignore[operator]
         detail = "error-warning" if self.warning else "error-active"
         return OK, f"{detail}, {rate:.0f} error frames/s", now

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..model.types import NMTState, Observer, ObserverState
-from .base import OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
+from .base import INF, OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
 
 
 class Heartbeat(ObserverLogic):
@@ -52,13 +52,18 @@ class Heartbeat(ObserverLogic):
                                                          "without being asked"))
         self.last = now
         self.nmt = state
+        if self.state is not OK or state not in self.expected:
+            self.due = 0.0
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         last = self.last
+        self.due = INF  # violations end only with a heartbeat
         if last is None:
             deadline = self.started + self.consumer
             if self.mandatory and now >= deadline:
                 return VIOLATED, f"no heartbeat within {ms(self.consumer)}", deadline
+            if self.mandatory:
+                self.due = deadline
             return UNKNOWN, "waiting for the first heartbeat", now
         if now - last > self.consumer:
             return VIOLATED, f"heartbeat lost: none for {ms(now - last)} (consumer time " \
@@ -67,6 +72,7 @@ class Heartbeat(ObserverLogic):
         if self.nmt not in self.expected:
             wanted = ", ".join(sorted(s.value for s in self.expected))
             return VIOLATED, f"NMT state {self.nmt.value}, expected {wanted}", last
+        self.due = last + self.consumer
         return OK, f"{self.nmt.value}, last {ms(now - last)} ago", last
 
 
@@ -135,6 +141,7 @@ class Emcy(ObserverLogic):
             if emcy is None:
                 return
         self.count += 1
+        self.due = 0.0
         self.history = (self.history + [(now, emcy)])[-20:]
         if emcy.code == 0:
             self.active = None
@@ -143,6 +150,7 @@ class Emcy(ObserverLogic):
             self.notices.append(Notice(self.id, now, emcy.text))
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        self.due = INF  # only an EMCY changes it
         if self.active is not None:
             return VIOLATED, self.active.text, self.active_since
         return OK, "no emergency", now

@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..model.types import Observer, ObserverState
-from .base import OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,9 @@ class ProcessSample:
 
 
 class ProcessObserver(ObserverLogic):
+    #: every sample may change the state (a bound on its values)
+    judges_samples = False
+
     def __init__(self, spec: Observer) -> None:
         super().__init__(spec)
         self._reset(0.0)
@@ -38,8 +41,11 @@ class ProcessObserver(ObserverLogic):
         if sample is None or not sample.alive or sample.zombie:
             if self.missing_since is None:
                 self.missing_since = now
+                self.due = 0.0
         else:
             self.missing_since = None
+        if self.state is not OK or self.judges_samples:
+            self.due = 0.0
         self._feed(now, sample)
         self.sample, self.sampled_at = sample, now
 
@@ -47,6 +53,7 @@ class ProcessObserver(ObserverLogic):
         pass
 
     def _gone(self) -> tuple[ObserverState, str, float] | None:
+        self.due = INF  # samples (input) change it; Progress sets its deadline
         if self.sampled_at is None:
             return UNKNOWN, "not sampled yet", self.started
         if self.missing_since is not None:
@@ -67,6 +74,8 @@ class Alive(ProcessObserver):
 
 class _Bound(ProcessObserver):
     """A sampled quantity must stay on one side of a bound."""
+
+    judges_samples = True
 
     def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
         raise NotImplementedError
@@ -122,6 +131,7 @@ class Progress(ProcessObserver):
         if stalled > self.within:
             return VIOLATED, f"no CPU progress for {ms(stalled)} (max {ms(self.within)})", \
                 self.progress_at + self.within
+        self.due = self.progress_at + self.within
         return OK, f"CPU {self.cpu:.2f} s", now
 
 

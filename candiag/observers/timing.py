@@ -8,7 +8,7 @@ from collections import OrderedDict
 from typing import Hashable
 
 from ..model.types import Observer, ObserverState
-from .base import OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
 
 #: weight of the newest gap in the babbling detector's moving average
 _EWMA = 0.3
@@ -68,18 +68,27 @@ class Periodic(ObserverLogic):
             if dlc != self.dlc:
                 self.bad_dlc = dlc
                 self.bad_dlc_count += 1
-            else:
+                self.due = 0.0
+            elif self.bad_dlc is not None:
                 self.bad_dlc = None
+                self.due = 0.0
+        if self.state is not OK or (self.ewma is not None and self.ewma < self.min_gap):  # type: ignore[operator]
+            self.due = 0.0
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         last = self.last
         if last is None:
             deadline = self.started + self.max_gap
             if now >= deadline:
+                self.due = INF  # until the first one comes
                 return VIOLATED, f"no {self.what} within {ms(self.max_gap)}", deadline
+            self.due = deadline
             return UNKNOWN, f"waiting for the first {self.what}", now
         if now - last > self.max_gap:
+            self.due = INF
             return VIOLATED, f"no {self.what} for {ms(now - last)} (max {ms(self.max_gap)})", last + self.max_gap
+        # babbling and a wrong DLC end only with input (which resets due)
+        self.due = last + self.max_gap
         if self.min_gap is not None and self.ewma is not None and self.count >= 4 \
                 and self.ewma < self.min_gap:
             return VIOLATED, f"babbling: gaps of {ms(self.ewma)} (min {ms(self.min_gap)})", last
@@ -131,6 +140,7 @@ class Conditional(ObserverLogic):
         return 3 * self.trigger_gap + self.within
 
     def trigger(self, now: float, key: Hashable = None) -> None:
+        self.due = 0.0  # a new deadline, and the staleness bound moves
         last = self.last_trigger
         if last is not None and now > last:
             gap = now - last
@@ -143,6 +153,7 @@ class Conditional(ObserverLogic):
                 self.pending.popitem(last=False)
 
     def respond(self, now: float, key: Hashable = None) -> None:
+        self.due = 0.0
         if key is None:
             if not self.pending:
                 return
@@ -159,17 +170,23 @@ class Conditional(ObserverLogic):
         self.last_answer = now
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        # from here on only input changes the state, but for the deadlines
+        # of a pending trigger and of staleness
+        self.due = INF
         if self.pending:
             first = next(iter(self.pending.values()))
             if now - first > self.within:
                 return (VIOLATED, f"no {self.what} within {ms(self.within)} after {self.after}",
                         first + self.within)
+            self.due = first + self.within
         if self.late is not None:
             return VIOLATED, f"{self.what} {ms(self.late)} after {self.after} (max {ms(self.within)})", \
                 self.last_answer or now
-        if self.last_trigger is not None and now - self.last_trigger > self.stale:
-            return UNKNOWN, f"no {self.after} for {ms(now - self.last_trigger)}", \
-                self.last_trigger + self.stale
+        if self.last_trigger is not None:
+            stale_at = self.last_trigger + self.stale
+            if now - self.last_trigger > self.stale:
+                return UNKNOWN, f"no {self.after} for {ms(now - self.last_trigger)}", stale_at
+            self.due = min(self.due, stale_at)
         if self.answered:
             return OK, f"{self.answered} answered in time", self.last_answer or now
         return UNKNOWN, f"waiting for {self.after}", now
@@ -198,7 +215,11 @@ class Calls(ObserverLogic):
     def request(self, now: float, corr_id: Hashable) -> None:
         self.last_request = now
         self.requests += 1
+        if self.state is not OK:
+            self.due = 0.0
         if self.answer_within is not None:
+            if now + self.answer_within < self.due:
+                self.due = now + self.answer_within
             self.pending[corr_id] = now
             if len(self.pending) > MAX_PENDING:
                 self.pending.popitem(last=False)
@@ -211,13 +232,17 @@ class Calls(ObserverLogic):
         latency = now - sent
         self.late = latency if self.answer_within is not None and latency > self.answer_within else None
         self.last_answer = now
+        if self.late is not None or self.state is not OK:
+            self.due = 0.0
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         last = self.last_request
+        self.due = INF  # violations end only with input
         if last is None:
             deadline = self.started + self.max_gap
             if now >= deadline:
                 return VIOLATED, f"no call within {ms(self.max_gap)}", deadline
+            self.due = deadline
             return UNKNOWN, "waiting for the first call", now
         if now - last > self.max_gap:
             return VIOLATED, f"no call for {ms(now - last)} (max {ms(self.max_gap)})", last + self.max_gap
@@ -226,7 +251,9 @@ class Calls(ObserverLogic):
                 first = next(iter(self.pending.values()))
                 if now - first > self.answer_within:
                     return VIOLATED, f"call unanswered after {ms(now - first)}", first + self.answer_within
+                self.due = first + self.answer_within
             if self.late is not None:
                 return VIOLATED, f"call answered after {ms(self.late)} (max {ms(self.answer_within)})", \
                     self.last_answer or now
+        self.due = min(self.due, last + self.max_gap)
         return OK, f"last call {ms(now - last)} ago", last

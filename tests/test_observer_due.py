@@ -1,0 +1,150 @@
+"""Ticks skipped until an observer's ``due`` give exactly the transitions of
+evaluating every observer on every tick (candiag/observers/base.py).
+
+Two copies of the robot model's observers get the same random input (in
+time, late, missing, babbling, wrong DLC, NMT changes, EMCY, error frames,
+dead and stalled processes) and the same ticks; the reference copy is made
+to evaluate on every tick. Any feed that forgets to bring ``due`` back, or
+an evaluation that sets it too late, shows as a missing or late transition.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+
+from candiag.model.loader import load_model
+from candiag.observers import (Alive, BusState, Calls, Conditional, Emcy, Heartbeat, Periodic,
+                               ProcessSample, build_observers)
+from candiag.observers.busstate import decode_error_frame
+from candiag.observers.process import Progress, Threads
+
+ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
+
+HEARTBEAT_CODES = (0x05, 0x05, 0x05, 0x05, 0x7F, 0x04, 0x00)
+ERROR_IDS = (0x004, 0x040, 0x100, 0x008, 0x080)
+
+
+def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
+    """One random input for each observer that takes input at this step;
+    the same ``rng`` state feeds both copies (called with a fresh Random
+    of the same seed for each)."""
+    for logic in logics:
+        r = rng.random()
+        if isinstance(logic, Periodic):
+            if r < 0.45:
+                logic.feed(now, 8 if rng.random() < 0.95 else 3)
+        elif isinstance(logic, Conditional):
+            key = rng.randrange(3)
+            if r < 0.3:
+                logic.trigger(now, key)
+            elif r < 0.6:
+                logic.respond(now, key if rng.random() < 0.5 else None)
+        elif isinstance(logic, Calls):
+            corr = rng.randrange(4)
+            if r < 0.3:
+                logic.request(now, corr)
+            elif r < 0.55:
+                logic.response(now, corr)
+        elif isinstance(logic, Heartbeat):
+            if r < 0.3:
+                logic.feed(now, bytes([rng.choice(HEARTBEAT_CODES)]))
+            elif r < 0.31:
+                logic.feed(now, b"")  # malformed
+        elif isinstance(logic, Emcy):
+            if r < 0.02:
+                code = rng.choice((0x0000, 0x8130, 0x2310))
+                logic.feed(now, code.to_bytes(2, "little") + bytes([1, 0, 0, 0, 0, 0]))
+        elif isinstance(logic, BusState):
+            if r < 0.6:
+                logic.last_frame = now  # the router's own write
+                if logic.bus_off_at is not None:
+                    logic.frame(now)
+            elif r < 0.64:
+                can_id = rng.choice(ERROR_IDS)
+                data = bytes([0, rng.choice((0x04, 0x10, 0x40, 0x00)), 0, 0, 0, 0, 0, 0])
+                logic.error_frame(now, decode_error_frame(can_id, data))
+            elif r < 0.65:
+                logic.interface_down(now, rng.random() < 0.5)
+        elif isinstance(logic, (Alive, Threads, Progress)) or hasattr(logic, "sampled_at"):
+            if step % 4 == 0:  # the agent samples at a quarter of the tick rate
+                if r < 0.05:
+                    sample = None
+                else:
+                    pid = 100 if rng.random() < 0.97 else 200
+                    cpu = step * 0.001 if rng.random() < 0.8 else 0.0
+                    sample = ProcessSample(pid=pid, alive=rng.random() < 0.98,
+                                           zombie=rng.random() < 0.01,
+                                           threads=rng.choice((1, 2, 3, 3, 3)), cpu_s=cpu,
+                                           rss_mb=rng.choice((10.0, 50.0, 500.0)))
+                logic.feed(now, sample)
+
+
+def _run(seed: int, reference: bool, steps: int = 1500) -> tuple[list, int]:
+    model = load_model(ROBOT)
+    logics = list(build_observers(model).values())
+    for logic in logics:
+        logic.reset(0.0)
+    rng = random.Random(seed)
+    now, transitions, evaluations = 0.0, [], 0
+    for step in range(steps):
+        # sometimes long quiet spells, so that deadlines pass between ticks
+        now += rng.choice((0.001, 0.005, 0.01, 0.025, 0.025, 0.05, 0.2)) if rng.random() < 0.97 \
+            else rng.uniform(0.3, 1.5)
+        _feed(rng, logics, now, step)
+        tick_at = now + rng.choice((0.0, 0.003, 0.02))
+        for logic in logics:
+            if reference:
+                logic.due = 0.0
+            elif tick_at >= logic.due:
+                evaluations += 1
+            change = logic.tick(tick_at)
+            if change is not None:
+                transitions.append(change)
+        now = tick_at
+    return transitions, evaluations
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_due_skipping_gives_the_transitions_of_full_evaluation(seed: int) -> None:
+    expected, _ = _run(seed, reference=True)
+    got, _ = _run(seed, reference=False)
+    assert len(expected) > 20  # the input really makes the observers change
+    assert got == expected
+
+
+def test_due_skipping_skips_most_evaluations_of_a_healthy_robot() -> None:
+    """Observers fed in time are looked at only near their deadlines."""
+    model = load_model(ROBOT)
+    logics = build_observers(model)
+    periodic = [l for l in logics.values() if isinstance(l, Periodic)]
+    for logic in periodic:
+        logic.reset(0.0)
+    evaluations = 0
+    now = 0.0
+    for step in range(400):  # 10 s at 40 ticks/s, an event every 50 ms
+        now = step * 0.025
+        if step % 2 == 0:
+            for logic in periodic:
+                logic.feed(now, logic.dlc)
+        for logic in periodic:
+            if now >= logic.due:
+                evaluations += 1
+            logic.tick(now)
+    assert all(l.state.value == "ok" for l in periodic)
+    # every tick would be 400 per observer; in time, far fewer
+    assert evaluations < 0.4 * 400 * len(periodic)
+
+
+def test_status_shows_the_detail_of_now_between_evaluations() -> None:
+    model = load_model(ROBOT)
+    logic = next(l for l in build_observers(model).values() if isinstance(l, Periodic))
+    logic.reset(0.0)
+    logic.feed(0.01, logic.dlc)
+    logic.tick(0.02)
+    assert logic.state.value == "ok"
+    assert logic.tick(0.03) is None  # skipped: not due
+    assert logic.status(0.05)["detail"] == "last 40 ms ago"
+    assert logic.tick(0.04) is None  # a look at the status does not move due on
