@@ -27,15 +27,19 @@ from .control import ControlServer
 from .core import AgentCore, Decision
 from .eventlog import EventLog, repair_history
 from .sdnotify import SdNotify
-from .wiring import ObserverSink, feed_samples, process_observers
+from .wiring import ObserverSink, fed_by, feed_samples, process_observers
 
 logger = logging.getLogger(__name__)
 
 
 class Agent:
+    #: how long a flush waits for the readers at most
+    FLUSH_WAIT_S = 0.005
+
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
                  verify_s: float | None = None, tick_s: float = 0.025, sample_s: float = 0.1,
+                 coalesce_s: float = 0.02,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -45,6 +49,8 @@ class Agent:
         self.model = model
         self.clock = clock
         self.tick_s, self.sample_s = tick_s, sample_s
+        #: the readers sleep this long between batches (FrameSource, MqttTap)
+        self.coalesce_s = coalesce_s
         self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
         self.lock = threading.Lock()
         self.log = EventLog(event_log)
@@ -56,7 +62,8 @@ class Agent:
         self.core = AgentCore(model, self.monitor, self.emit, verify_s=verify_s, dry_run=dry_run,
                               history=history)
         self.routers = routers_for(model, self.logics)
-        self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit)
+        self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit,
+                                         coalesce_s=coalesce_s)
                         for bus, router in self.routers.items()}
         self.sinks: dict[str, ObserverSink] = {}
         self.taps: dict[str, Any] = {}
@@ -106,6 +113,11 @@ class Agent:
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
+        self.monitor.set_horizons(
+            [(_horizon(source), fed_by(self.model, bus))
+             for bus, source in self.sources.items()]
+            + [(_horizon(tap), fed_by(self.model, cid)) for cid, tap in self.taps.items()
+               if hasattr(type(tap), "horizon")])
 
     def start(self) -> None:
         if self.control is not None:
@@ -174,6 +186,9 @@ class Agent:
                 if now >= next_sample:
                     self._sample(now)
                     next_sample = now + self.sample_s
+                if self.monitor.settled_by_clock(now) and not self.monitor.stable(now) \
+                        and self.monitor.violated():
+                    now = self._flush(now)
                 with self.lock:
                     decision = self.core.tick(now)
                 if decision is not None:
@@ -192,6 +207,19 @@ class Agent:
                 self._stop.wait(wait)
         finally:
             self.close()
+
+    def _flush(self, now: float) -> float:
+        """A diagnosis is due but a reader sleeps between batches: wake the
+        readers and give them a few ms to deliver up to now."""
+        for reader in [*self.sources.values(), *self.taps.values()]:
+            flush = getattr(reader, "flush", None)
+            if flush is not None:
+                flush()
+        until = now + self.FLUSH_WAIT_S
+        while not self.monitor.stable(now) and now < until:
+            time.sleep(0.0005)
+            now = self.clock()
+        return now
 
     def _sample(self, now: float) -> None:
         try:
@@ -314,6 +342,10 @@ class Agent:
         if cmd == "status":
             return self.report()
         return {"error": f"unknown command {cmd!r}; known: ping, status"}
+
+
+def _horizon(source: Any) -> Callable[[], float]:
+    return lambda: source.horizon
 
 
 def _short(value: Any) -> str:

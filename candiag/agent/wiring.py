@@ -81,6 +81,23 @@ class ObserverSink:
         self.malformed += 1
 
 
+def fed_by(model: Model, source: str) -> list[str]:
+    """The observers that a bus's or a broker's reader feeds: those of the
+    connections it carries, a bus's own bus-state observer and the EMCY
+    observers of its nodes."""
+    out = []
+    for oid, spec in model.observers.items():
+        if spec.connection is not None:
+            if model.connections[spec.connection].via == source:
+                out.append(oid)
+        elif spec.type is ObserverType.BUS_STATE and spec.component == source:
+            out.append(oid)
+        elif spec.type is ObserverType.EMCY and spec.component is not None and \
+                model.components[spec.component].params.get("bus") == source:
+            out.append(oid)
+    return out
+
+
 def process_observers(model: Model, logics: Mapping[str, ObserverLogic]) -> dict[str, list[ProcessObserver]]:
     """Process observers by the service they watch."""
     out: dict[str, list[ProcessObserver]] = {}

@@ -11,8 +11,22 @@ It never dies and never busy-loops because of the bus:
 - A reader thread that dies anyway is noticed by :meth:`FrameSource.check`
   (the agent calls it every tick), reported and restarted.
 
-Observers get the monotonic arrival time; the interface's own timestamp is
-kept on the message for logs.
+Observers get the monotonic arrival time. Where the interface stamps frames
+with the wall clock at reception (socketcan and udp_multicast: the kernel's
+SO_TIMESTAMP; virtual: the sender's time), that stamp gives the arrival, as
+the age of the frame at reading subtracted from the monotonic read time; a
+stamp that is not the wall clock (some adapters count from their own start)
+or older than :data:`MAX_AGE_S` falls back to the read time. A reader that
+was held up therefore does not see a burst of frames as babbling.
+
+With ``coalesce_s`` the reader drains every frame waiting, routes the batch
+under one lock, then sleeps ``coalesce_s`` before it waits again: at a few
+hundred frames per second one wake-up carries several frames, which is most
+of the saving (a wake-up, a lock, a select per frame). A batch of
+:data:`MAX_BATCH` frames means the bus is busy: no sleep then. While frames
+wait, :attr:`FrameSource.horizon` says up to when everything has been
+routed; the agent evaluates this bus's observers there, not at ``now``, so a
+frame that arrived but is not read yet never looks missing.
 """
 
 from __future__ import annotations
@@ -32,6 +46,11 @@ from ..observers.frames import FrameRouter
 logger = logging.getLogger(__name__)
 
 BusFactory = Callable[..., can.BusABC]
+
+#: frames read in one go at most before they are routed
+MAX_BATCH = 256
+#: a wall-clock frame stamp older than this (or in the future) is not trusted
+MAX_AGE_S = 0.5
 
 
 def bus_kwargs(component: Component, can_filters: list[dict] | None = None) -> dict[str, Any]:
@@ -83,8 +102,12 @@ class FrameSource:
 
     def __init__(self, model: Model, bus_id: str, router: FrameRouter, lock: threading.Lock,
                  clock: Callable[[], float] = time.monotonic, factory: BusFactory = can.Bus,
-                 on_report: Callable[[str, dict], None] | None = None) -> None:
+                 on_report: Callable[[str, dict], None] | None = None,
+                 coalesce_s: float = 0.0) -> None:
+        if not 0.0 <= coalesce_s < 1.0:
+            raise AdapterError(f"bad coalesce_s {coalesce_s!r}: expected 0 <= seconds < 1")
         self.model = model
+        self.coalesce_s = coalesce_s
         self.component = model.components[bus_id]
         self.router = router
         self.lock = lock
@@ -98,8 +121,18 @@ class FrameSource:
         self.restarts = 0
         self.errors = 0
         self._stop = threading.Event()
+        self._wake = threading.Event()  # ends a sleep between batches (flush, stop)
         self._thread: threading.Thread | None = None
         self._bus_lock = threading.Lock()
+        self._horizon: float | None = None  # None: nothing waits to be routed
+
+    @property
+    def horizon(self) -> float:
+        """The time (of ``clock``) up to which every frame that reached the
+        bus has been routed: ``clock()`` while the reader waits for frames,
+        the start of its last drain while it sleeps between batches."""
+        h = self._horizon
+        return self.clock() if h is None else h
 
     # -- lifecycle ---------------------------------------------------------
     def start(self) -> None:
@@ -110,10 +143,17 @@ class FrameSource:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         self._close()
+
+    def flush(self) -> None:
+        """Read what waits now instead of at the end of the sleep between
+        batches (the agent, when a diagnosis is due: it needs every
+        observer's input up to that moment)."""
+        self._wake.set()
 
     def check(self) -> bool:
         """Restart a reader thread that died; True if it was alive."""
@@ -179,7 +219,8 @@ class FrameSource:
 
     def _run(self) -> None:
         backoff = self.BACKOFF_MIN_S
-        route, clock, lock = self.router.route, self.clock, self.lock
+        route, clock, lock, wall = self.router.route, self.clock, self.lock, time.time
+        coalesce = self.coalesce_s
         while not self._stop.is_set():
             try:
                 bus = self.bus or self._open()  # the lock only when (re)opening, not per frame
@@ -190,9 +231,28 @@ class FrameSource:
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.BACKOFF_MAX_S)
                 continue
+            batch: list[tuple[float, can.Message]] = []
+            drained_at: float | None = None
             try:
-                msg = bus.recv(timeout=self.POLL_S)
+                # after a sleep, what came meanwhile first: until it is routed
+                # the horizon stays where the last drain ended
+                msg = bus.recv(timeout=0.0) if coalesce else None
+                if msg is None:
+                    self._horizon = None  # waiting: everything so far is routed
+                    msg = bus.recv(timeout=self.POLL_S)
+                    if msg is not None:
+                        self._horizon = clock()  # held there until this frame is routed
+                while msg is not None:
+                    now = clock()
+                    age = wall() - msg.timestamp
+                    batch.append((now - age if 0.0 <= age < MAX_AGE_S else now, msg))
+                    if not coalesce or len(batch) >= MAX_BATCH:
+                        break
+                    drained_at = clock()  # what arrives from here on is not read yet
+                    msg = bus.recv(timeout=0.0)
             except (can.CanError, OSError, ValueError) as exc:
+                self._deliver(batch)
+                self._horizon = None  # nothing more will be read from this bus for now
                 self.errors += 1
                 if getattr(exc, "error_code", None) == errno.ENETDOWN:
                     self._set_down(True)  # the socket stays bound: poll slowly until it is up
@@ -205,12 +265,31 @@ class FrameSource:
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.BACKOFF_MAX_S)
                 continue
-            if msg is None:
+            if not batch:
                 if self.down and self.interface_up() is True:
                     self._set_down(False)
                 continue
             backoff = self.BACKOFF_MIN_S
             if self.down:
                 self._set_down(False)
-            with lock:
-                route(clock(), msg)
+            if len(batch) == 1:
+                with lock:
+                    route(*batch[0])
+            else:
+                self._deliver(batch)
+            if not coalesce:
+                self._horizon = None
+            elif len(batch) >= MAX_BATCH:  # more wait: read on at once
+                self._horizon = batch[-1][0]
+            else:
+                self._horizon = drained_at  # held there while frames may wait unread
+                self._wake.wait(coalesce)
+                self._wake.clear()
+
+    def _deliver(self, batch: list[tuple[float, can.Message]]) -> None:
+        if not batch:
+            return
+        route = self.router.route
+        with self.lock:
+            for at, msg in batch:
+                route(at, msg)
