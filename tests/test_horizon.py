@@ -1,0 +1,150 @@
+"""Readers that sleep between batches: frames keep their real arrival times,
+the source says up to when it has delivered (its horizon), the monitor
+evaluates and settles there, and a flush ends the sleep."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+from candiag.bus.source import FrameSource
+from candiag.model.types import ObserverState
+from candiag.monitor import MAX_LAG_S, Monitor
+from candiag.observers.frames import routers_for
+
+SYNC = 0x080
+
+
+def wait_until(predicate, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.002)
+    return predicate()
+
+
+@pytest.fixture
+def virtual(robot):
+    """A FrameSource on a virtual channel of its own, a sender on it, the
+    robot's observers."""
+    channel = f"horizon-{uuid.uuid4().hex[:8]}"
+    monitor = Monitor(robot)
+    router = routers_for(robot, monitor.logics)["can0"]
+    monitor.reset(time.monotonic())
+    lock = threading.Lock()
+    sender = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    sources = []
+
+    def make(coalesce_s: float) -> FrameSource:
+        source = FrameSource(robot, "can0", router, lock, coalesce_s=coalesce_s,
+                             factory=lambda **kw: can.Bus(**{**kw, "channel": channel}))
+        sources.append(source)
+        source.start()
+        assert wait_until(lambda: source.bus is not None)
+        return source
+
+    yield make, sender, monitor, router
+    for source in sources:
+        source.stop()
+    sender.shutdown()
+
+
+def _sync() -> can.Message:
+    return can.Message(arbitration_id=SYNC, data=b"", is_extended_id=False)
+
+
+def test_a_batch_keeps_the_gaps_the_frames_arrived_with(virtual) -> None:
+    """Eight SYNCs 10 ms apart, all read in one batch after the reader's
+    sleep: stamped with the read time they would be 0 ms apart, babbling
+    (min gap 5 ms); with their own stamps they are what they were."""
+    make, sender, monitor, router = virtual
+    source = make(coalesce_s=0.3)
+    sender.send(_sync())
+    assert wait_until(lambda: router.stats.frames == 1)  # the reader now sleeps 0.3 s
+    time.sleep(0.02)
+    for _ in range(8):
+        sender.send(_sync())
+        time.sleep(0.01)
+    assert router.stats.frames == 1  # all eight wait for the next batch
+    assert wait_until(lambda: router.stats.frames == 9, timeout=1.0)
+    sync = monitor.logics["sync"]
+    assert sync.gap_min >= 0.007  # not the 0 ms of a batch read at once
+    assert sync.ewma is not None and sync.ewma > sync.min_gap
+    state, detail, _ = sync.evaluate(sync.last + 0.001)  # just after the last one
+    assert state is ObserverState.OK, detail
+
+
+def test_the_horizon_holds_while_frames_wait_and_a_flush_reads_them(virtual) -> None:
+    make, sender, monitor, router = virtual
+    source = make(coalesce_s=0.5)
+    sender.send(_sync())
+    assert wait_until(lambda: router.stats.frames == 1)
+    held = source.horizon
+    time.sleep(0.05)
+    sent_at = time.monotonic()
+    sender.send(_sync())
+    time.sleep(0.02)
+    assert router.stats.frames == 1
+    assert source.horizon == held < sent_at  # the unread frame is after the horizon
+    source.flush()
+    assert wait_until(lambda: router.stats.frames == 2, timeout=0.1)  # not the 0.5 s sleep
+    assert wait_until(lambda: source.horizon >= sent_at, timeout=0.1)
+
+
+def test_without_coalescing_the_horizon_is_now(virtual) -> None:
+    make, sender, monitor, router = virtual
+    source = make(coalesce_s=0.0)
+    sender.send(_sync())
+    assert wait_until(lambda: router.stats.frames == 1)
+    before = time.monotonic()
+    assert source.horizon >= before
+
+
+def test_a_bad_coalesce_time_is_refused(robot) -> None:
+    monitor = Monitor(robot)
+    router = routers_for(robot, monitor.logics)["can0"]
+    with pytest.raises(Exception, match="coalesce_s"):
+        FrameSource(robot, "can0", router, threading.Lock(), coalesce_s=-0.1)
+
+
+# -- the monitor at the horizon (a fake clock) ----------------------------------------
+def test_observers_are_evaluated_at_their_sources_horizon(robot) -> None:
+    monitor = Monitor(robot)
+    monitor.reset(0.0)
+    sync = monitor.logics["sync"]
+    horizon = [0.0]
+    monitor.set_horizons([(lambda: horizon[0], ["sync"])])
+    for i in range(10):
+        sync.feed(i * 0.02)
+    horizon[0] = 0.18
+    monitor.tick(0.2)
+    assert sync.state is ObserverState.OK
+    # the SYNCs stop at 0.18; max gap 60 ms: overdue at 0.24 by the clock,
+    # but the source has delivered only up to 0.2: nothing missing yet
+    horizon[0] = 0.2
+    assert [c for c in monitor.tick(0.3) if c.observer == "sync"] == []
+    assert sync.state is ObserverState.OK
+    horizon[0] = 0.3
+    (change,) = [c for c in monitor.tick(0.3) if c.observer == "sync"]
+    assert change.state is ObserverState.VIOLATED and change.at == pytest.approx(0.24)
+    assert "sync" in monitor.violated()
+
+
+def test_settling_waits_for_the_horizon_and_a_hung_source_is_capped(robot) -> None:
+    monitor = Monitor(robot, settle_s=0.5)
+    monitor.reset(0.0)
+    horizon = [0.0]
+    monitor.set_horizons([(lambda: horizon[0], ["sync"])])
+    monitor.last_change = 1.0
+    horizon[0] = 1.4
+    assert monitor.settled_by_clock(1.6) and not monitor.stable(1.6)
+    horizon[0] = 1.55
+    assert monitor.stable(1.6)
+    horizon[0] = 0.0  # a reader that hangs holds its observers at most MAX_LAG_S
+    assert monitor.horizon(5.0) == pytest.approx(5.0 - MAX_LAG_S)
+    assert monitor.stable(5.0)
