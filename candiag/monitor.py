@@ -22,6 +22,7 @@ class Monitor:
         self.last_change = 0.0
         self.suspended = False
         self._at_now: list[ObserverLogic] = list(self.logics.values())
+        self._noisy = [l for l in self.logics.values() if l.makes_notices]
         self._violated = {oid for oid, l in self.logics.items() if l.state is ObserverState.VIOLATED}
         self._by_horizon: list[tuple[Callable[[], float], list[ObserverLogic]]] | None = None
 
@@ -76,7 +77,7 @@ class Monitor:
 
     def notices(self) -> list[Notice]:
         out: list[Notice] = []
-        for logic in self.logics.values():  # a list per observer, mostly empty
+        for logic in self._noisy:
             if logic.notices:
                 out.extend(logic.take_notices())
         return sorted(out, key=lambda n: n.at)

@@ -148,3 +148,15 @@ def test_settling_waits_for_the_horizon_and_a_hung_source_is_capped(robot) -> No
     horizon[0] = 0.0  # a reader that hangs holds its observers at most MAX_LAG_S
     assert monitor.horizon(5.0) == pytest.approx(5.0 - MAX_LAG_S)
     assert monitor.stable(5.0)
+
+
+def test_the_monitor_collects_the_notices_of_heartbeat_and_emcy_observers(robot) -> None:
+    monitor = Monitor(robot)
+    monitor.reset(0.0)
+    monitor.logics["drive_heartbeat"].feed(0.1, bytes([0x05]))
+    monitor.logics["drive_heartbeat"].feed(0.2, bytes([0x00]))  # a boot-up nobody asked for
+    monitor.logics["sonar_emcy"].feed(0.3, bytes([0x10, 0x81, 0x11, 0, 0, 0, 0, 0]))
+    notices = monitor.notices()
+    assert [(n.observer, n.at) for n in notices] == [("drive_heartbeat", 0.2), ("sonar_emcy", 0.3)]
+    assert notices[0].what.startswith("unexpected boot-up") and "0x8110" in notices[1].what
+    assert monitor.notices() == []  # taken

@@ -54,6 +54,9 @@ class Notice:
 class ObserverLogic:
     """Base of every observer's logic."""
 
+    #: whether it ever appends to ``notices`` (the monitor collects only those)
+    makes_notices = False
+
     def __init__(self, spec: Observer) -> None:
         self.spec = spec
         self.id = spec.id

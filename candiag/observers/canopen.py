@@ -15,6 +15,8 @@ class Heartbeat(ObserverLogic):
     middle of operation is a reset nobody asked for: reported as a notice,
     unless the agent announced it (:meth:`expect_bootup`)."""
 
+    makes_notices = True
+
     def __init__(self, spec: Observer) -> None:
         super().__init__(spec)
         p = spec.params
@@ -122,6 +124,8 @@ def decode_emcy(data: bytes) -> Emergency | None:
 class Emcy(ObserverLogic):
     """No emergency since the last reset: the node is in error from an EMCY
     until its error-reset EMCY (code 0x0000)."""
+
+    makes_notices = True
 
     def __init__(self, spec: Observer) -> None:
         super().__init__(spec)
