@@ -5,8 +5,12 @@ wait is a bounded poll."""
 
 from __future__ import annotations
 
+import getpass
 import json
 import logging
+import os
+import signal
+import socket
 import threading
 import time
 from typing import Any, Callable, Iterator
@@ -21,6 +25,7 @@ from candiag.sources import ChannelSink, ChannelTap, tap_class, watched_topics
 from candiag.sources.broker import (
     BrokerProcess, MosquittoBroker, find_mosquitto, free_port, make_broker,
 )
+from candiag.sources import mqttwire
 from candiag.sources.channel import call_pair, correlation_id
 from candiag.sources.mqtt import MqttTap
 
@@ -332,7 +337,7 @@ def test_the_tap_never_publishes(mosquitto: BrokerAddress, tap_for, publish) -> 
         spy.loop_stop()
 
 
-def test_sink_exceptions_are_logged_counted_and_kept_from_paho(
+def test_sink_exceptions_are_logged_counted_and_kept_from_the_tap_thread(
         mosquitto: BrokerAddress, tap_for, publish, caplog: pytest.LogCaptureFixture) -> None:
     caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
     tap, sink = tap_for(mosquitto, sink=RecordingSink(fail_on=b"boom"))
@@ -416,7 +421,8 @@ def test_stop_leaves_no_thread_behind(mosquitto_restartable: MosquittoBroker) ->
     up = MqttTap(mosquitto_restartable.host, mosquitto_restartable.port, [EVENT], [CALL], sink)
     up.start()
     sink.wait(lambda s: s.channel() == [True])
-    assert len(set(threading.enumerate()) - before) == 1  # paho's network loop
+    [thread] = set(threading.enumerate()) - before  # the tap's own thread
+    assert thread.name == f"candiag-mqtt-{mosquitto_restartable.address}"
     up.stop()
     assert set(threading.enumerate()) == before
     up.stop()  # idempotent
@@ -457,6 +463,320 @@ def test_a_broker_that_cannot_start_says_why(tmp_path) -> None:
                                            r"exit=\d+\n.*no_such_option"):
         broker.start()
     broker.close()
+
+
+# -- the tap's own MQTT: refusals, the horizon, coalescing, silent and bad brokers
+DYNSEC_PLUGINS = ("/usr/lib/x86_64-linux-gnu/mosquitto_dynamic_security.so",
+                  "/usr/lib/aarch64-linux-gnu/mosquitto_dynamic_security.so",
+                  "/usr/lib/mosquitto_dynamic_security.so",
+                  "/usr/local/lib/mosquitto_dynamic_security.so")
+
+
+class ManualClock:
+    """A clock the test sets."""
+
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class FakeBroker:
+    """A plain TCP listener on 127.0.0.1 that plays the broker's side of
+    each connection with ``script(conn, next_packet, n)`` (n: the
+    connection's number, from 1); ``next_packet()`` is the next packet the
+    tap sent, as (type, flags, body). After the script the connection stays
+    open until the tap closes it."""
+
+    def __init__(self, script: Callable[[socket.socket, Callable[[], tuple[int, int, bytes]], int],
+                                        None]) -> None:
+        self.script = script
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.server.settimeout(0.05)
+        self.host, self.port = self.server.getsockname()[:2]
+        self.connections = 0
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._closed.is_set():
+            try:
+                conn, _ = self.server.accept()
+            except TimeoutError:
+                continue
+            self.connections += 1
+            threading.Thread(target=self._play, args=(conn, self.connections), daemon=True).start()
+
+    def _play(self, conn: socket.socket, n: int) -> None:
+        conn.settimeout(WAIT_S)
+        decoder = mqttwire.Decoder()
+        pending: list[tuple[int, int, bytes]] = []
+
+        def next_packet() -> tuple[int, int, bytes]:
+            while not pending:
+                data = conn.recv(65536)
+                if not data:
+                    raise EOFError
+                pending.extend(decoder.feed(data))
+            return pending.pop(0)
+
+        with conn:
+            try:
+                self.script(conn, next_packet, n)
+                while conn.recv(65536):
+                    pass
+            except (EOFError, OSError):
+                pass
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join()
+        self.server.close()
+
+
+def handshake(conn: socket.socket, next_packet: Callable[[], tuple[int, int, bytes]],
+              codes: bytes | None = None) -> int:
+    """A broker's CONNACK and SUBACK (all granted, or ``codes``); the
+    number of topics subscribed."""
+    kind, _, _ = next_packet()
+    assert kind == mqttwire.CONNECT
+    conn.sendall(b"\x20\x02\x00\x00")
+    kind, flags, body = next_packet()
+    assert (kind, flags) == (mqttwire.SUBSCRIBE, 2)
+    n_topics, pos = 0, 2
+    while pos < len(body):
+        pos += 2 + int.from_bytes(body[pos:pos + 2], "big") + 1
+        n_topics += 1
+    conn.sendall(b"\x90" + mqttwire.encode_length(2 + n_topics) + body[:2] +
+                 (codes if codes is not None else bytes(n_topics)))
+    return n_topics
+
+
+@pytest.fixture
+def fake_broker() -> Iterator[Callable[..., FakeBroker]]:
+    made: list[FakeBroker] = []
+
+    def make(script: Any) -> FakeBroker:
+        made.append(FakeBroker(script))
+        return made[-1]
+
+    yield make
+    for broker in made:
+        broker.close()
+
+
+def test_a_refused_subscription_is_logged_and_the_rest_is_watched(
+        tmp_path, tap_for, publish, caplog: pytest.LogCaptureFixture) -> None:
+    if find_mosquitto() is None:
+        pytest.skip(NO_MOSQUITTO)
+    plugin = next((p for p in DYNSEC_PLUGINS if os.path.exists(p)), None)
+    if plugin is None:  # mosquitto's ACL file does not refuse a SUBSCRIBE; its plugin does
+        pytest.skip("no mosquitto_dynamic_security.so (the Debian package mosquitto has it)")
+    broker = MosquittoBroker(workdir=tmp_path)
+    dynsec = tmp_path / "dynamic-security.json"
+    dynsec.write_text(json.dumps({
+        "defaultACLAccess": {"publishClientSend": True, "publishClientReceive": True,
+                             "subscribe": False, "unsubscribe": True},
+        "clients": [], "groups": [{"groupname": "anonymous", "roles": [{"rolename": "events"}]}],
+        "roles": [{"rolename": "events", "acls": [
+            {"acltype": "subscribePattern", "topic": "robot/event/#", "allow": True}]}],
+        "anonymousGroup": "anonymous"}))
+    write_config = broker.write_config
+
+    def write_dynsec_config() -> None:
+        write_config()
+        with open(broker.config_path, "a") as config:
+            # (as root, mosquitto reads its plugin's file as the user it drops to, unless
+            # that is root too: the test's folders are the test's user's alone)
+            config.write(f"user {getpass.getuser()}\nplugin {plugin}\n"
+                         f"plugin_opt_config_file {dynsec}\n")
+
+    broker.write_config = write_dynsec_config  # type: ignore[method-assign]
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    try:
+        broker.start()
+        tap, sink = tap_for(broker)
+        pub = publish(broker)
+        pub.send(REQUEST, json.dumps({"id": 1}))
+        pub.send(EVENT, b"x")
+        sink.wait(lambda s: len(s.of("event")) == 1)
+        assert sink.of("request") == [] and tap.connected
+        refused = [r for r in caplog.records if r.getMessage().startswith("subscribe refused:")]
+        assert [(r.levelno, r.getMessage()) for r in refused] == [
+            (logging.WARNING, f"subscribe refused: broker={broker.address} topic={topic}"
+                              " reason=failure (0x80)") for topic in (REQUEST, RESPONSE)]
+    finally:
+        broker.close()
+
+
+def test_the_horizon_follows_the_clock_while_nothing_waits(
+        mosquitto_restartable: MosquittoBroker, tap_for, publish) -> None:
+    broker = mosquitto_restartable
+    clock = ManualClock(100.0)
+    tap, sink = tap_for(broker, clock=clock)
+    assert sink.of("channel")[0][1] == 100.0
+    assert tap.horizon == 100.0
+    clock.t = 150.0
+    publish(broker).send(EVENT, b"a")
+    sink.wait(lambda s: len(s.of("event")) == 1)
+    assert sink.of("event")[0][1] == 150.0 and tap.horizon == 150.0
+    clock.t = 160.0
+    assert tap.horizon == 160.0  # idle, the socket empty: all is fed up to now
+
+    broker.stop()
+    sink.wait(lambda s: s.channel() == [True, False])
+    clock.t = 300.0
+    assert tap.horizon == 300.0  # down: nothing can be pending
+    broker.start()
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    clock.t = 310.0
+    assert tap.horizon == 310.0
+    tap.stop()
+    clock.t = 320.0
+    assert tap.horizon == 320.0
+
+
+def test_the_horizon_waits_for_a_coalesced_message(mosquitto: BrokerAddress, tap_for,
+                                                   publish) -> None:
+    clock = ManualClock(100.0)
+    unstarted = MqttTap(mosquitto.host, mosquitto.port, [EVENT], [], RecordingSink(), clock=clock)
+    assert unstarted.horizon == 100.0
+    tap, sink = tap_for(mosquitto, clock=clock, coalesce_s=1.5)
+    pub = publish(mosquitto)
+    clock.t = 200.0
+    pub.send(EVENT, b"a")
+    sink.wait(lambda s: len(s.of("event")) == 1)  # read; now the tap waits 1.5 s
+    clock.t = 210.0
+    pub.send(EVENT, b"b")
+    time.sleep(0.3)  # b reached the tap's socket and waits there
+    assert [e[3] for e in sink.of("event")] == [b"a"]
+    assert tap.horizon == 200.0  # not 210: b is pending
+    sink.wait(lambda s: len(s.of("event")) == 2)
+    assert sink.of("event")[1][1] == 210.0 and tap.horizon == 210.0
+
+
+def test_coalescing_delivers_every_message_in_order_stamped_after_its_publish(
+        mosquitto: BrokerAddress, tap_for, publish) -> None:
+    tap, sink = tap_for(mosquitto, events=(EVENT, OTHER_EVENT), coalesce_s=0.05)
+    pub = publish(mosquitto)
+    sent = 300
+    for n in range(sent):  # ~1.5 s at a few hundred a second, two topics
+        topic = EVENT if n % 3 else OTHER_EVENT
+        pub.client.publish(topic, json.dumps({"n": n, "t": time.monotonic()}))
+        time.sleep(0.004)
+    pub.send(EVENT, json.dumps({"n": sent, "t": time.monotonic()}))
+    sink.wait(lambda s: len(s.of("event")) == sent + 1)
+    events = sink.of("event")
+    for topic in (EVENT, OTHER_EVENT):
+        numbers = [json.loads(e[3])["n"] for e in events if e[2] == topic]
+        assert numbers == sorted(numbers)  # in order per topic
+    assert sorted(json.loads(e[3])["n"] for e in events) == list(range(sent + 1))  # none lost
+    for event in events:
+        assert event[1] >= json.loads(event[3])["t"]  # stamped at or after its publish
+    stamps = [e[1] for e in events]
+    assert stamps == sorted(stamps)
+    assert len(set(stamps)) < sent / 3  # one stamp per wake-up, several messages each
+    assert stamps[-1] <= tap.horizon <= time.monotonic()
+    assert tap.stats()["events"] == sent + 1
+
+
+def test_a_broker_that_never_answers_connect_is_reported_down_and_retried(
+        fake_broker, tap_for, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    broker = fake_broker(lambda conn, next_packet, n: None)  # accepts, reads, never answers
+    tap, sink = tap_for(broker, wait_up=False, keepalive_s=0.4)
+    t0 = time.monotonic()
+    sink.wait(lambda s: s.channel() == [False])
+    assert 0.5 <= time.monotonic() - t0 < 3.0  # 1.5 x keepalive
+    assert sink.of("channel")[0][3] == "no CONNACK within 0.6 s"
+    poll(lambda: broker.connections >= 3 and tap.stats()["connect_failures"] >= 2,
+         what="reconnected and failed again")
+    assert sink.channel() == [False]  # reported once
+    t0 = time.monotonic()
+    tap.stop()  # while waiting for a CONNACK or to reconnect
+    assert time.monotonic() - t0 < 0.5
+    assert [r.getMessage() for r in caplog.records] == [
+        f"channel down: broker=127.0.0.1:{broker.port} reason=no CONNACK within 0.6 s"]
+
+
+def test_a_hung_broker_is_noticed_in_one_and_a_half_keepalives(
+        mosquitto_restartable: MosquittoBroker, tap_for) -> None:
+    broker = mosquitto_restartable
+    tap, sink = tap_for(broker, keepalive_s=0.5)
+    assert broker.pid is not None
+    os.kill(broker.pid, signal.SIGSTOP)  # the connection stays, nothing answers
+    try:
+        t0 = time.monotonic()
+        sink.wait(lambda s: s.channel() == [True, False])
+        assert time.monotonic() - t0 < 2.0
+        assert sink.of("channel")[1][3] == "keepalive timeout: nothing from the broker for 0.75 s"
+    finally:
+        os.kill(broker.pid, signal.SIGCONT)
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    assert tap.stats()["losses"] == 1
+
+
+def test_a_broker_breaking_the_protocol_is_lost_and_reconnected(
+        fake_broker, tap_for, caplog: pytest.LogCaptureFixture) -> None:
+    def script(conn: socket.socket, next_packet: Any, n: int) -> None:
+        handshake(conn, next_packet)
+        if n == 1:
+            conn.sendall(mqttwire.publish(EVENT, b"first") + b"\x30\xff\xff\xff\xff\x01")
+
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    broker = fake_broker(script)
+    tap, sink = tap_for(broker, wait_up=False)
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    assert sink.of("channel")[1][3] == \
+        "protocol error: bad remaining length: a fifth byte (at most four, 2.2.3)"
+    assert [e[3] for e in sink.of("event")] == [b"first"]  # what came before it is fed
+    assert broker.connections == 2 and tap.stats()["losses"] == 1
+    assert any(r.levelno == logging.WARNING and r.getMessage().startswith(
+        f"channel lost: broker=127.0.0.1:{broker.port} reason=protocol error:")
+        for r in caplog.records)
+
+
+def test_unexpected_packets_are_counted_and_qos1_publishes_delivered_unacknowledged(
+        fake_broker, tap_for, caplog: pytest.LogCaptureFixture) -> None:
+    acked: list[tuple[int, int, bytes]] = []
+
+    def script(conn: socket.socket, next_packet: Any, n: int) -> None:
+        handshake(conn, next_packet)
+        conn.sendall(b"\x62\x02\x00\x07"  # PUBREL
+                     + mqttwire.publish(EVENT, b"q1", qos=1, packet_id=5)
+                     + b"\x90\x03\x00\x63\x00"  # a SUBACK nobody asked for
+                     + mqttwire.publish(EVENT, b"q0"))
+        conn.settimeout(0.5)
+        try:
+            acked.append(next_packet())  # the tap sends nothing back
+        except TimeoutError:
+            pass
+
+    caplog.set_level(logging.INFO, logger="candiag.sources.mqtt")
+    broker = fake_broker(script)
+    tap, sink = tap_for(broker)
+    sink.wait(lambda s: len(s.of("event")) == 2)
+    assert [e[3] for e in sink.of("event")] == [b"q1", b"q0"]
+    poll(lambda: tap.unexpected == 3, what="three unexpected packets")
+    time.sleep(0.6)
+    assert acked == [] and tap.connected and sink.channel() == [True]
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert warnings == [f"unexpected packets: broker=127.0.0.1:{broker.port} first=PUBREL"
+                        " (counted; further ones at DEBUG)"]
+
+
+def test_a_refused_connect_says_why(fake_broker, tap_for) -> None:
+    def script(conn: socket.socket, next_packet: Any, n: int) -> None:
+        next_packet()
+        conn.sendall(b"\x20\x02\x00\x05")
+
+    broker = fake_broker(script)
+    tap, sink = tap_for(broker, wait_up=False)
+    sink.wait(lambda s: s.channel() == [False])
+    assert sink.of("channel")[0][3] == "connect refused: not authorized"
+    poll(lambda: tap.stats()["connect_failures"] >= 2, what="retried")
 
 
 # -- the fallback -------------------------------------------------------------

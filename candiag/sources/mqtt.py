@@ -1,37 +1,62 @@
-"""The MQTT tap: paho-mqtt (3.1.1) watching the topics a model names.
+"""The MQTT tap: a passive MQTT 3.1.1 subscriber on a plain TCP socket.
 
 :class:`MqttTap` subscribes (QoS 0) to the event topics and to both topics
 of each call (``<topic>/request``, ``<topic>/response``), and never
-publishes. paho's network loop runs in its own thread (``loop_start``);
-every callback there is guarded, so nothing raises into paho. When the
-broker goes away paho reconnects with exponential backoff
-(``reconnect_min_s`` doubling up to ``reconnect_max_s``); the tap
-subscribes again on every connect and tells the sink once per transition:
-``on_channel(now, True, "subscribed")`` when the subscription is
+publishes. One thread of its own (``candiag-mqtt-HOST:PORT``) connects,
+subscribes, reads and feeds the sink; every sink call there is guarded, so
+nothing the sink raises stops it. When the broker goes away (or never
+answers) the tap connects again with exponential backoff (``reconnect_min_s``
+doubling up to ``reconnect_max_s``, back to the minimum once the channel was
+up); it subscribes again on every connect and tells the sink once per
+transition: ``on_channel(now, True, "subscribed")`` when the subscription is
 acknowledged, ``on_channel(now, False, reason)`` when the connection is lost
 or, before it was ever up, when the first attempt fails.
 
-Log lines (``candiag.sources.mqtt``): ``channel up: broker=HOST:PORT``,
-``channel lost: broker=... reason=...``, ``channel down: broker=...
-reason=...`` (never up yet), ``subscribe refused: broker=... topic=...``,
-``sink failed: callback=... errors=N`` (with traceback, at most one ERROR
-line per ``sink_error_log_s``; the others at DEBUG). Nothing per message
-above DEBUG; paho's own log goes to ``candiag.sources.mqtt.paho`` at DEBUG.
+What it speaks (:mod:`.mqttwire`): CONNECT (clean session, keepalive, client
+id), CONNACK, one SUBSCRIBE of all its topics at QoS 0, SUBACK (a refused
+topic is logged), PUBLISH received, PINGREQ/PINGRESP, DISCONNECT on
+:meth:`MqttTap.stop`. A QoS 1 or 2 PUBLISH (which a broker must not send a
+QoS 0 subscriber) is delivered but never acknowledged; PUBACK, PUBREC,
+PUBREL, PUBCOMP, UNSUBACK and acknowledgements out of turn are skipped;
+both are counted in :attr:`MqttTap.unexpected`. Anything else from the
+broker (a bad or oversized packet, a packet type a server never sends) is a
+protocol error: the connection is closed, reported lost with the reason,
+and made again.
+
+Why not paho-mqtt (which the tap used before, and the robot's services and
+the tests' publishers still use): the tap needs a sliver of MQTT, and
+paho's general client costs a lot per message (it reads each packet's fixed
+header with several ``recv()`` calls, builds an ``MQTTMessage``, runs its
+topic matcher). At the robot's ~200 messages/s paho's thread took 3.4-4.0 %
+of a core (``benchmarks/mqtt_tap.py``, the ``cpu`` run), more than the whole
+agent may use (2 %). This tap reads what is there in one ``recv()`` and
+decodes every packet of it with slicing: 0.5 % of a core at the same load,
+0.2 % with ``coalesce_s=0.02`` (docs/event-channel.md has the figures).
+
+Log lines (``candiag.sources.mqtt``): ``channel up: broker=HOST:PORT
+topics=N``, ``channel lost: broker=... reason=...``, ``channel down:
+broker=... reason=...`` (never up yet), ``subscribe refused: broker=...
+topic=... reason=...``, ``unexpected packets: broker=... first=...`` (at most
+once per connection), ``sink failed: broker=... callback=... errors=N
+quiet=M`` (with traceback, at most one ERROR line per ``sink_error_log_s``;
+the others at DEBUG). Nothing per message above DEBUG.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import math
 import os
+import select
+import socket
 import threading
 import time
 import uuid
 from typing import Any, Callable, Iterable
 
-import paho.mqtt.client as paho
-from paho.mqtt.enums import CallbackAPIVersion, MQTTErrorCode
-
 from ..errors import AdapterError
+from . import mqttwire as wire
 from .channel import ChannelSink, call_pair, correlation_id
 
 logger = logging.getLogger(__name__)
@@ -40,6 +65,23 @@ logger = logging.getLogger(__name__)
 STAT_KEYS = ("messages", "events", "requests", "responses", "malformed",
              "sink_errors", "ups", "losses", "connect_failures")
 
+#: One ``recv()``.
+READ_SIZE = 65536
+#: At most this much is read per wake-up, so a flood cannot starve the
+#: keepalive or :meth:`MqttTap.stop` (the rest is read right after).
+READ_BUDGET = 4 << 20
+#: How long the connect and each acknowledgement may take without a keepalive.
+NO_KEEPALIVE_WAIT_S = 10.0
+
+_POLLIN = select.POLLIN | select.POLLPRI | select.POLLHUP | select.POLLERR
+# the session's states
+_CONNACK, _SUBACK, _UP = 0, 1, 2
+_PUBLISH, _PINGRESP = wire.PUBLISH, wire.PINGRESP
+
+
+class _Closed(Exception):
+    """The connection ends; the message is the reason."""
+
 
 class MqttTap:
     """Watch ``event_topics`` and the calls ``call_topics`` on the broker at
@@ -47,13 +89,34 @@ class MqttTap:
     (monotonic seconds). ``client_id`` defaults to
     ``candiag-tap-<pid>-<random>``; the session is clean, so nothing is
     queued for the tap while it is away. ``keepalive_s`` bounds how long a
-    silent (hung) broker goes unnoticed (about 1.5 times it)."""
+    silent (hung) broker goes unnoticed (about 1.5 times it): the tap sends
+    PINGREQ when it sent nothing for ``keepalive_s`` and drops a connection
+    on which nothing came for 1.5 × ``keepalive_s`` (the TCP connect and
+    each acknowledgement are held to the same bound; 0 turns the keepalive
+    off, the bound is then 10 s). It may be fractional (the broker is told
+    the next whole second).
+
+    Every message read in one wake-up (one ``recv()`` normally) is stamped
+    with one ``now``, taken before reading. With ``coalesce_s`` > 0 the tap
+    waits that long after each wake-up before looking at the socket again,
+    so that at a few hundred messages a second one wake-up takes several
+    (each stamped up to ``coalesce_s`` late; none is lost, the kernel keeps
+    them).
+
+    :attr:`horizon` is the tap's clock time up to which every message that
+    reached the socket has been fed to the sink: the ``now`` of the last
+    wake-up, or the clock itself while nothing is waiting in the socket (or
+    the channel is not up: nothing can be pending). It never decreases. An
+    observer of the tap's messages is evaluated at ``min(now, horizon)``,
+    so that a message waiting (coalesced) in the socket is not taken for a
+    missing one."""
 
     def __init__(self, host: str, port: int, event_topics: Iterable[str],
                  call_topics: Iterable[str], sink: ChannelSink,
                  clock: Callable[[], float] = time.monotonic, client_id: str | None = None,
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 2.0, *,
-                 keepalive_s: int = 10, sink_error_log_s: float = 10.0) -> None:
+                 keepalive_s: float = 10, sink_error_log_s: float = 10.0,
+                 coalesce_s: float = 0.0) -> None:
         self.host = host
         self.port = int(port)
         self.broker = f"{host}:{self.port}"
@@ -65,10 +128,15 @@ class MqttTap:
         if not 0 < reconnect_min_s <= reconnect_max_s:
             raise AdapterError(f"bad reconnect delays: min={reconnect_min_s} max={reconnect_max_s}"
                                " (need 0 < min <= max)")
+        if not 0 <= keepalive_s <= 0xFFFF:
+            raise AdapterError(f"bad keepalive: {keepalive_s!r} (need 0 <= keepalive_s <= 65535)")
+        if not 0 <= coalesce_s < math.inf:
+            raise AdapterError(f"bad coalesce_s: {coalesce_s!r} (need 0 <= coalesce_s)")
         self.reconnect_min_s = reconnect_min_s
         self.reconnect_max_s = reconnect_max_s
         self.keepalive_s = keepalive_s
         self.sink_error_log_s = sink_error_log_s
+        self.coalesce_s = coalesce_s
 
         self._requests: dict[str, str] = {}
         self._responses: dict[str, str] = {}
@@ -79,38 +147,69 @@ class MqttTap:
         self._events = frozenset(self.event_topics)
         self.subscriptions: tuple[str, ...] = tuple(dict.fromkeys(
             [*self.event_topics, *self._requests, *self._responses]))
+        # topic -> (an event?, the call it requests, the call it answers): one lookup a message
+        self._routes: dict[str, tuple[bool, str | None, str | None]] = {
+            topic: (topic in self._events, self._requests.get(topic), self._responses.get(topic))
+            for topic in self.subscriptions}
 
-        self._lock = threading.Lock()
+        # written by the tap's thread only; stats() copies
         self._counts = dict.fromkeys(STAT_KEYS, 0)
+        self._unexpected = 0
         self._up: bool | None = None  # None: never connected yet
-        self._sub_mid: int | None = None
         self._last_sink_log: float | None = None
         self._quiet_sink_errors = 0
+        self._packet_id = 0
+        # the connection's: where its handshake got to, its SUBSCRIBE's id, a warning given
+        self._state = _CONNACK
+        self._sub_id = 0
+        self._warned_unexpected = False
+        # the horizon: the last wake-up's now; _gen is odd while one is being read
+        self._horizon = -math.inf
+        self._horizon_seen = -math.inf
+        self._gen = 0
+        self._sock: socket.socket | None = None
         self._started = False
         self._stopped = False
-        self._client = self._make_client()
+        self._stop_event = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> None:
+        """Start the tap's thread; returns at once (the broker need not be
+        up yet: the sink hears when the channel is)."""
         if self._started:
             raise AdapterError(f"tap already started: broker={self.broker}")
         self._started = True
         try:
-            self._client.connect_async(self.host, self.port, keepalive=self.keepalive_s)
-        except (OSError, ValueError) as exc:
-            raise AdapterError(f"cannot connect: broker={self.broker}: {exc}") from exc
-        if self._client.loop_start() != MQTTErrorCode.MQTT_ERR_SUCCESS:
-            raise AdapterError(f"cannot start the network loop: broker={self.broker}")
+            self._wake_r, self._wake_w = socket.socketpair()
+        except OSError as exc:
+            raise AdapterError(f"cannot start the tap: broker={self.broker}: {exc}") from exc
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._thread = threading.Thread(target=self._run, name=f"candiag-mqtt-{self.broker}",
+                                        daemon=True)
+        self._thread.start()
 
     def stop(self) -> None:
-        """Disconnect and join paho's thread (it notices within about a
-        second even while waiting to reconnect)."""
+        """Send DISCONNECT (when connected), close, and join the tap's
+        thread, at once whatever it is doing (waiting to reconnect,
+        connecting, reading). Reports nothing to the sink. Idempotent."""
         if not self._started or self._stopped:
             self._stopped = True
             return
         self._stopped = True
-        self._client.disconnect()
-        self._client.loop_stop()
+        self._stop_event.set()
+        assert self._wake_w is not None and self._wake_r is not None
+        try:
+            self._wake_w.send(b"x")
+        except OSError:  # full: a wake-up is pending already
+            pass
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join()
+            self._wake_w.close()
+            self._wake_r.close()
 
     def __enter__(self) -> MqttTap:
         self.start()
@@ -122,103 +221,349 @@ class MqttTap:
     @property
     def connected(self) -> bool:
         """Whether the tap is connected and subscribed now."""
-        return self._up is True
+        return self._up is True and not self._stopped
+
+    @property
+    def horizon(self) -> float:
+        """The tap's clock time up to which every message that reached the
+        socket has been fed to the sink (see the class docstring)."""
+        now = self.clock()
+        if self._up is not True or self._stopped:
+            horizon = now
+        else:
+            gen = self._gen
+            horizon = self._horizon
+            if not gen & 1 and self._socket_empty() and self._gen == gen:
+                horizon = now  # idle and nothing waiting: all fed up to now
+        if horizon < self._horizon_seen:
+            return self._horizon_seen
+        self._horizon_seen = horizon
+        return horizon
+
+    @property
+    def unexpected(self) -> int:
+        """Packets a broker should not send a QoS 0 subscriber: PUBLISH at
+        QoS 1 or 2 (delivered, never acknowledged), PUBACK, PUBREC, PUBREL,
+        PUBCOMP, UNSUBACK, and a CONNACK or SUBACK out of turn (skipped)."""
+        return self._unexpected
 
     def stats(self) -> dict[str, int]:
         """``messages`` received in all; of them ``events``, ``requests``,
         ``responses`` and ``malformed`` (call payloads skipped); ``sink_errors``
         (exceptions the sink raised); ``ups`` and ``losses`` (transitions
-        reported to the sink); ``connect_failures`` (attempts that failed,
-        the first one and every retry)."""
-        with self._lock:
-            return dict(self._counts)
+        reported to the sink); ``connect_failures`` (attempts that failed
+        before the channel was up, the first one and every retry: no TCP
+        connection, refused, or no acknowledgement in time)."""
+        return dict(self._counts)
 
-    # -- paho -----------------------------------------------------------------
-    def _make_client(self) -> paho.Client:
-        client = paho.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id,
-                             protocol=paho.MQTTv311, clean_session=True)
-        paho_log = _DebugOnly(logging.getLogger(__name__ + ".paho"))
-        client.enable_logger(paho_log)  # type: ignore[arg-type]
-        # paho annotates the delays as int but computes with floats
-        client.reconnect_delay_set(self.reconnect_min_s, self.reconnect_max_s)  # type: ignore
-        client.on_connect = self._on_connect
-        client.on_connect_fail = self._on_connect_fail
-        client.on_disconnect = self._on_disconnect
-        client.on_subscribe = self._on_subscribe
-        client.on_message = self._on_message
-        return client
+    # -- the tap's thread -----------------------------------------------------
+    def _run(self) -> None:
+        delay = self.reconnect_min_s
+        while not self._stop_event.is_set():
+            try:
+                was_up = self._connection()
+            except Exception:  # a bug of ours: say so, and try again
+                logger.exception("tap failed: broker=%s", self.broker)
+                self._close()
+                self._down("tap failed")
+                was_up = False
+            if self._stop_event.is_set():
+                break
+            if was_up:
+                delay = self.reconnect_min_s
+            if self._sleep(delay):
+                break
+            delay = min(delay * 2, self.reconnect_max_s)
+        self._close()
 
-    def _on_connect(self, client: paho.Client, _userdata: Any, _flags: Any,
-                    reason_code: Any, _properties: Any) -> None:
+    def _sleep(self, seconds: float) -> bool:
+        """Wait ``seconds`` or until stop(); whether stopped."""
+        assert self._wake_r is not None
+        if seconds > 0:
+            select.select([self._wake_r], [], [], seconds)
+        return self._stop_event.is_set()
+
+    def _connection(self) -> bool:
+        """One connection, from connect to its end; whether it was up."""
         try:
-            if reason_code.is_failure:
-                self._down(f"connect refused: {reason_code}")
-                return
-            if not self.subscriptions:
-                self._up_now()
-                return
-            result, mid = client.subscribe([(topic, 0) for topic in self.subscriptions])
-            if result != MQTTErrorCode.MQTT_ERR_SUCCESS:
-                self._down(f"subscribe failed: {paho.error_string(result)}")
-                return
-            self._sub_mid = mid
-        except Exception:  # never into paho's thread
-            logger.exception("tap failed: broker=%s callback=on_connect", self.broker)
-
-    def _on_subscribe(self, _client: paho.Client, _userdata: Any, mid: int,
-                      reason_codes: list[Any], _properties: Any) -> None:
-        try:
-            if mid != self._sub_mid:
-                return
-            for topic, code in zip(self.subscriptions, reason_codes):
-                if code.is_failure:
-                    logger.warning("subscribe refused: broker=%s topic=%s reason=%s",
-                                   self.broker, topic, code)
-            self._up_now()
-        except Exception:
-            logger.exception("tap failed: broker=%s callback=on_subscribe", self.broker)
-
-    def _on_connect_fail(self, _client: paho.Client, _userdata: Any) -> None:
-        try:
-            self._count("connect_failures")
+            sock = self._open()
+        except OSError as exc:
+            self._counts["connect_failures"] += 1
+            logger.debug("connect failed: broker=%s error=%s", self.broker, exc)
             self._down("connect failed")
-        except Exception:
-            logger.exception("tap failed: broker=%s callback=on_connect_fail", self.broker)
-
-    def _on_disconnect(self, _client: paho.Client, _userdata: Any, flags: Any,
-                       reason_code: Any, _properties: Any) -> None:
+            return False
+        if sock is None:  # stopped
+            return False
+        self._sock = sock
+        self._state, self._sub_id, self._warned_unexpected = _CONNACK, 0, False
         try:
-            self._sub_mid = None
-            if self._stopped:
-                return
-            if flags.is_disconnect_packet_from_server:
-                reason = f"disconnected by broker: {reason_code}"
-            elif str(reason_code) == "Unspecified error":
-                reason = "connection lost"
+            reason = self._session(sock)
+        finally:
+            self._close()
+        was_up = self._state == _UP
+        if reason is None:
+            return was_up
+        if not was_up:
+            self._counts["connect_failures"] += 1
+        self._down(reason)
+        return was_up
+
+    def _open(self) -> socket.socket | None:
+        """A TCP connection to the broker (None if stopped meanwhile)."""
+        assert self._wake_r is not None
+        deadline = time.monotonic() + self._answer_s()
+        error: OSError = OSError(f"no address for {self.host}")
+        for family, kind, proto, _name, address in socket.getaddrinfo(
+                self.host, self.port, 0, socket.SOCK_STREAM):
+            sock = socket.socket(family, kind, proto)
+            try:
+                sock.setblocking(False)
+                code = sock.connect_ex(address)
+                if code == errno.EINPROGRESS:
+                    poller = select.poll()
+                    poller.register(sock, select.POLLOUT)
+                    poller.register(self._wake_r, select.POLLIN)
+                    ready = poller.poll(max(0.0, deadline - time.monotonic()) * 1e3)
+                    if self._stop_event.is_set():
+                        sock.close()
+                        return None
+                    if not ready:
+                        raise TimeoutError(f"connect timed out after {self._answer_s():g} s")
+                    code = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+                if code:
+                    raise OSError(code, os.strerror(code))
+                if family in (socket.AF_INET, socket.AF_INET6):
+                    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                return sock
+            except OSError as exc:
+                sock.close()
+                error = exc
+        raise error
+
+    def _answer_s(self) -> float:
+        """How long the broker may stay silent: 1.5 × keepalive."""
+        return 1.5 * self.keepalive_s if self.keepalive_s else NO_KEEPALIVE_WAIT_S
+
+    def _session(self, sock: socket.socket) -> str | None:
+        """Handshake, then read until the connection ends: the reason, or
+        None when stopped."""
+        assert self._wake_r is not None
+        mono = time.monotonic
+        keepalive = self.keepalive_s
+        answer_s = self._answer_s()
+        coalesce_ms = self.coalesce_s * 1e3
+        sock_fd = sock.fileno()
+        poller = select.poll()
+        poller.register(sock, _POLLIN)
+        poller.register(self._wake_r, select.POLLIN)
+        waker = select.poll()
+        waker.register(self._wake_r, select.POLLIN)
+        decoder = wire.Decoder()
+        try:
+            self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
+            last_rx = last_tx = mono()
+            coalesced = False  # just waited coalesce_s after a read: read again, no poll
+            while True:
+                t = mono()
+                if self._state == _UP:
+                    if keepalive:
+                        if t - last_rx >= answer_s:
+                            return f"keepalive timeout: nothing from the broker for {answer_s:g} s"
+                        if t - last_tx >= keepalive:
+                            self._send(sock, wire.PINGREQ_PACKET)
+                            last_tx = t
+                        timeout_ms: float | None = (
+                            min(last_tx + keepalive, last_rx + answer_s) - t) * 1e3
+                    else:
+                        timeout_ms = None
+                else:
+                    if t - last_rx >= answer_s:
+                        return (f"no {'CONNACK' if self._state == _CONNACK else 'SUBACK'}"
+                                f" within {answer_s:g} s")
+                    timeout_ms = (last_rx + answer_s - t) * 1e3
+                if not coalesced:
+                    ready = poller.poll(None if timeout_ms is None else max(0.0, timeout_ms))
+                    if not ready:
+                        continue
+                    if len(ready) > 1 or ready[0][0] != sock_fd:
+                        return self._stopping(sock)
+                was_up = self._state == _UP
+                got = self._read(sock, decoder)
+                coalesced = False
+                if got:
+                    last_rx = mono()
+                    if self._state == _SUBACK and self._sub_id == 0:
+                        self._send(sock, self._subscribe_packet())
+                        last_tx = last_rx
+                    # a whole read (got < 0: the budget was used up, read on at once) taken
+                    # while up: let the next messages gather in the socket for coalesce_s
+                    elif got > 0 and coalesce_ms and was_up:
+                        if waker.poll(coalesce_ms):
+                            return self._stopping(sock)
+                        coalesced = True
+        except _Closed as exc:
+            return str(exc)
+        except wire.ProtocolError as exc:
+            return f"protocol error: {exc}"
+        except OSError as exc:
+            logger.debug("connection lost: broker=%s error=%s", self.broker, exc)
+            return "connection lost"
+
+    def _stopping(self, sock: socket.socket) -> None:
+        """stop() was called: DISCONNECT if the broker took the CONNECT."""
+        if self._state != _CONNACK:
+            try:
+                sock.send(wire.DISCONNECT_PACKET)
+            except OSError:
+                pass
+        return None
+
+    def _subscribe_packet(self) -> bytes:
+        self._packet_id = self._packet_id % 0xFFFF + 1
+        self._sub_id = self._packet_id
+        return wire.subscribe(self._sub_id, self.subscriptions, qos=0)
+
+    def _send(self, sock: socket.socket, data: bytes) -> None:
+        view = memoryview(data)
+        deadline = time.monotonic() + self._answer_s()
+        while view:
+            try:
+                view = view[sock.send(view):]
+            except BlockingIOError:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not select.select([], [sock], [], remaining)[1]:
+                    raise _Closed(f"send timed out after {self._answer_s():g} s") from None
+
+    def _read(self, sock: socket.socket, decoder: wire.Decoder) -> int:
+        """One wake-up: read what is there (at most READ_BUDGET), feed every
+        message with one ``now``, advance the horizon. Returns the bytes
+        read (0: there were none), -1 when the budget ran out first (the
+        horizon stays). Raises _Closed, ProtocolError or OSError when the
+        connection ends."""
+        self._gen += 1  # odd: reading
+        try:
+            # the stamp is taken before reading: all that reached the socket by then is fed
+            now = self.clock() if self._state != _CONNACK else None
+            debug = logger.isEnabledFor(logging.DEBUG)
+            counts = self._counts
+            routes = self._routes
+            sink = self.sink
+            decode_publish = wire.decode_publish
+            total = 0
+            while True:
+                try:
+                    data = sock.recv(READ_SIZE)
+                except BlockingIOError:
+                    break
+                if not data:
+                    raise _Closed("connection lost")
+                for kind, flags, body in decoder.feed(data):
+                    if kind == _PUBLISH:
+                        topic, payload = decode_publish(flags, body)
+                        if flags & 0x06:
+                            self._skipped(f"PUBLISH QoS {flags >> 1 & 3} (never acknowledged)")
+                        counts["messages"] += 1
+                        if debug:
+                            logger.debug("message: broker=%s topic=%s bytes=%d", self.broker,
+                                         topic, len(payload))
+                        route = routes.get(topic)
+                        if route is None:
+                            continue
+                        if now is None:
+                            now = self.clock()
+                        event, request, response = route
+                        if event:
+                            counts["events"] += 1
+                            try:
+                                sink.on_event(now, topic, payload)
+                            except Exception:
+                                self._sink_failed("on_event")
+                        if request is not None:
+                            self._call("requests", "on_call_request", now, request, topic, payload)
+                        if response is not None:
+                            self._call("responses", "on_call_response", now, response, topic,
+                                       payload)
+                    elif kind != _PINGRESP:
+                        now = self._control(kind, body, now)
+                total += len(data)
+                # a short read emptied the socket: no need for one more recv() to hear so
+                if len(data) < READ_SIZE:
+                    break
+                if total >= READ_BUDGET:
+                    return -1
+            if now is not None:
+                self._horizon = now
+            return total
+        finally:
+            self._gen += 1  # even: idle
+
+    def _control(self, kind: int, body: bytes, now: float | None) -> float | None:
+        """A packet other than PUBLISH and PINGRESP; returns ``now`` (taken
+        if the channel came up)."""
+        if kind == wire.CONNACK:
+            _present, code = wire.decode_connack(body)
+            if self._state != _CONNACK:
+                self._skipped("CONNACK out of turn")
+            elif code:
+                raise _Closed(f"connect refused: {wire.connack_reason(code)}")
+            elif self.subscriptions:
+                self._state = _SUBACK  # the SUBSCRIBE goes out once this read is done
             else:
-                reason = str(reason_code)
-            self._down(reason)
-        except Exception:
-            logger.exception("tap failed: broker=%s callback=on_disconnect", self.broker)
+                now = self._came_up(now)
+        elif kind == wire.SUBACK:
+            packet_id, codes = wire.decode_suback(body)
+            if self._state != _SUBACK or packet_id != self._sub_id:
+                self._skipped("SUBACK out of turn")
+                return now
+            if len(codes) != len(self.subscriptions):
+                raise wire.ProtocolError(f"bad SUBACK: {len(codes)} return codes for"
+                                         f" {len(self.subscriptions)} topics")
+            for topic, code in zip(self.subscriptions, codes):
+                if code == wire.SUBACK_FAILURE:
+                    logger.warning("subscribe refused: broker=%s topic=%s reason=failure (0x80)",
+                                   self.broker, topic)
+            now = self._came_up(now)
+        elif kind in (wire.PUBACK, wire.PUBREC, wire.PUBREL, wire.PUBCOMP, wire.UNSUBACK):
+            self._skipped(wire.PACKET_NAMES[kind])
+        elif kind == wire.DISCONNECT:
+            raise _Closed("disconnected by broker")
+        else:
+            name = wire.PACKET_NAMES.get(kind, f"reserved type {kind}")
+            raise wire.ProtocolError(f"unexpected packet from the broker: {name}")
+        return now
 
-    def _on_message(self, _client: paho.Client, _userdata: Any, message: paho.MQTTMessage) -> None:
-        try:
+    def _came_up(self, now: float | None) -> float:
+        if now is None:
             now = self.clock()
-            topic = message.topic
-            payload = message.payload
-            logger.debug("message: broker=%s topic=%s bytes=%d", self.broker, topic, len(payload))
-            self._count("messages")
-            if topic in self._events:
-                self._count("events")
-                self._feed("on_event", now, topic, payload)
-            call = self._requests.get(topic)
-            if call is not None:
-                self._call("requests", "on_call_request", now, call, topic, payload)
-            call = self._responses.get(topic)
-            if call is not None:
-                self._call("responses", "on_call_response", now, call, topic, payload)
-        except Exception:
-            logger.exception("tap failed: broker=%s callback=on_message", self.broker)
+        self._state = _UP
+        self._horizon = now
+        self._up_now(now)
+        return now
+
+    def _skipped(self, what: str) -> None:
+        self._unexpected += 1
+        if not self._warned_unexpected:
+            self._warned_unexpected = True
+            logger.warning("unexpected packets: broker=%s first=%s (counted; further ones at"
+                           " DEBUG)", self.broker, what)
+        else:
+            logger.debug("unexpected packet: broker=%s packet=%s", self.broker, what)
+
+    def _socket_empty(self) -> bool:
+        """Whether nothing waits to be read on the connection (from any
+        thread; False when unsure)."""
+        sock = self._sock
+        if sock is None:
+            return False
+        try:
+            return not select.select([sock], [], [], 0)[0]
+        except (OSError, ValueError):  # closed meanwhile
+            return False
+
+    def _close(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
 
     # -- feeding the sink -----------------------------------------------------
     def _call(self, counter: str, callback: str, now: float, call: str, topic: str,
@@ -226,27 +571,27 @@ class MqttTap:
         try:
             corr_id = correlation_id(payload)
         except ValueError as exc:
-            self._count("malformed")
+            self._counts["malformed"] += 1
             logger.debug("malformed: broker=%s topic=%s reason=%s", self.broker, topic, exc)
             self._feed("on_malformed", now, topic, str(exc))
             return
-        self._count(counter)
+        self._counts[counter] += 1
         self._feed(callback, now, call, corr_id)
 
-    def _up_now(self) -> None:
+    def _up_now(self, now: float) -> None:
         if self._up is True or self._stopped:
             return
         self._up = True
-        self._count("ups")
+        self._counts["ups"] += 1
         logger.info("channel up: broker=%s topics=%d", self.broker, len(self.subscriptions))
-        self._feed("on_channel", self.clock(), True, "subscribed")
+        self._feed("on_channel", now, True, "subscribed")
 
     def _down(self, reason: str) -> None:
         if self._up is False or self._stopped:
             return
         verb = "lost" if self._up else "down"
         self._up = False
-        self._count("losses")
+        self._counts["losses"] += 1
         logger.warning("channel %s: broker=%s reason=%s", verb, self.broker, reason)
         self._feed("on_channel", self.clock(), False, reason)
 
@@ -254,34 +599,22 @@ class MqttTap:
         try:
             getattr(self.sink, callback)(*args)
         except Exception:
-            with self._lock:
-                self._counts["sink_errors"] += 1
-                errors = self._counts["sink_errors"]
-            now = self.clock()
-            if self._last_sink_log is None or now - self._last_sink_log >= self.sink_error_log_s:
-                logger.error("sink failed: broker=%s callback=%s errors=%d quiet=%d",
-                             self.broker, callback, errors, self._quiet_sink_errors, exc_info=True)
-                self._last_sink_log = now
-                self._quiet_sink_errors = 0
-            else:
-                self._quiet_sink_errors += 1
-                logger.debug("sink failed: broker=%s callback=%s errors=%d",
-                             self.broker, callback, errors, exc_info=True)
+            self._sink_failed(callback)
 
-    def _count(self, key: str) -> None:
-        with self._lock:
-            self._counts[key] += 1
-
-
-class _DebugOnly:
-    """paho's log at DEBUG whatever its level: paho logs ERROR on every
-    failed reconnect, and the tap says what matters itself."""
-
-    def __init__(self, target: logging.Logger) -> None:
-        self.target = target
-
-    def log(self, _level: int, msg: str, *args: Any) -> None:
-        self.target.debug(msg, *args)
+    def _sink_failed(self, callback: str) -> None:
+        """Count and log the sink's exception being handled."""
+        self._counts["sink_errors"] += 1
+        errors = self._counts["sink_errors"]
+        now = self.clock()
+        if self._last_sink_log is None or now - self._last_sink_log >= self.sink_error_log_s:
+            logger.error("sink failed: broker=%s callback=%s errors=%d quiet=%d",
+                         self.broker, callback, errors, self._quiet_sink_errors, exc_info=True)
+            self._last_sink_log = now
+            self._quiet_sink_errors = 0
+        else:
+            self._quiet_sink_errors += 1
+            logger.debug("sink failed: broker=%s callback=%s errors=%d",
+                         self.broker, callback, errors, exc_info=True)
 
 
 def _unique(topics: Iterable[str], kind: str) -> tuple[str, ...]:
