@@ -27,11 +27,12 @@ Why not paho-mqtt (which the tap used before, and the robot's services and
 the tests' publishers still use): the tap needs a sliver of MQTT, and
 paho's general client costs a lot per message (it reads each packet's fixed
 header with several ``recv()`` calls, builds an ``MQTTMessage``, runs its
-topic matcher). At the robot's ~200 messages/s paho's thread took 3.4-4.0 %
+topic matcher). At the robot's ~200 messages/s paho's thread took 2.6-4.0 %
 of a core (``benchmarks/mqtt_tap.py``, the ``cpu`` run), more than the whole
 agent may use (2 %). This tap reads what is there in one ``recv()`` and
-decodes every packet of it with slicing: 0.5 % of a core at the same load,
-0.2 % with ``coalesce_s=0.02`` (docs/event-channel.md has the figures).
+decodes every packet of it by slicing: 1.3-1.8 % of a core at the same
+load, 0.84-1.0 % with ``coalesce_s=0.02`` (most of it the cost of waking a
+thread; docs/event-channel.md has the figures).
 
 Log lines (``candiag.sources.mqtt``): ``channel up: broker=HOST:PORT
 topics=N``, ``channel lost: broker=... reason=...``, ``channel down:
@@ -39,7 +40,8 @@ broker=... reason=...`` (never up yet), ``subscribe refused: broker=...
 topic=... reason=...``, ``unexpected packets: broker=... first=...`` (at most
 once per connection), ``sink failed: broker=... callback=... errors=N
 quiet=M`` (with traceback, at most one ERROR line per ``sink_error_log_s``;
-the others at DEBUG). Nothing per message above DEBUG.
+the others at DEBUG), ``tap failed: broker=...`` (a bug of the tap's own,
+with traceback; it connects again). Nothing per message above DEBUG.
 """
 
 from __future__ import annotations
