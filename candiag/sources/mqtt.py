@@ -183,11 +183,11 @@ class MqttTap:
         up yet: the sink hears when the channel is)."""
         if self._started:
             raise AdapterError(f"tap already started: broker={self.broker}")
-        self._started = True
         try:
             self._wake_r, self._wake_w = socket.socketpair()
         except OSError as exc:
             raise AdapterError(f"cannot start the tap: broker={self.broker}: {exc}") from exc
+        self._started = True
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
         self._thread = threading.Thread(target=self._run, name=f"candiag-mqtt-{self.broker}",
