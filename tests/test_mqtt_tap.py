@@ -657,6 +657,28 @@ def test_the_horizon_waits_for_a_coalesced_message(mosquitto: BrokerAddress, tap
     assert sink.of("event")[1][1] == 210.0 and tap.horizon == 210.0
 
 
+def test_a_flush_reads_a_coalesced_message_at_once(mosquitto: BrokerAddress, tap_for,
+                                                   publish) -> None:
+    tap, sink = tap_for(mosquitto, coalesce_s=3.0)
+    pub = publish(mosquitto)
+    pub.send(EVENT, b"a")
+    sink.wait(lambda s: len(s.of("event")) == 1)  # read; now the tap waits 3 s
+    pub.send(EVENT, b"b")
+    time.sleep(0.2)
+    assert len(sink.of("event")) == 1
+    t0 = time.monotonic()
+    tap.flush()
+    sink.wait(lambda s: len(s.of("event")) == 2)
+    assert time.monotonic() - t0 < 1.0  # not the rest of the 3 s
+    tap.flush()  # a flush with nothing to read: the tap goes on
+    pub.send(EVENT, b"c")
+    sink.wait(lambda s: len(s.of("event")) == 3)
+    assert tap.connected and sink.channel() == [True]
+    t0 = time.monotonic()
+    tap.stop()
+    assert time.monotonic() - t0 < 1.0
+
+
 def test_coalescing_delivers_every_message_in_order_stamped_after_its_publish(
         mosquitto: BrokerAddress, tap_for, publish) -> None:
     tap, sink = tap_for(mosquitto, events=(EVENT, OTHER_EVENT), coalesce_s=0.05)

@@ -110,14 +110,14 @@ class Agent:
                 continue
             sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
-                          clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2)
+                          clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
+                          coalesce_s=self.coalesce_s)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
         self.monitor.set_horizons(
             [(_horizon(source), fed_by(self.model, bus))
              for bus, source in self.sources.items()]
-            + [(_horizon(tap), fed_by(self.model, cid)) for cid, tap in self.taps.items()
-               if hasattr(type(tap), "horizon")])
+            + [(_horizon(tap), fed_by(self.model, cid)) for cid, tap in self.taps.items()])
 
     def start(self) -> None:
         if self.control is not None:

@@ -5,7 +5,8 @@ interceptors) is watched by a tap behind the middleware-neutral interface
 of :mod:`.channel`; one module per middleware::
 
     channel   ChannelTap and ChannelSink (Protocols), the call convention
-    mqtt      MqttTap: paho-mqtt, MQTT 3.1.1 (docs/event-channel.md)
+    mqtt      MqttTap: a passive MQTT 3.1.1 subscriber of its own (mqttwire)
+              on a plain socket (docs/event-channel.md)
     broker    a mosquitto (or embedded amqtt) broker for tests and the demo
 
 Taps are loaded lazily from :data:`TAPS` (name -> (module, class)), so that

@@ -213,6 +213,28 @@ class MqttTap:
             self._wake_w.close()
             self._wake_r.close()
 
+    def flush(self) -> None:
+        """End a coalescing wait now: what waits in the socket is read at
+        once (the agent, when a diagnosis is due). Nothing while not
+        running."""
+        if not self._started or self._stopped or self._wake_w is None:
+            return
+        try:
+            self._wake_w.send(b"f")
+        except OSError:  # full: a wake-up is pending already
+            pass
+
+    def _woken(self) -> bool:
+        """The wake-up socket is readable: empty it; whether stop() it was
+        (a flush is not)."""
+        assert self._wake_r is not None
+        try:
+            while self._wake_r.recv(64):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+        return self._stop_event.is_set()
+
     def __enter__(self) -> MqttTap:
         self.start()
         return self
@@ -281,8 +303,11 @@ class MqttTap:
     def _sleep(self, seconds: float) -> bool:
         """Wait ``seconds`` or until stop(); whether stopped."""
         assert self._wake_r is not None
-        if seconds > 0:
-            select.select([self._wake_r], [], [], seconds)
+        until = time.monotonic() + seconds
+        while seconds > 0:
+            if select.select([self._wake_r], [], [], seconds)[0] and self._woken():
+                return True
+            seconds = until - time.monotonic()
         return self._stop_event.is_set()
 
     def _connection(self) -> bool:
@@ -388,7 +413,10 @@ class MqttTap:
                     if not ready:
                         continue
                     if len(ready) > 1 or ready[0][0] != sock_fd:
-                        return self._stopping(sock)
+                        if self._woken():
+                            return self._stopping(sock)
+                        if not any(fd == sock_fd for fd, _ in ready):
+                            continue  # a flush with nothing to read
                 was_up = self._state == _UP
                 got = self._read(sock, decoder)
                 coalesced = False
@@ -400,7 +428,7 @@ class MqttTap:
                     # a whole read (got < 0: the budget was used up, read on at once) taken
                     # while up: let the next messages gather in the socket for coalesce_s
                     elif got > 0 and coalesce_ms and was_up:
-                        if waker.poll(coalesce_ms):
+                        if waker.poll(coalesce_ms) and self._woken():  # else a flush: read now
                             return self._stopping(sock)
                         coalesced = True
         except _Closed as exc:
