@@ -105,6 +105,8 @@ def _explain(model, settle_ms: float, row: dict, events: list[dict]) -> dict:
         window = _window_ms(model, first["observer"])
         out.update(detect_observer=first["observer"], detect_window_ms=window,
                    detect_goal_ms=window + DETECT_SLACK_MS)
+        if "at" in first:  # when the agent logged it, after the violation's own time
+            out["noticed_ms"] = round((first["t"] - first["at"]) * 1e3, 1)
     if diagnosis is not None:
         changes = [e.get("at", e["t"]) for e in events
                    if e["event"] in CHANGES and e.get("at", e["t"]) <= diagnosis["t"]]
@@ -242,7 +244,7 @@ def summarize(name: str, rows: list[dict], runs: int) -> dict:
                  "restarted_as_paper": sum(r.get("restarted") == RESTARTED.get(name) for r in rows),
                  "restarted_seen": sorted({",".join(r.get("restarted") or []) or "-" for r in rows}),
                  "repairs_max": max((r.get("repairs", 0) for r in rows), default=0)}
-    for key in ("detect_ms", "diagnosis_ms", "after_last_change_ms", "recover_ms"):
+    for key in ("detect_ms", "noticed_ms", "diagnosis_ms", "after_last_change_ms", "recover_ms"):
         p50, top = _pct(col(key))
         out[key] = {"p50": p50, "max": top, "n": len(col(key))}
     detect_goals = col("detect_goal_ms")
@@ -278,7 +280,7 @@ def print_table(summaries: list[dict], idle: dict | None, runs: int, failures: l
 
 def print_faults(summaries: list[dict], runs: int) -> None:
     print(f"candiag demo faults, {runs} run(s) (p50/max ms; met: runs within the goal)\n")
-    head = ("fault", "correct", "paper set", "detect", "goal", "met", "diagnosis",
+    head = ("fault", "correct", "paper set", "detect", "goal", "met", "noticed", "diagnosis",
             "after last change", "goal", "met", "recover", "goal", "met")
     lines = [head]
     for s in summaries:
@@ -286,7 +288,8 @@ def print_faults(summaries: list[dict], runs: int) -> None:
         lines.append((
             s["fault"], f"{s['correct']}/{n}", f"{s['restarted_as_paper']}/{n}",
             _fmt(s["detect_ms"]), "-" if s["detect_goal_ms"] is None else f"{s['detect_goal_ms']:.0f}",
-            f"{s['detect_met']}/{n}", _fmt(s["diagnosis_ms"]), _fmt(s["after_last_change_ms"]),
+            f"{s['detect_met']}/{n}", _fmt(s["noticed_ms"]), _fmt(s["diagnosis_ms"]),
+            _fmt(s["after_last_change_ms"]),
             "-" if s["diagnosis_goal_ms"] is None else f"{s['diagnosis_goal_ms']:.0f}",
             f"{s['diagnosis_met']}/{n}", _fmt(s["recover_ms"]),
             "-" if s["recover_goal_ms"] is None else str(s["recover_goal_ms"]),
@@ -303,8 +306,9 @@ def print_faults(summaries: list[dict], runs: int) -> None:
     if odd:
         print("restart sets seen where not always the paper's: " + "; ".join(odd))
     print("detect goal: the first violated observer's window + 50 ms (alive/threads: the 100 ms "
-          "sample period + 50 ms); diagnosis goal: settle time + 10 ms after the last observer "
-          "change (from the event log)")
+          "sample period + 50 ms); noticed: how long after that violation the agent logged it "
+          "(its tick, and a reader's batch); diagnosis goal: settle time + 10 ms after the last "
+          "observer change (from the event log)")
 
 
 def print_idle(idle: dict) -> None:
