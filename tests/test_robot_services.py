@@ -828,3 +828,40 @@ if __name__ == "__main__":
     result = _netns_scenario()
     print("RESULT " + json.dumps(result), flush=True)
     sys.exit(0)
+
+
+def test_process_source_asks_the_supervisor_only_when_its_process_is_gone(tmp_path: Path) -> None:
+    """A systemd supervisor answers pid() with a systemctl call: asking it at
+    every sample (10 Hz, every service) would cost more than the agent."""
+    model = _sleeper_model(tmp_path / "unused.pid")
+    first = subprocess.Popen([PYTHON3, "-c", SLEEPER, "known"])
+    second: subprocess.Popen | None = None
+    current = {"known": first.pid}
+    asked: list[str] = []
+
+    def pid_of(sid: str) -> int | None:
+        asked.append(sid)
+        return current.get(sid)
+
+    try:
+        time.sleep(0.2)
+        source = ProcessSource(model, pid_of, rescan_s=10.0)
+        for i in range(20):
+            assert source.sample(100.0 + i * 0.1)["known"].pid == first.pid  # type: ignore[union-attr]
+        assert asked.count("known") == 1  # once, to find it
+        first.kill()
+        first.wait()
+        second = subprocess.Popen([PYTHON3, "-c", SLEEPER, "known"])
+        current["known"] = second.pid  # restarted by the supervisor
+        time.sleep(0.2)
+        again = source.sample(103.0)["known"]
+        assert again is not None and again.pid == second.pid
+        assert asked.count("known") == 2
+        source.sample(103.1)
+        assert asked.count("known") == 2
+        source.close()
+    finally:
+        for proc in (first, second):
+            if proc is not None:
+                proc.kill()
+                proc.wait()

@@ -132,6 +132,16 @@ class ProcessSource:
         found: dict[str, ProcessSample | None] = {}
         missing: list[str] = []
         for sid in self.components:
+            tracked = self._tracked.get(sid)
+            if tracked is not None:
+                # a process we read is the service's as long as it lives (the
+                # stat file kept open fails once it is gone, even if its pid
+                # is reused): the supervisor is asked again only then, which
+                # for systemd is a systemctl call
+                sample = self._sample(sid, tracked.pid, tracked.by)
+                if sample is not None and sample.alive:
+                    found[sid] = sample
+                    continue
             pid, by = self._known(sid)
             sample = self._sample(sid, pid, by) if pid is not None else None
             if sample is None or not sample.alive:
