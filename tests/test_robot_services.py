@@ -865,3 +865,42 @@ def test_process_source_asks_the_supervisor_only_when_its_process_is_gone(tmp_pa
             if proc is not None:
                 proc.kill()
                 proc.wait()
+
+
+def test_process_source_reads_alive_only_services_in_full_once_a_second(tmp_path: Path) -> None:
+    """Liveness from one poll over pidfds; /proc/PID/stat only where an
+    observer needs more than life, or every full_every samples."""
+    cmd = json.dumps(SLEEPER)
+    model = parse_model(
+        "name: procs\nservices:\n"
+        f"  lives: {{run: [{PYTHON3}, -c, {cmd}, lives]}}\n"
+        f"  counted: {{run: [{PYTHON3}, -c, {cmd}, counted]}}\n"
+        "observers:\n"
+        "  lives_alive: {type: alive, service: lives}\n"
+        "  counted_threads: {type: threads, service: counted, min: 2}\n", "procs")
+    lives = subprocess.Popen([PYTHON3, "-c", SLEEPER, "lives"])
+    counted = subprocess.Popen([PYTHON3, "-c", SLEEPER, "counted"])
+    try:
+        time.sleep(0.3)
+        source = ProcessSource(model, {"lives": lives.pid, "counted": counted.pid}.get,
+                               full_every=5)
+        if not hasattr(os, "pidfd_open"):
+            pytest.skip("no pidfd here: every sample reads /proc")
+        assert source.needs_stat == {"counted"}
+        rounds = [source.sample(100.0 + i * 0.1) for i in range(10)]
+        lives_samples = [r["lives"] for r in rounds]
+        assert all(s is not None and s.alive and s.threads == 2 for s in lives_samples)
+        # read afresh at the first sample and at every 5th; the same object between
+        fresh = [i for i in range(1, 10) if lives_samples[i] is not lives_samples[i - 1]]
+        assert fresh == [4, 9]
+        counted_samples = [r["counted"] for r in rounds]
+        assert len({id(s) for s in counted_samples}) == 10  # read at every sample
+        lives.kill()
+        lives.wait()  # reaped: gone, not a zombie
+        time.sleep(0.05)
+        assert source.sample(102.0)["lives"] is None  # at the next sample, not the 5th
+        source.close()
+    finally:
+        for proc in (lives, counted):
+            proc.kill()
+            proc.wait()

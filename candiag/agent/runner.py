@@ -23,6 +23,7 @@ from ..monitor import Monitor
 from ..observers import Heartbeat
 from ..observers.frames import routers_for
 from ..report import build_report
+from ..waker import Waker
 from .control import ControlServer
 from .core import AgentCore, Decision
 from .eventlog import EventLog, repair_history
@@ -34,12 +35,12 @@ logger = logging.getLogger(__name__)
 
 class Agent:
     #: how long a flush waits for the readers at most
-    FLUSH_WAIT_S = 0.005
+    FLUSH_WAIT_S = 0.008
 
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
-                 verify_s: float | None = None, tick_s: float = 0.025, sample_s: float = 0.1,
-                 coalesce_s: float = 0.02,
+                 verify_s: float | None = None, tick_s: float = 0.05, sample_s: float = 0.1,
+                 frame_coalesce_s: float = 0.1, channel_coalesce_s: float = 0.025,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -49,8 +50,10 @@ class Agent:
         self.model = model
         self.clock = clock
         self.tick_s, self.sample_s = tick_s, sample_s
-        #: the readers sleep this long between batches (FrameSource, MqttTap)
-        self.coalesce_s = coalesce_s
+        #: the readers sleep this long between batches. Frames keep their
+        #: kernel stamps, so a longer sleep costs nothing but latency; MQTT
+        #: messages are stamped when read, up to channel_coalesce_s late.
+        self.frame_coalesce_s, self.channel_coalesce_s = frame_coalesce_s, channel_coalesce_s
         self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
         self.lock = threading.Lock()
         self.log = EventLog(event_log)
@@ -63,7 +66,7 @@ class Agent:
                               history=history)
         self.routers = routers_for(model, self.logics)
         self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit,
-                                         coalesce_s=coalesce_s)
+                                         coalesce_s=frame_coalesce_s)
                         for bus, router in self.routers.items()}
         self.sinks: dict[str, ObserverSink] = {}
         self.taps: dict[str, Any] = {}
@@ -78,6 +81,7 @@ class Agent:
         self.notify = SdNotify()
         self.started = clock()
         self._stop = threading.Event()
+        self._waker = Waker()  # the loop's sleep, ended by stop()
         self._node_repairers: dict[str, Any] = {}
         self._repair_buses: list[Any] = []
 
@@ -111,7 +115,7 @@ class Agent:
             sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
-                          coalesce_s=self.coalesce_s)
+                          coalesce_s=self.channel_coalesce_s)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
         self.monitor.set_horizons(
@@ -140,6 +144,7 @@ class Agent:
 
     def stop(self) -> None:
         self._stop.set()
+        self._waker.wake()
 
     def close(self) -> None:
         self.notify.stopping()
@@ -204,7 +209,9 @@ class Agent:
                 due = self.monitor.last_change + self.monitor.settle_s - self.clock()
                 if 0 < due < wait:
                     wait = due + 0.0005  # a wait may end a hair early: not before it is due
-                self._stop.wait(wait)
+                elif due <= 0 and self.monitor.violated() and not self.monitor.stable(self.clock()):
+                    wait = 0.001  # due, but a reader has not delivered up to now yet: soon again
+                self._waker.sleep(wait)
         finally:
             self.close()
 
@@ -228,7 +235,7 @@ class Agent:
             logger.warning("sampling failed: error=%s", exc)
             return
         for cid, sample in samples.items():
-            if sample is None:
+            if sample is None or sample is self.samples.get(cid):  # not read again this time
                 continue
             prev = self._last_cpu.get(cid)
             if prev is not None and prev[2] == sample.pid and now > prev[0]:

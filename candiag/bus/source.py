@@ -42,6 +42,7 @@ import can
 from ..errors import AdapterError
 from ..model.types import Component, Model, ObserverType
 from ..observers.frames import FrameRouter
+from ..waker import Waker
 
 logger = logging.getLogger(__name__)
 
@@ -121,7 +122,7 @@ class FrameSource:
         self.restarts = 0
         self.errors = 0
         self._stop = threading.Event()
-        self._wake = threading.Event()  # ends a sleep between batches (flush, stop)
+        self._wake = Waker()  # ends a sleep between batches (flush, stop)
         self._thread: threading.Thread | None = None
         self._bus_lock = threading.Lock()
         self._horizon: float | None = None  # None: nothing waits to be routed
@@ -143,7 +144,7 @@ class FrameSource:
 
     def stop(self) -> None:
         self._stop.set()
-        self._wake.set()
+        self._wake.wake()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
@@ -153,7 +154,7 @@ class FrameSource:
         """Read what waits now instead of at the end of the sleep between
         batches (the agent, when a diagnosis is due: it needs every
         observer's input up to that moment)."""
-        self._wake.set()
+        self._wake.wake()
 
     def check(self) -> bool:
         """Restart a reader thread that died; True if it was alive."""
@@ -283,8 +284,7 @@ class FrameSource:
                 self._horizon = batch[-1][0]
             else:
                 self._horizon = drained_at  # held there while frames may wait unread
-                self._wake.wait(coalesce)
-                self._wake.clear()
+                self._wake.sleep(coalesce)
 
     def _deliver(self, batch: list[tuple[float, can.Message]]) -> None:
         if not batch:

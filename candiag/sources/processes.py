@@ -29,6 +29,15 @@ On this project's 2-core machine, 20 processes at 10 Hz cost about 0.3 %
 of a core with ``proc`` and 1.1 % with ``psutil`` (two file opens a sample
 and psutil's wrappers): ``benchmarks/processes.py`` prints both.
 
+Where Linux gives pidfds (``os.pidfd_open``, Linux 5.3), the ``proc``
+reader also keeps one per process; one ``poll`` over all of them says which
+processes ended since the last sample. A service whose observers only ask
+whether it lives (``alive``) is then read in full only every
+``full_every`` samples (its thread count and CPU for the health report),
+and its last sample is returned meanwhile, the same object; one that ended
+is read at once. Services with ``threads``, ``progress`` or ``memory``
+observers are read at every sample.
+
 The CPU time (user + system) is read, by either reader, from the process's
 CPU clock (``clock_gettime`` on the clock id of the pid,
 ``CPUCLOCK_SCHED``: the kernel's nanosecond runtime of the whole thread
@@ -49,6 +58,7 @@ from __future__ import annotations
 
 import logging
 import os
+import select
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
@@ -94,6 +104,8 @@ class _Tracked:
     fd: int | None = None        # /proc/PID/stat, kept open (reader "proc")
     rss_mb: float = 0.0
     ticks: int = 0
+    pidfd: int | None = None     # readable once the process ended
+    last: ProcessSample | None = None  # the last full sample of it alive
 
 
 class ProcessSource:
@@ -103,7 +115,8 @@ class ProcessSource:
 
     def __init__(self, model: Model, pid_of: Callable[[str], int | None] | None = None, *,
                  rescan_s: float = 1.0, rss_every: int = 10, reader: str | None = None,
-                 processes: Callable[[], Iterable[ProcInfo]] | None = None) -> None:
+                 processes: Callable[[], Iterable[ProcInfo]] | None = None,
+                 full_every: int = 10) -> None:
         if reader is None:
             reader = "proc" if os.path.isdir(f"{PROC}/self/task") else "psutil"
         if reader not in READERS:
@@ -116,6 +129,15 @@ class ProcessSource:
             cid: model.components[cid] for cid in dict.fromkeys(ids)}
         self.pid_of = pid_of
         self.rescan_s = rescan_s
+        #: services read in full at every sample: an observer judges more than life
+        self.needs_stat = frozenset(
+            o.component for o in model.observers.values()
+            if o.type in (ObserverType.THREADS, ObserverType.PROGRESS, ObserverType.MEMORY)
+            and o.component is not None)
+        self.full_every = max(1, int(full_every))
+        self._round = 0
+        self._pidfds: dict[int, str] = {}  # pidfd -> service
+        self._pidpoll = select.poll()
         self.rss_every = max(1, rss_every)
         self._processes = processes or _all_processes
         self._tracked: dict[str, _Tracked] = {}
@@ -131,8 +153,15 @@ class ProcessSource:
     def sample(self, now: float) -> dict[str, ProcessSample | None]:
         found: dict[str, ProcessSample | None] = {}
         missing: list[str] = []
+        self._round += 1
+        full = self._round % self.full_every == 0
+        ended = {self._pidfds[fd] for fd, _ in self._pidpoll.poll(0)} if self._pidfds else ()
         for sid in self.components:
             tracked = self._tracked.get(sid)
+            if tracked is not None and tracked.pidfd is not None and tracked.last is not None \
+                    and not full and sid not in ended and sid not in self.needs_stat:
+                found[sid] = tracked.last  # alive, and only life is asked: as it was
+                continue
             if tracked is not None:
                 # a process we read is the service's as long as it lives (the
                 # stat file kept open fails once it is gone, even if its pid
@@ -211,17 +240,21 @@ class ProcessSource:
             time.clock_gettime(clock)  # type: ignore[arg-type]
         except (OSError, OverflowError, AttributeError):
             clock = None
-        fd = None
+        fd = pidfd = None
         if self.reader == "proc":
             try:
                 fd = os.open(f"{PROC}/{pid}/stat", os.O_RDONLY | os.O_CLOEXEC)
             except OSError:
                 return None
+            pidfd = _pidfd_open(pid)
         if tracked is not None:
             self._close(tracked)
             logger.info("lost: service=%s pid=%d", sid, tracked.pid)
         logger.info("found: service=%s pid=%d by=%s", sid, pid, by)
-        tracked = self._tracked[sid] = _Tracked(pid, proc, by, clock, fd)
+        tracked = self._tracked[sid] = _Tracked(pid, proc, by, clock, fd, pidfd=pidfd)
+        if pidfd is not None:
+            self._pidfds[pidfd] = sid
+            self._pidpoll.register(pidfd, select.POLLIN)
         return tracked
 
     def _forget(self, sid: str) -> None:
@@ -231,11 +264,15 @@ class ProcessSource:
             self._close(tracked)
             logger.info("lost: service=%s pid=%d", sid, tracked.pid)
 
-    @staticmethod
-    def _close(tracked: _Tracked) -> None:
+    def _close(self, tracked: _Tracked) -> None:
         if tracked.fd is not None:
             os.close(tracked.fd)
             tracked.fd = None
+        if tracked.pidfd is not None:
+            self._pidpoll.unregister(tracked.pidfd)
+            del self._pidfds[tracked.pidfd]
+            os.close(tracked.pidfd)
+            tracked.pidfd = None
 
     def close(self) -> None:
         """Close the files kept open on /proc (idempotent)."""
@@ -273,8 +310,9 @@ class ProcessSource:
                 cpu = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
         except (OSError, ValueError, IndexError):
             return None
-        return ProcessSample(tracked.pid, alive=True, zombie=False, threads=threads, cpu_s=cpu,
-                             rss_mb=rss_pages * _PAGE / _MB)
+        tracked.last = ProcessSample(tracked.pid, alive=True, zombie=False, threads=threads,
+                                     cpu_s=cpu, rss_mb=rss_pages * _PAGE / _MB)
+        return tracked.last
 
     def _sample_psutil(self, tracked: _Tracked) -> ProcessSample | None:
         """ONE ``psutil.Process.oneshot()``: status, threads, and every
@@ -310,6 +348,14 @@ class ProcessSource:
                 return None  # ended since the oneshot
         return ProcessSample(pid, alive=True, zombie=False, threads=threads, cpu_s=cpu,
                              rss_mb=tracked.rss_mb)
+
+
+def _pidfd_open(pid: int) -> int | None:
+    """A pidfd of ``pid`` (close-on-exec), None where there is none."""
+    try:
+        return os.pidfd_open(pid)  # type: ignore[attr-defined]
+    except (AttributeError, OSError):
+        return None
 
 
 def _read_pid(path: str) -> int | None:

@@ -1,0 +1,56 @@
+"""A sleep that another thread can end: poll(2) on a pipe.
+
+``threading.Event.wait(timeout)`` builds a lock and a condition per call;
+on the 2-core VMs this project is measured on, a thread woken that way
+costs about twice what a ``poll`` on a pipe does (100 against 47 µs of CPU
+per wake-up at 40 wake-ups/s, a bare loop). The agent's loop and the frame
+readers sleep between every tick and batch, so they use this.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+
+
+class Waker:
+    """``sleep(s)`` until ``s`` passed or :meth:`wake` was called (from any
+    thread). A wake before the sleep ends the next sleep at once; several
+    wakes end one sleep."""
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._poll = select.poll()
+        self._poll.register(self._r, select.POLLIN)
+        self._closed = False
+
+    def sleep(self, seconds: float) -> bool:
+        """Whether it was woken (rather than the time running out)."""
+        if self._closed:
+            return True
+        if not self._poll.poll(max(0.0, seconds) * 1e3):
+            return False
+        try:
+            while os.read(self._r, 512):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+        return True
+
+    def wake(self) -> None:
+        try:
+            os.write(self._w, b"w")
+        except (BlockingIOError, OSError):  # full: a wake is pending already; closed
+            pass
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            os.close(self._w)
+            os.close(self._r)
+
+    def __del__(self) -> None:  # noqa: D105 - the pipe must not leak with its owner
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
