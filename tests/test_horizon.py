@@ -160,3 +160,19 @@ def test_the_monitor_collects_the_notices_of_heartbeat_and_emcy_observers(robot)
     assert [(n.observer, n.at) for n in notices] == [("drive_heartbeat", 0.2), ("sonar_emcy", 0.3)]
     assert notices[0].what.startswith("unexpected boot-up") and "0x8110" in notices[1].what
     assert monitor.notices() == []  # taken
+
+
+def test_the_channel_batches_are_a_quarter_of_the_tightest_channel_bound(robot) -> None:
+    import dataclasses
+
+    from candiag.agent.runner import MAX_CHANNEL_COALESCE_S, channel_coalesce
+
+    assert channel_coalesce(robot) == pytest.approx(0.025)  # answers within 100 ms
+    spec = robot.observers["motion_calls"]
+    tight = dataclasses.replace(spec, params={**spec.params, "answer_within_ms": 20})
+    tighter = dataclasses.replace(robot, observers={**robot.observers, "motion_calls": tight})
+    assert channel_coalesce(tighter) == pytest.approx(0.005)
+    frames_only = dataclasses.replace(robot, observers={
+        oid: o for oid, o in robot.observers.items()
+        if o.type.value not in ("periodic_event", "periodic_call", "conditional_event")})
+    assert channel_coalesce(frames_only) == MAX_CHANNEL_COALESCE_S

@@ -18,7 +18,7 @@ from typing import Any, Callable, Mapping
 
 from ..bus.source import FrameSource
 from ..errors import AdapterError, CandiagError
-from ..model.types import Kind, Model
+from ..model.types import Kind, Model, ObserverType
 from ..monitor import Monitor
 from ..observers import Heartbeat
 from ..observers.frames import routers_for
@@ -40,7 +40,7 @@ class Agent:
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
                  verify_s: float | None = None, tick_s: float = 0.05, sample_s: float = 0.1,
-                 frame_coalesce_s: float = 0.1, channel_coalesce_s: float = 0.025,
+                 frame_coalesce_s: float = 0.1, channel_coalesce_s: float | None = None,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -52,8 +52,11 @@ class Agent:
         self.tick_s, self.sample_s = tick_s, sample_s
         #: the readers sleep this long between batches. Frames keep their
         #: kernel stamps, so a longer sleep costs nothing but latency; MQTT
-        #: messages are stamped when read, up to channel_coalesce_s late.
-        self.frame_coalesce_s, self.channel_coalesce_s = frame_coalesce_s, channel_coalesce_s
+        #: messages are stamped when read, up to channel_coalesce_s late
+        #: (default: a quarter of the tightest event-channel time bound).
+        self.frame_coalesce_s = frame_coalesce_s
+        self.channel_coalesce_s = channel_coalesce(model) if channel_coalesce_s is None \
+            else channel_coalesce_s
         self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
         self.lock = threading.Lock()
         self.log = EventLog(event_log)
@@ -349,6 +352,29 @@ class Agent:
         if cmd == "status":
             return self.report()
         return {"error": f"unknown command {cmd!r}; known: ping, status"}
+
+
+#: the MQTT tap's batches are this far apart at most
+MAX_CHANNEL_COALESCE_S = 0.05
+
+
+def channel_coalesce(model: Model) -> float:
+    """How long the event-channel tap may let messages gather: a quarter of
+    the tightest time bound of the observers it feeds (an answer within,
+    a response within, a largest gap), at most 50 ms. A message is stamped
+    when it is read, so every gap and latency it measures is off by up to
+    that much: a quarter leaves a healthy producer three quarters of its
+    bound. The robot: answers within 100 ms, so 25 ms."""
+    bounds = []
+    for spec in model.observers.values():
+        p = spec.params
+        if spec.type in (ObserverType.PERIODIC_EVENT, ObserverType.PERIODIC_CALL,
+                         ObserverType.CONDITIONAL_EVENT):
+            bounds += [float(p[k]) for k in ("max_gap_ms", "answer_within_ms", "within_ms")
+                       if p.get(k)]
+    if not bounds:
+        return MAX_CHANNEL_COALESCE_S
+    return min(MAX_CHANNEL_COALESCE_S, min(bounds) / 4 / 1e3)
 
 
 def _horizon(source: Any) -> Callable[[], float]:
