@@ -176,3 +176,23 @@ def test_the_channel_batches_are_a_quarter_of_the_tightest_channel_bound(robot) 
         oid: o for oid, o in robot.observers.items()
         if o.type.value not in ("periodic_event", "periodic_call", "conditional_event")})
     assert channel_coalesce(frames_only) == MAX_CHANNEL_COALESCE_S
+
+
+def test_an_observer_reset_after_the_horizon_waits_for_it(robot) -> None:
+    """After a repair the observers restart at R while a frame reader's
+    horizon is still before R: nothing is judged before R, and no
+    transition is dated before it."""
+    monitor = Monitor(robot)
+    monitor.reset(0.0)
+    horizon = [0.0]
+    monitor.set_horizons([(lambda: horizon[0], ["drive_emcy", "sync"])])
+    monitor.reset(10.0)  # the repair's end
+    monitor.logics["sync"].feed(9.99)  # routed after the reset, arrived before it
+    horizon[0] = 9.9
+    assert [c for c in monitor.tick(10.05) if c.observer in ("drive_emcy", "sync")] == []
+    assert monitor.logics["drive_emcy"].state is ObserverState.UNKNOWN
+    horizon[0] = 10.04
+    changes = {c.observer: c for c in monitor.tick(10.06)}
+    assert changes["drive_emcy"].state is ObserverState.OK
+    assert changes["drive_emcy"].at >= 10.0
+    assert changes["sync"].state is ObserverState.OK and changes["sync"].at >= 10.0

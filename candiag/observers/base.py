@@ -74,7 +74,9 @@ class ObserverLogic:
         self.state = UNKNOWN
         self.since = now
         self.detail = "started"
-        self.due = 0.0
+        # nothing to judge before it started: a source's horizon may still be
+        # earlier (frames read in a batch), and a transition must not predate it
+        self.due = now
         self._reset(now)
 
     def _reset(self, now: float) -> None:
@@ -85,7 +87,7 @@ class ObserverLogic:
         raise NotImplementedError
 
     def tick(self, now: float) -> Transition | None:
-        if now < self.due:
+        if now < self.due or now < self.started:  # (a feed may have set due back)
             return None
         self.due = 0.0  # evaluate() sets the next one where it knows it
         state, detail, at = self.evaluate(now)
