@@ -114,14 +114,14 @@ def bench_bare(n: int) -> dict:
     return {"frames": got, "frames_per_s": round(got / wall)}
 
 
-def bench_live(seconds: float, rate: float = 8500.0) -> dict:
+def bench_live(seconds: float, rate: float = 8500.0, coalesce_s: float = 0.0) -> dict:
     channel = f"live-{time.monotonic_ns()}"
     model = big_model(channel)
     monitor = Monitor(model)
     router = routers_for(model, monitor.logics)["can0"]
     lock = threading.Lock()
     monitor.reset(time.monotonic())
-    source = FrameSource(model, "can0", router, lock)
+    source = FrameSource(model, "can0", router, lock, coalesce_s=coalesce_s)
     source.start()
     tx = can.Bus(interface="virtual", channel=channel)
     frames = recorded(int(seconds * rate))
@@ -159,7 +159,7 @@ def bench_live(seconds: float, rate: float = 8500.0) -> dict:
     source.stop()
     tx.shutdown()
     return {"sent": len(frames), "received": received, "lost": len(frames) - received,
-            "rate_fps": round(len(frames) / sent_wall),
+            "rate_fps": round(len(frames) / sent_wall), "coalesce_s": coalesce_s,
             "reader_cpu_percent": round(100 * reader_cpu / sent_wall, 1) if reader_cpu >= 0 else None,
             "ticker_cpu_percent": round(100 * ticker_cpu / sent_wall, 1) if ticker_cpu >= 0 else None,
             "source_and_observers_cpu_percent": round(100 * (reader_cpu + ticker_cpu) / sent_wall, 1),
@@ -188,7 +188,8 @@ def main() -> int:
     replay = bench_replay(args.frames)
     bare = bench_bare(min(args.frames, 300_000))
     live = bench_live(args.live_s)
-    result = {"replay": replay, "bare_python_can": bare, "live": live,
+    batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
+    result = {"replay": replay, "bare_python_can": bare, "live": live, "live_batched": batched,
               "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
     if args.json:
         print(json.dumps(result))
@@ -198,14 +199,15 @@ def main() -> int:
           f"[{'pass' if replay['frames_per_s'] >= 200_000 else 'FAIL'}]")
     print(f"bare python-can virtual send+recv loop: {bare['frames_per_s']:,} frames/s; "
           f"engine/bare = {result['ratio_engine_to_bare']}")
-    print(f"live at {live['rate_fps']:,} frames/s on a virtual bus: sent {live['sent']}, received "
-          f"{live['received']}, lost {live['lost']} (goal 0)  "
-          f"[{'pass' if live['lost'] == 0 else 'FAIL'}]")
-    both = live["source_and_observers_cpu_percent"]
-    print(f"  source + observers: {both} % of one core (goal < 15)  "
-          f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
-          f"{live['reader_cpu_percent']} %, observer ticks (100 Hz) {live['ticker_cpu_percent']} %; "
-          f"whole process incl. the sender: {live['process_cpu_percent_incl_sender']} %")
+    for run, how in ((live, "a wake-up per frame"), (batched, "batches, 100 ms apart at most (the agent's)")):
+        print(f"live at {run['rate_fps']:,} frames/s on a virtual bus, {how}: sent {run['sent']}, "
+              f"received {run['received']}, lost {run['lost']} (goal 0)  "
+              f"[{'pass' if run['lost'] == 0 else 'FAIL'}]")
+        both = run["source_and_observers_cpu_percent"]
+        print(f"  source + observers: {both} % of one core (goal < 15)  "
+              f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
+              f"{run['reader_cpu_percent']} %, observer ticks (100 Hz) {run['ticker_cpu_percent']} %; "
+              f"whole process incl. the sender: {run['process_cpu_percent_incl_sender']} %")
     return 0
 
 

@@ -196,3 +196,19 @@ def test_an_observer_reset_after_the_horizon_waits_for_it(robot) -> None:
     assert changes["drive_emcy"].state is ObserverState.OK
     assert changes["drive_emcy"].at >= 10.0
     assert changes["sync"].state is ObserverState.OK and changes["sync"].at >= 10.0
+
+
+def test_a_busy_bus_shortens_the_sleep_between_batches(robot) -> None:
+    """A fixed 100 ms sleep on a full 1 Mbit/s bus (~8,500 frames/s) would
+    let 850 frames pile up, more than a socket's receive buffer holds: the
+    sleep lets about half a batch gather at the rate the last one came."""
+    from candiag.bus.source import MAX_BATCH
+
+    monitor = Monitor(robot)
+    router = routers_for(robot, monitor.logics)["can0"]
+    source = FrameSource(robot, "can0", router, threading.Lock(), coalesce_s=0.1)
+    assert source._sleep_for(10, 1.0) == 0.1  # no rate known yet
+    assert source._sleep_for(19, 1.1) == 0.1  # 190 frames/s: the whole 100 ms
+    sleep = source._sleep_for(850, 1.2)  # 8,500 frames/s
+    assert sleep == pytest.approx((MAX_BATCH / 2) / 8500)
+    assert sleep * 8500 <= MAX_BATCH / 2 + 1

@@ -23,7 +23,8 @@ With ``coalesce_s`` the reader drains every frame waiting, routes the batch
 under one lock, then sleeps ``coalesce_s`` before it waits again: at a few
 hundred frames per second one wake-up carries several frames, which is most
 of the saving (a wake-up, a lock, a select per frame). A batch of
-:data:`MAX_BATCH` frames means the bus is busy: no sleep then. While frames
+:data:`MAX_BATCH` frames means the bus is busy: no sleep then; on a busy
+bus the sleep shortens so that half a batch gathers. While frames
 wait, :attr:`FrameSource.horizon` says up to when everything has been
 routed; the agent evaluates this bus's observers there, not at ``now``, so a
 frame that arrived but is not read yet never looks missing.
@@ -126,6 +127,7 @@ class FrameSource:
         self._thread: threading.Thread | None = None
         self._bus_lock = threading.Lock()
         self._horizon: float | None = None  # None: nothing waits to be routed
+        self._last_drain: float | None = None
 
     @property
     def horizon(self) -> float:
@@ -282,9 +284,22 @@ class FrameSource:
                 self._horizon = None
             elif len(batch) >= MAX_BATCH:  # more wait: read on at once
                 self._horizon = batch[-1][0]
+                self._last_drain = drained_at
             else:
                 self._horizon = drained_at  # held there while frames may wait unread
-                self._wake.sleep(coalesce)
+                self._wake.sleep(self._sleep_for(len(batch), drained_at))
+
+    def _sleep_for(self, frames: int, drained_at: float | None) -> float:
+        """The sleep before the next batch: ``coalesce_s``, or less on a busy
+        bus, so that about half a batch (MAX_BATCH / 2 frames) gathers at
+        the rate the last one came at. The socket's receive buffer holds
+        that many (a full 1 Mbit/s bus: some 8,500 frames/s, a 15 ms sleep),
+        where a fixed 100 ms sleep would overflow it."""
+        last, self._last_drain = self._last_drain, drained_at
+        if last is None or drained_at is None or drained_at <= last:
+            return self.coalesce_s
+        rate = frames / (drained_at - last)
+        return min(self.coalesce_s, (MAX_BATCH / 2) / rate) if rate > 0 else self.coalesce_s
 
     def _deliver(self, batch: list[tuple[float, can.Message]]) -> None:
         if not batch:
