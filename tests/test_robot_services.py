@@ -649,7 +649,13 @@ def test_process_source_finds_and_samples(tmp_path: Path, reader: str) -> None:
         while psutil.Process(known.pid).status() != psutil.STATUS_ZOMBIE:
             assert time.monotonic() < deadline
             time.sleep(0.01)
+        # the pidfd turns readable once every thread of it is gone, which may
+        # be a moment after /proc shows the leader a zombie: within a sample or two
         zombie = source.sample(now + 0.9)["known"]
+        deadline = time.monotonic() + 1.0
+        while zombie is not None and zombie.alive and time.monotonic() < deadline:
+            time.sleep(0.01)
+            zombie = source.sample(now + 0.9)["known"]
         assert zombie is not None and zombie.zombie and not zombie.alive
         known.wait()
         assert source.sample(now + 1.0)["known"] is None

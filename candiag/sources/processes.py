@@ -35,7 +35,8 @@ processes ended since the last sample. A service whose observers only ask
 whether it lives (``alive``) is then read in full only every
 ``full_every`` samples (its thread count and CPU for the health report),
 and its last sample is returned meanwhile, the same object; one that ended
-is read at once. Services with ``threads``, ``progress`` or ``memory``
+is read at once (the pidfd turns readable when the last of its threads is
+gone, which can be a moment after /proc shows it a zombie: a sample later). Services with ``threads``, ``progress`` or ``memory``
 observers are read at every sample.
 
 The CPU time (user + system) is read, by either reader, from the process's
