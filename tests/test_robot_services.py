@@ -726,8 +726,9 @@ def _netns_scenario() -> dict[str, Any]:
     def sniff() -> None:
         while not sniffing.is_set():
             msg = sniff_bus.recv(0.05)
-            if msg is not None:
-                frames.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+            if msg is not None:  # the kernel's stamp: the sniffer's own delays are not the bus's
+                at = time.monotonic() - max(0.0, time.time() - msg.timestamp)
+                frames.append((at, msg.arbitration_id, bytes(msg.data)))
     sniffer = threading.Thread(target=sniff)
     sniffer.start()
     network = run_nodes([NodeSpec("drive", 2, ROOT / "models/eds/drive.eds", 100, "drive"),
