@@ -212,3 +212,26 @@ def test_a_busy_bus_shortens_the_sleep_between_batches(robot) -> None:
     sleep = source._sleep_for(850, 1.2)  # 8,500 frames/s
     assert sleep == pytest.approx((MAX_BATCH / 2) / 8500)
     assert sleep * 8500 <= MAX_BATCH / 2 + 1
+
+
+def test_arrival_times_from_stamps_of_an_adapter_whose_clock_is_off() -> None:
+    from candiag.bus.source import MAX_AGE_S, ArrivalClock
+
+    kernel = ArrivalClock()  # stamps of the host's own clock: ages as they are
+    assert kernel.arrival(100.0, 0.0) == 100.0
+    assert kernel.arrival(100.1, 0.03) == pytest.approx(100.07)
+    assert kernel.arrival(100.2, -0.001) == 100.2  # a hair in the future: now
+    assert kernel.arrival(100.3, MAX_AGE_S + 0.1) == 100.3  # too old to trust: now
+    assert kernel.arrival(100.4, 1e9) == 100.4  # not the wall clock at all
+    ahead = ArrivalClock()  # an adapter 0.3 s behind the host: every age 0.3 s too much
+    assert ahead.arrival(10.0, 0.3) == 10.0
+    assert ahead.arrival(10.05, 0.33) == pytest.approx(10.02)
+    behind = ArrivalClock()  # 0.4 s ahead of the host: negative ages
+    assert behind.arrival(5.0, -0.4) == 5.0
+    assert behind.arrival(5.05, -0.39) == pytest.approx(5.04)
+    drifting = ArrivalClock()  # the offset grows 5 ms a second (a crystal drifts 0.05): followed
+    t = got = 0.0
+    for i in range(200):
+        t = i * 0.05
+        got = drifting.arrival(t, 0.3 + 0.005 * t)
+    assert got == pytest.approx(t, abs=0.011)  # not 0.35 s early

@@ -14,10 +14,15 @@ It never dies and never busy-loops because of the bus:
 Observers get the monotonic arrival time. Where the interface stamps frames
 with the wall clock at reception (socketcan and udp_multicast: the kernel's
 SO_TIMESTAMP; virtual: the sender's time), that stamp gives the arrival, as
-the age of the frame at reading subtracted from the monotonic read time; a
-stamp that is not the wall clock (some adapters count from their own start)
-or older than :data:`MAX_AGE_S` falls back to the read time. A reader that
-was held up therefore does not see a burst of frames as babbling.
+the age of the frame at reading subtracted from the monotonic read time. An
+adapter whose clock is off the host's by a steady amount (over
+:data:`OFFSET_MIN_S`), or drifts slowly, is taken as it is: ages then count
+from the youngest frame of the last one to two seconds
+(:class:`ArrivalClock`). A stamp more than
+:data:`STAMP_TRUST_S` from the wall clock (an adapter counting from its own
+start) and an age over :data:`MAX_AGE_S` fall back to the read time. A
+reader that was held up therefore does not see a burst of frames as
+babbling.
 
 With ``coalesce_s`` the reader drains every frame waiting, routes the batch
 under one lock, then sleeps ``coalesce_s`` before it waits again: at a few
@@ -51,8 +56,44 @@ BusFactory = Callable[..., can.BusABC]
 
 #: frames read in one go at most before they are routed
 MAX_BATCH = 256
-#: a wall-clock frame stamp older than this (or in the future) is not trusted
+#: a frame older than this (after the adapter's offset) is stamped when read
 MAX_AGE_S = 0.5
+#: a stamp further than this from the wall clock is not the wall clock at all
+STAMP_TRUST_S = 10.0
+#: an adapter clock off by less than this is taken as right (what a frame's
+#: youngest age shows then may as well be the reader's own delay)
+OFFSET_MIN_S = 0.02
+
+
+class ArrivalClock:
+    """Monotonic arrival times from frame stamps (see the module's
+    docstring). ``arrival(now, age)``: ``now`` the monotonic read time,
+    ``age`` the wall clock at reading minus the frame's stamp."""
+
+    WINDOW_S = 1.0
+
+    def __init__(self) -> None:
+        self.floor = 0.0           # the youngest age of the last two windows
+        self._window_min = STAMP_TRUST_S
+        self._window_end: float | None = None
+
+    def arrival(self, now: float, age: float) -> float:
+        if not -STAMP_TRUST_S < age < STAMP_TRUST_S:
+            return now
+        if age < self._window_min:
+            self._window_min = age
+        end = self._window_end
+        if end is None:
+            self.floor, self._window_end = age, now + self.WINDOW_S
+        elif now >= end:  # a new window: the floor follows the adapter's drift
+            self.floor = self._window_min
+            self._window_min, self._window_end = age, now + self.WINDOW_S
+        elif age < self.floor:
+            self.floor = age
+        floor = self.floor
+        if floor > OFFSET_MIN_S or floor < -OFFSET_MIN_S:  # less: a read delay, not an offset
+            age -= floor
+        return now - age if 0.0 <= age < MAX_AGE_S else now
 
 
 def bus_kwargs(component: Component, can_filters: list[dict] | None = None) -> dict[str, Any]:
@@ -128,6 +169,7 @@ class FrameSource:
         self._bus_lock = threading.Lock()
         self._horizon: float | None = None  # None: nothing waits to be routed
         self._last_drain: float | None = None
+        self.stamps = ArrivalClock()
 
     @property
     def horizon(self) -> float:
@@ -223,6 +265,7 @@ class FrameSource:
     def _run(self) -> None:
         backoff = self.BACKOFF_MIN_S
         route, clock, lock, wall = self.router.route, self.clock, self.lock, time.time
+        arrival = self.stamps.arrival
         coalesce = self.coalesce_s
         while not self._stop.is_set():
             try:
@@ -247,8 +290,7 @@ class FrameSource:
                         self._horizon = clock()  # held there until this frame is routed
                 while msg is not None:
                     now = clock()
-                    age = wall() - msg.timestamp
-                    batch.append((now - age if 0.0 <= age < MAX_AGE_S else now, msg))
+                    batch.append((arrival(now, wall() - msg.timestamp), msg))
                     if not coalesce or len(batch) >= MAX_BATCH:
                         break
                     drained_at = clock()  # what arrives from here on is not read yet
