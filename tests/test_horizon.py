@@ -162,16 +162,16 @@ def test_the_monitor_collects_the_notices_of_heartbeat_and_emcy_observers(robot)
     assert monitor.notices() == []  # taken
 
 
-def test_the_channel_batches_are_a_quarter_of_the_tightest_channel_bound(robot) -> None:
+def test_the_channel_batches_are_half_the_tightest_channel_bound(robot) -> None:
     import dataclasses
 
     from candiag.agent.runner import MAX_CHANNEL_COALESCE_S, channel_coalesce
 
-    assert channel_coalesce(robot) == pytest.approx(0.025)  # answers within 100 ms
+    assert channel_coalesce(robot) == pytest.approx(0.05)  # answers within 100 ms
     spec = robot.observers["motion_calls"]
     tight = dataclasses.replace(spec, params={**spec.params, "answer_within_ms": 20})
     tighter = dataclasses.replace(robot, observers={**robot.observers, "motion_calls": tight})
-    assert channel_coalesce(tighter) == pytest.approx(0.005)
+    assert channel_coalesce(tighter) == pytest.approx(0.01)
     frames_only = dataclasses.replace(robot, observers={
         oid: o for oid, o in robot.observers.items()
         if o.type.value not in ("periodic_event", "periodic_call", "conditional_event")})

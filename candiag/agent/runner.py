@@ -25,7 +25,7 @@ from ..observers.frames import routers_for
 from ..report import build_report
 from ..waker import Waker
 from .control import ControlServer
-from .core import AgentCore, Decision
+from .core import AgentCore, Decision, Phase
 from .eventlog import EventLog, repair_history
 from .sdnotify import SdNotify
 from .wiring import ObserverSink, fed_by, feed_samples, process_observers
@@ -39,7 +39,8 @@ class Agent:
 
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
-                 verify_s: float | None = None, tick_s: float = 0.05, sample_s: float = 0.1,
+                 verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.1,
+                 sample_s: float = 0.1,
                  frame_coalesce_s: float = 0.1, channel_coalesce_s: float | None = None,
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
@@ -49,7 +50,10 @@ class Agent:
 
         self.model = model
         self.clock = clock
-        self.tick_s, self.sample_s = tick_s, sample_s
+        #: the loop ticks every idle_tick_s while all is well (watching, nothing
+        #: violated), every tick_s otherwise; a transition keeps its own time
+        #: either way, and a diagnosis comes when due, not at a tick
+        self.tick_s, self.idle_tick_s, self.sample_s = tick_s, max(tick_s, idle_tick_s), sample_s
         #: the readers sleep this long between batches. Frames keep their
         #: kernel stamps, so a longer sleep costs nothing but latency; MQTT
         #: messages are stamped when read, up to channel_coalesce_s late
@@ -191,7 +195,7 @@ class Agent:
                 now = self.clock()
                 if end is not None and now >= end:
                     break
-                if now >= next_sample:
+                if now >= next_sample - 0.002:  # (a tick as long as the period: every tick)
                     self._sample(now)
                     next_sample = now + self.sample_s
                 if self.monitor.settled_by_clock(now) and not self.monitor.stable(now) \
@@ -208,11 +212,13 @@ class Agent:
                     next_watchdog = now + self.notify.watchdog_s / 2
                 # wake at the tick, or exactly when the settle time runs out
                 # (a diagnosis is due then, not up to a tick later)
-                wait = self.tick_s
+                violated = self.monitor.violated()
+                wait = self.tick_s if violated or self.core.phase is not Phase.WATCHING \
+                    else self.idle_tick_s
                 due = self.monitor.last_change + self.monitor.settle_s - self.clock()
                 if 0 < due < wait:
                     wait = due + 0.0005  # a wait may end a hair early: not before it is due
-                elif due <= 0 and self.monitor.violated() and not self.monitor.stable(self.clock()):
+                elif due <= 0 and violated and not self.monitor.stable(self.clock()):
                     wait = 0.001  # due, but a reader has not delivered up to now yet: soon again
                 self._waker.sleep(wait)
         finally:
@@ -359,12 +365,15 @@ MAX_CHANNEL_COALESCE_S = 0.05
 
 
 def channel_coalesce(model: Model) -> float:
-    """How long the event-channel tap may let messages gather: a quarter of
-    the tightest time bound of the observers it feeds (an answer within,
-    a response within, a largest gap), at most 50 ms. A message is stamped
-    when it is read, so every gap and latency it measures is off by up to
-    that much: a quarter leaves a healthy producer three quarters of its
-    bound. The robot: answers within 100 ms, so 25 ms."""
+    """How long the event-channel tap may let messages gather: half the
+    tightest time bound of the observers it feeds (an answer within, a
+    response within, a largest gap), at most 50 ms. A message is stamped
+    when it is read, up to that late, so a latency or gap it measures comes
+    out rounded up to the next batch, less than that much over: an answer
+    in half its bound is never taken for late, and with batches at a
+    fraction of the bound (the robot: answers within 100 ms, batches 50 ms
+    apart) one within the bound is taken for late only by the jitter of a
+    wake-up."""
     bounds = []
     for spec in model.observers.values():
         p = spec.params
@@ -374,7 +383,7 @@ def channel_coalesce(model: Model) -> float:
                        if p.get(k)]
     if not bounds:
         return MAX_CHANNEL_COALESCE_S
-    return min(MAX_CHANNEL_COALESCE_S, min(bounds) / 4 / 1e3)
+    return min(MAX_CHANNEL_COALESCE_S, min(bounds) / 2 / 1e3)
 
 
 def _horizon(source: Any) -> Callable[[], float]:
