@@ -210,16 +210,21 @@ class Agent:
                 if self.notify.watchdog_s and now >= next_watchdog:
                     self.notify.watchdog()
                     next_watchdog = now + self.notify.watchdog_s / 2
-                # wake at the tick, or exactly when the settle time runs out
-                # (a diagnosis is due then, not up to a tick later)
+                # wake at the tick, at the next process sample (its period
+                # holds whatever woke the loop in between), or exactly when the
+                # settle time runs out with something violated (a diagnosis is
+                # due then, not up to a tick later)
                 violated = self.monitor.violated()
                 wait = self.tick_s if violated or self.core.phase is not Phase.WATCHING \
                     else self.idle_tick_s
-                due = self.monitor.last_change + self.monitor.settle_s - self.clock()
-                if 0 < due < wait:
-                    wait = due + 0.0005  # a wait may end a hair early: not before it is due
-                elif due <= 0 and violated and not self.monitor.stable(self.clock()):
-                    wait = 0.001  # due, but a reader has not delivered up to now yet: soon again
+                clock = self.clock()
+                wait = min(wait, max(0.0, next_sample - clock))
+                if violated:
+                    due = self.monitor.last_change + self.monitor.settle_s - clock
+                    if 0 < due < wait:
+                        wait = due + 0.0005  # a wait may end a hair early: not before it is due
+                    elif due <= 0 and not self.monitor.stable(clock):
+                        wait = 0.001  # due, but a reader has not delivered up to now: soon again
                 self._waker.sleep(wait)
         finally:
             self.close()
