@@ -219,6 +219,8 @@ class Agent:
                     else self.idle_tick_s
                 clock = self.clock()
                 wait = min(wait, max(0.0, next_sample - clock))
+                if end is not None:  # candiag check: report when the duration is up
+                    wait = min(wait, max(0.0, end - clock))
                 if violated:
                     due = self.monitor.last_change + self.monitor.settle_s - clock
                     if 0 < due < wait:
