@@ -26,7 +26,7 @@ import os
 import selectors
 import signal
 import sys
-import threading
+import time
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Collection, Mapping
@@ -239,7 +239,7 @@ def _do_emulate(args: argparse.Namespace) -> int:
     except _Usage as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
+    stop = _Flag()
     opened: list[can.BusABC] = []
     networks: list[EmulatedNetwork] = []
     previous = {sig: signal.signal(sig, lambda signum, frame: stop.set())
@@ -270,7 +270,28 @@ def _do_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _control_loop(stop: threading.Event, nodes: Mapping[str, EmulatedNode]) -> None:
+class _Flag:
+    """Set from a signal handler. Not a threading.Event: its set() takes the
+    lock that Event.wait() holds for a moment on every wake-up, and a signal
+    that lands in that moment deadlocks the main thread in its own handler
+    (the emulator then never stopped on SIGTERM, now and then)."""
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, timeout: float) -> bool:
+        if not self._set:
+            time.sleep(timeout)  # a signal's handler runs at once; the sleep goes on to its end
+        return self._set
+
+
+def _control_loop(stop: _Flag, nodes: Mapping[str, EmulatedNode]) -> None:
     """Read control lines from stdin until a signal or the end of stdin."""
     fd = sys.stdin.fileno()
     buffer = b""
