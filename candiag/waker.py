@@ -24,18 +24,27 @@ class Waker:
         self._poll.register(self._r, select.POLLIN)
         self._closed = False
 
+    def fileno(self) -> int:
+        """Readable while a wake is pending: poll it beside other files,
+        then :meth:`drain`."""
+        return self._r
+
     def sleep(self, seconds: float) -> bool:
         """Whether it was woken (rather than the time running out)."""
         if self._closed:
             return True
         if not self._poll.poll(max(0.0, seconds) * 1e3):
             return False
+        self.drain()
+        return True
+
+    def drain(self) -> None:
+        """Forget the wakes pending."""
         try:
             while os.read(self._r, 512):
                 pass
-        except (BlockingIOError, OSError):
+        except OSError:  # BlockingIOError: empty; EBADF: closed meanwhile
             pass
-        return True
 
     def wake(self) -> None:
         try:

@@ -58,6 +58,7 @@ import uuid
 from typing import Any, Callable, Iterable
 
 from ..errors import AdapterError
+from ..waker import Waker
 from . import mqttwire as wire
 from .channel import ChannelSink, call_pair, correlation_id
 
@@ -174,8 +175,7 @@ class MqttTap:
         self._stopped = False
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
-        self._wake_r: socket.socket | None = None
-        self._wake_w: socket.socket | None = None
+        self._waker: Waker | None = None  # ends any wait of the thread: stop(), flush()
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> None:
@@ -184,12 +184,10 @@ class MqttTap:
         if self._started:
             raise AdapterError(f"tap already started: broker={self.broker}")
         try:
-            self._wake_r, self._wake_w = socket.socketpair()
+            self._waker = Waker()
         except OSError as exc:
             raise AdapterError(f"cannot start the tap: broker={self.broker}: {exc}") from exc
         self._started = True
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
         self._thread = threading.Thread(target=self._run, name=f"candiag-mqtt-{self.broker}",
                                         daemon=True)
         self._thread.start()
@@ -203,36 +201,25 @@ class MqttTap:
             return
         self._stopped = True
         self._stop_event.set()
-        assert self._wake_w is not None and self._wake_r is not None
-        try:
-            self._wake_w.send(b"x")
-        except OSError:  # full: a wake-up is pending already
-            pass
+        assert self._waker is not None
+        self._waker.wake()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join()
-            self._wake_w.close()
-            self._wake_r.close()
+            self._waker.close()
 
     def flush(self) -> None:
         """End a coalescing wait now: what waits in the socket is read at
         once (the agent, when a diagnosis is due). Nothing while not
         running."""
-        if not self._started or self._stopped or self._wake_w is None:
+        if not self._started or self._stopped or self._waker is None:
             return
-        try:
-            self._wake_w.send(b"f")
-        except OSError:  # full: a wake-up is pending already
-            pass
+        self._waker.wake()
 
     def _woken(self) -> bool:
-        """The wake-up socket is readable: empty it; whether stop() it was
-        (a flush is not)."""
-        assert self._wake_r is not None
-        try:
-            while self._wake_r.recv(64):
-                pass
-        except (BlockingIOError, OSError):
-            pass
+        """The waker is readable: drain it; whether stop() it was (a flush
+        is not)."""
+        assert self._waker is not None
+        self._waker.drain()
         return self._stop_event.is_set()
 
     def __enter__(self) -> MqttTap:
@@ -302,10 +289,10 @@ class MqttTap:
 
     def _sleep(self, seconds: float) -> bool:
         """Wait ``seconds`` or until stop(); whether stopped."""
-        assert self._wake_r is not None
+        assert self._waker is not None
         until = time.monotonic() + seconds
         while seconds > 0:
-            if select.select([self._wake_r], [], [], seconds)[0] and self._woken():
+            if self._waker.sleep(seconds) and self._stop_event.is_set():
                 return True
             seconds = until - time.monotonic()
         return self._stop_event.is_set()
@@ -337,7 +324,7 @@ class MqttTap:
 
     def _open(self) -> socket.socket | None:
         """A TCP connection to the broker (None if stopped meanwhile)."""
-        assert self._wake_r is not None
+        assert self._waker is not None
         deadline = time.monotonic() + self._answer_s()
         error: OSError = OSError(f"no address for {self.host}")
         for family, kind, proto, _name, address in socket.getaddrinfo(
@@ -349,7 +336,7 @@ class MqttTap:
                 if code == errno.EINPROGRESS:
                     poller = select.poll()
                     poller.register(sock, select.POLLOUT)
-                    poller.register(self._wake_r, select.POLLIN)
+                    poller.register(self._waker.fileno(), select.POLLIN)
                     ready = poller.poll(max(0.0, deadline - time.monotonic()) * 1e3)
                     if self._stop_event.is_set():
                         sock.close()
@@ -374,17 +361,16 @@ class MqttTap:
     def _session(self, sock: socket.socket) -> str | None:
         """Handshake, then read until the connection ends: the reason, or
         None when stopped."""
-        assert self._wake_r is not None
+        waker = self._waker
+        assert waker is not None
         mono = time.monotonic
         keepalive = self.keepalive_s
         answer_s = self._answer_s()
-        coalesce_ms = self.coalesce_s * 1e3
+        coalesce_s = self.coalesce_s
         sock_fd = sock.fileno()
         poller = select.poll()
         poller.register(sock, _POLLIN)
-        poller.register(self._wake_r, select.POLLIN)
-        waker = select.poll()
-        waker.register(self._wake_r, select.POLLIN)
+        poller.register(waker.fileno(), select.POLLIN)
         decoder = wire.Decoder()
         try:
             self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
@@ -427,8 +413,9 @@ class MqttTap:
                         last_tx = last_rx
                     # a whole read (got < 0: the budget was used up, read on at once) taken
                     # while up: let the next messages gather in the socket for coalesce_s
-                    elif got > 0 and coalesce_ms and was_up:
-                        if waker.poll(coalesce_ms) and self._woken():  # else a flush: read now
+                    elif got > 0 and coalesce_s and was_up:
+                        # woken early: stop(), or a flush (read at once)
+                        if waker.sleep(coalesce_s) and self._stop_event.is_set():
                             return self._stopping(sock)
                         coalesced = True
         except _Closed as exc:
