@@ -24,7 +24,7 @@ class Monitor:
         self._at_now: list[ObserverLogic] = list(self.logics.values())
         self._noisy = [l for l in self.logics.values() if l.makes_notices]
         self._violated = {oid for oid, l in self.logics.items() if l.state is ObserverState.VIOLATED}
-        self._by_horizon: list[tuple[Callable[[], float], list[ObserverLogic]]] | None = None
+        self._by_horizon: list[tuple[Callable[[], float], list[ObserverLogic]]] = []
 
     def reset(self, now: float, observers: Iterable[str] | None = None) -> None:
         """Observers back to ``unknown`` (all, or the named ones)."""
@@ -51,9 +51,7 @@ class Monitor:
 
     def tick(self, now: float) -> list[Transition]:
         changes = []
-        groups = [(now, self._at_now)] if self._by_horizon is None else \
-            [(now, self._at_now)] + [(min(now, max(h(), now - MAX_LAG_S)), g)
-                                     for h, g in self._by_horizon]
+        groups = [(now, self._at_now)] + [(_held(h, now), g) for h, g in self._by_horizon]
         for at, logics in groups:
             for logic in logics:
                 if at >= logic.due:  # the check of ObserverLogic.tick, without the call
@@ -71,9 +69,7 @@ class Monitor:
 
     def horizon(self, now: float) -> float:
         """The time up to which every observer has had all its input."""
-        if not self._by_horizon:
-            return now
-        return min(now, min(max(h(), now - MAX_LAG_S) for h, _ in self._by_horizon))
+        return min([now] + [_held(h, now) for h, _ in self._by_horizon])
 
     def notices(self) -> list[Notice]:
         out: list[Notice] = []
@@ -100,3 +96,9 @@ class Monitor:
 
     def all_ok(self) -> bool:
         return all(l.state is ObserverState.OK for l in self.logics.values())
+
+
+def _held(horizon: Callable[[], float], now: float) -> float:
+    """Where a source's observers are evaluated: its horizon, within
+    MAX_LAG_S before ``now`` and never after it."""
+    return min(now, max(horizon(), now - MAX_LAG_S))
