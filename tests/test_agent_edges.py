@@ -16,7 +16,7 @@ from candiag.agent.sdnotify import SdNotify
 from candiag.errors import CandiagError
 
 
-def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path):
+def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path, caplog):
     path = tmp_path / "events.jsonl"
     log = EventLog(path, wall=lambda: 1000.0, clock=lambda: 5.0)
     log.append("violated", {"observer": "motion_delta"})
@@ -30,6 +30,8 @@ def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path):
     events = list(read_events(path))
     assert [e["event"] for e in events] == ["violated", "plan", "started"]  # only the torn line is lost
     assert events[0] == {"wall": 1000.0, "t": 5.0, "event": "violated", "observer": "motion_delta"}
+    assert [r.getMessage() for r in caplog.records if r.name == "candiag.agent.eventlog"] == [
+        f"event log: unreadable lines skipped: path={path} lines=1 first=3"]
 
 
 def test_repair_history_for_the_rate_limit(tmp_path):

@@ -6,11 +6,14 @@ reported)."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator
+
+logger = logging.getLogger(__name__)
 
 
 class EventLog:
@@ -45,18 +48,26 @@ class EventLog:
 
 
 def read_events(path: str | Path) -> Iterator[dict]:
-    """Every intact record; a torn last line (a kill mid-write) is skipped."""
+    """Every intact record; a torn line (a kill mid-write) or any other
+    that is not a JSON object is skipped, and the skipped ones are logged
+    (``event log: unreadable lines skipped: path=... lines=N first=L``)."""
+    skipped: list[int] = []
     try:
-        with open(path, encoding="utf-8") as f:
-            for line in f:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            for number, line in enumerate(f, 1):
                 try:
                     record = json.loads(line)
                 except json.JSONDecodeError:
-                    continue
+                    record = None
                 if isinstance(record, dict):
                     yield record
+                elif line.strip():
+                    skipped.append(number)
     except FileNotFoundError:
         return
+    if skipped:
+        logger.warning("event log: unreadable lines skipped: path=%s lines=%d first=%d",
+                       path, len(skipped), skipped[0])
 
 
 def repair_history(path: str | Path, now_wall: float, now_mono: float,
