@@ -288,12 +288,13 @@ class FrameSource:
                     msg = bus.recv(timeout=self.POLL_S)
                     if msg is not None:
                         self._horizon = clock()  # held there until this frame is routed
+                offset = wall() - clock()  # once a batch: the frames' ages on our clock
                 while msg is not None:
                     now = clock()
-                    batch.append((arrival(now, wall() - msg.timestamp), msg))
+                    batch.append((arrival(now, now + offset - msg.timestamp), msg))
                     if not coalesce or len(batch) >= MAX_BATCH:
                         break
-                    drained_at = clock()  # what arrives from here on is not read yet
+                    drained_at = now  # what arrives from here on is not read yet
                     msg = bus.recv(timeout=0.0)
             except (can.CanError, OSError, ValueError) as exc:
                 self._deliver(batch)
