@@ -32,6 +32,7 @@ wall time, in % of one core.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -40,6 +41,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Iterator
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -88,30 +90,39 @@ class CountingSink:
         raise AssertionError(f"malformed: {topic} {reason}")
 
 
+@contextlib.contextmanager
+def _publisher(host: str, port: int) -> Iterator[paho.Client]:
+    """A connected paho client with its network loop running."""
+    pub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+    pub.connect(host, port)
+    pub.loop_start()
+    try:
+        yield pub
+    finally:
+        pub.disconnect()
+        pub.loop_stop()
+
+
 def publish(host: str, port: int, topic: str, seconds: float, burst: int, rate: float,
             out: "multiprocessing.Queue[tuple[int, float, float]]") -> None:
     """The publisher process: bursts as fast as it can (``rate`` 0) or
     paced at ``rate`` messages/s; reports (sent, start, end)."""
-    pub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
-    pub.connect(host, port)
-    pub.loop_start()
-    sent = 0
-    t0 = time.monotonic()
-    end = t0 + seconds
-    while (now := time.monotonic()) < end:
-        if rate:
-            due = t0 + sent / rate
-            if due > now:
-                time.sleep(due - now)
-        info = None
-        for _ in range(1 if rate else burst):
-            info = pub.publish(topic, json.dumps({"id": sent, "t": time.monotonic()}))
-            sent += 1
-        assert info is not None
-        info.wait_for_publish(10)
-    t1 = time.monotonic()
-    pub.disconnect()
-    pub.loop_stop()
+    with _publisher(host, port) as pub:
+        sent = 0
+        t0 = time.monotonic()
+        end = t0 + seconds
+        while (now := time.monotonic()) < end:
+            if rate:
+                due = t0 + sent / rate
+                if due > now:
+                    time.sleep(due - now)
+            info = None
+            for _ in range(1 if rate else burst):
+                info = pub.publish(topic, json.dumps({"id": sent, "t": time.monotonic()}))
+                sent += 1
+            assert info is not None
+            info.wait_for_publish(10)
+        t1 = time.monotonic()
     out.put((sent, t0, t1))
 
 
@@ -119,25 +130,21 @@ def publish_mix(host: str, port: int, topics: list[tuple[str, bool]], seconds: f
                 rate: float, out: "multiprocessing.Queue[tuple[int, float, float]]") -> None:
     """The publisher process of the ``cpu`` run: ``topics`` (topic, is a
     call message) round-robin at ``rate`` messages/s, robot-like JSON."""
-    pub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
-    pub.connect(host, port)
-    pub.loop_start()
-    sent = 0
-    t0 = time.monotonic()
-    end = t0 + seconds
-    while (now := time.monotonic()) < end:
-        due = t0 + sent / rate
-        if due > now:
-            time.sleep(due - now)
-        topic, is_call = topics[sent % len(topics)]
-        doc: dict[str, object] = {"seq": sent, "t": time.monotonic(), "v": 0.25, "w": -0.1}
-        if is_call:
-            doc["id"] = f"bench-{sent // 2}"
-        pub.publish(topic, json.dumps(doc)).wait_for_publish(10)
-        sent += 1
-    t1 = time.monotonic()
-    pub.disconnect()
-    pub.loop_stop()
+    with _publisher(host, port) as pub:
+        sent = 0
+        t0 = time.monotonic()
+        end = t0 + seconds
+        while (now := time.monotonic()) < end:
+            due = t0 + sent / rate
+            if due > now:
+                time.sleep(due - now)
+            topic, is_call = topics[sent % len(topics)]
+            doc: dict[str, object] = {"seq": sent, "t": time.monotonic(), "v": 0.25, "w": -0.1}
+            if is_call:
+                doc["id"] = f"bench-{sent // 2}"
+            pub.publish(topic, json.dumps(doc)).wait_for_publish(10)
+            sent += 1
+        t1 = time.monotonic()
     out.put((sent, t0, t1))
 
 
