@@ -235,9 +235,7 @@ class Agent:
         """A diagnosis is due but a reader sleeps between batches: wake the
         readers and give them a few ms to deliver up to now."""
         for reader in [*self.sources.values(), *self.taps.values()]:
-            flush = getattr(reader, "flush", None)
-            if flush is not None:
-                flush()
+            reader.flush()
         until = now + self.FLUSH_WAIT_S
         while not self.monitor.stable(now) and now < until:
             time.sleep(0.0005)
