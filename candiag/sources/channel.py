@@ -65,6 +65,14 @@ class ChannelTap(Protocol):
     def stats(self) -> dict[str, int]:
         """Counters since construction (see the implementation)."""
 
+    @property
+    def horizon(self) -> float:
+        """The tap's clock time up to which everything received has been
+        fed (the agent evaluates the channel's observers there)."""
+
+    def flush(self) -> None:
+        """Feed what waits now rather than at the end of a batching wait."""
+
 
 def call_pair(topic: str) -> tuple[str, str]:
     """The request and response topics of the call ``topic``."""
