@@ -894,14 +894,15 @@ def test_process_source_reads_alive_only_services_in_full_once_a_second(tmp_path
         if not hasattr(os, "pidfd_open"):
             pytest.skip("no pidfd here: every sample reads /proc")
         assert source.needs_stat == {"counted"}
-        rounds = [source.sample(100.0 + i * 0.1) for i in range(10)]
+        rounds = [source.sample(100.0 + i * 0.1) for i in range(15)]
         lives_samples = [r["lives"] for r in rounds]
         assert all(s is not None and s.alive and s.threads == 2 for s in lives_samples)
-        # read afresh at the first sample and at every 5th; the same object between
-        fresh = [i for i in range(1, 10) if lives_samples[i] is not lives_samples[i - 1]]
-        assert fresh == [4, 9]
+        # read afresh at its first 5 samples (a process just found is starting
+        # up), then at every 5th; the same object between
+        fresh = [i for i in range(1, 15) if lives_samples[i] is not lives_samples[i - 1]]
+        assert fresh == [1, 2, 3, 4, 9, 14]
         counted_samples = [r["counted"] for r in rounds]
-        assert len({id(s) for s in counted_samples}) == 10  # read at every sample
+        assert len({id(s) for s in counted_samples}) == 15  # read at every sample
         lives.kill()
         lives.wait()  # reaped: gone, not a zombie
         time.sleep(0.05)

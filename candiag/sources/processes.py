@@ -36,7 +36,10 @@ whether it lives (``alive``) is then read in full only every
 ``full_every`` samples (its thread count and CPU for the health report),
 and its last sample is returned meanwhile, the same object; one that ended
 is read at once (the pidfd turns readable when the last of its threads is
-gone, which can be a moment after /proc shows it a zombie: a sample later). Services with ``threads``, ``progress`` or ``memory``
+gone, which can be a moment after /proc shows it a zombie: a sample later).
+A process just found is read in full at its first ``full_every`` samples
+too: a service starting up spawns its threads then, and the report should
+not show the thread count of its first instant for a second. Services with ``threads``, ``progress`` or ``memory``
 observers are read at every sample.
 
 The CPU time (user + system) is read, by either reader, from the process's
@@ -107,6 +110,7 @@ class _Tracked:
     ticks: int = 0
     pidfd: int | None = None     # readable once the process ended
     last: ProcessSample | None = None  # the last full sample of it alive
+    reads: int = 0               # full samples of it so far
 
 
 class ProcessSource:
@@ -160,6 +164,7 @@ class ProcessSource:
         for sid in self.components:
             tracked = self._tracked.get(sid)
             if tracked is not None and tracked.pidfd is not None and tracked.last is not None \
+                    and tracked.reads >= self.full_every \
                     and not full and sid not in ended and sid not in self.needs_stat:
                 found[sid] = tracked.last  # alive, and only life is asked: as it was
                 continue
@@ -313,6 +318,7 @@ class ProcessSource:
             return None
         tracked.last = ProcessSample(tracked.pid, alive=True, zombie=False, threads=threads,
                                      cpu_s=cpu, rss_mb=rss_pages * _PAGE / _MB)
+        tracked.reads += 1
         return tracked.last
 
     def _sample_psutil(self, tracked: _Tracked) -> ProcessSample | None:
