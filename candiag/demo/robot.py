@@ -82,9 +82,12 @@ class DemoRobot:
 
     def __init__(self, bus: BusChoice, workdir: Path, on_event: Callable[[dict], None],
                  settle_s: float | None = None,
-                 adapt: Callable[[Model], Model] | None = None) -> None:
+                 adapt: Callable[[Model], Model] | None = None,
+                 path: Path = ROBOT_YAML) -> None:
         """``adapt`` changes the demo model before it is used (the VM tests
-        widen the observers' windows for a slower machine)."""
+        widen the observers' windows for a slower machine); ``path`` is the
+        model file (default models/robot.yaml; the VM tier runs a smaller
+        robot of its own), whose emulated nodes ``candiag emulate`` runs."""
         from ..agent.runner import Agent
         from ..sources.broker import accepts, free_port, make_broker
 
@@ -93,7 +96,8 @@ class DemoRobot:
         port = free_port()
         self.broker = make_broker(port, workdir / "broker")
         self.broker.write_config()
-        self.model = demo_model(bus, self.broker.argv(), port)
+        self.path = path
+        self.model = demo_model(bus, self.broker.argv(), port, path=path)
         if adapt is not None:
             self.model = adapt(self.model)
         self.port = port
@@ -109,7 +113,7 @@ class DemoRobot:
     # -- up and down -------------------------------------------------------------
     def start(self) -> None:
         self.emulator = subprocess.Popen(
-            [sys.executable, "-m", "candiag", "emulate", str(ROBOT_YAML), "--interface",
+            [sys.executable, "-m", "candiag", "emulate", str(self.path), "--interface",
              self.bus.interface, "--channel", self.bus.channel, "--control", "stdin"],
             stdin=subprocess.PIPE, stdout=open(self.workdir / "emulate.log", "w"),
             stderr=subprocess.STDOUT, text=True, start_new_session=True)

@@ -10,7 +10,7 @@ there, so a VM run cannot pass without having run the tier.
 
 Timings: the guest is a software-emulated CPU, many times slower than the
 host. Tests multiply every timeout by ``CANDIAG_TIME_SCALE`` (1 on the host;
-the VM runner sets it) through the ``timeout`` fixture, one factor for all;
+the VM runner measures the guest at each run and sets it: tools/vmtest/calibrate.py) through the ``timeout`` fixture, one factor for all;
 ``eventually`` polls a condition within such a scaled bound, and ``robot_on``
 gives models/robot.yaml on a socketcan channel, its observer windows optionally
 stretched by the same factor (``scaled_model``).
@@ -31,6 +31,9 @@ HERE = Path(__file__).resolve().parent
 CHANNEL = os.environ.get("CANDIAG_VCAN", "vcan0")
 IN_VM = os.environ.get("CANDIAG_VM") == "1"
 TIME_SCALE = float(os.environ.get("CANDIAG_TIME_SCALE", "1"))
+#: How much slower than the host the VM runner measured the guest (None: not measured)
+GUEST_FACTOR = (float(os.environ["CANDIAG_GUEST_FACTOR"])
+                if os.environ.get("CANDIAG_GUEST_FACTOR") else None)
 #: A vcan interface of the tests' own, for taking down and removing: never vcan0,
 #: which other programs on a developer's machine may be using.
 SCRATCH_IFACE = "vcan-candiag"
@@ -83,7 +86,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def pytest_report_header(config: pytest.Config) -> str:
     where = "in the project's VM" if IN_VM else "on the host"
     state = "usable" if _WHY is None else f"not usable ({_WHY})"
-    return f"socketcan tier: {CHANNEL} {state}, {where}, CANDIAG_TIME_SCALE={TIME_SCALE:g}"
+    measured = f" (guest measured {GUEST_FACTOR:g}x slower)" if GUEST_FACTOR is not None else ""
+    return (f"socketcan tier: {CHANNEL} {state}, {where}, CANDIAG_TIME_SCALE={TIME_SCALE:g}"
+            + measured)
 
 
 SKIP_REASON = f"no usable {CHANNEL} ({_WHY}): {HOW_TO}"

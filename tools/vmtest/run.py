@@ -10,8 +10,11 @@ busybox-static, the virtio/9p/CAN modules and tools/vmtest/init.sh. Each run
 boots that kernel under qemu (TCG, software emulation) with the host's ``/``
 shared read-only over 9p and a fresh temporary directory shared writable for
 the results. In the guest, init.sh creates vcan0, chroots into the host root,
-and runs ``<python> -m pytest PYTEST_ARGS`` in the project checkout (the same
-absolute path as on the host) with CANDIAG_VM=1 and CANDIAG_TIME_SCALE set.
+times a short workload against the host's figures for it (calibrate.py: the
+guest's speed is measured, not assumed) and runs ``<python> -m pytest
+PYTEST_ARGS`` in the project checkout (the same absolute path as on the host)
+with CANDIAG_VM=1, CANDIAG_TIME_SCALE (margin x the measured slowdown, at
+least the floor) and CANDIAG_GUEST_FACTOR (the slowdown) set.
 The pytest output is streamed here; the exit status is pytest's.
 
 Exit status: pytest's own (0-5); 2 usage; 77 the VM cannot be had here (qemu,
@@ -54,8 +57,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 INIT_SCRIPT = HERE / "init.sh"
 DEFAULT_CACHE = ROOT / ".cache" / "vm"
+CALIBRATE = HERE / "calibrate.py"
 DEFAULT_TIMEOUT = 900.0
-DEFAULT_TIME_SCALE = 20.0
 META_PACKAGE = "linux-image-amd64"
 
 #: Modules the guest loads (dependencies are resolved with modinfo and loaded
@@ -368,8 +371,12 @@ def _under(path: Path, top: str) -> bool:
     return path == Path(top) or Path(top) in path.parents
 
 
-def write_job(results: Path, python: str, pytest_args: list[str], time_scale: float,
-              extra_env: list[str], vcan: list[str], hostroot_cache: str) -> None:
+def write_job(results: Path, python: str, pytest_args: list[str], time_scale: float | None,
+              extra_env: list[str], vcan: list[str], hostroot_cache: str,
+              margin: float = 1.5, floor: float = 3.0) -> None:
+    """job.sh for the guest: with ``time_scale`` None, it first measures the
+    guest against the host's figures in results/host.json (calibrate.py) and
+    runs pytest with the CANDIAG_TIME_SCALE and CANDIAG_GUEST_FACTOR it found."""
     real_python = Path(python).resolve()
     venv_prefix = Path(python).absolute().parent.parent
     tmpfs_tmp = not any(_under(p, "/tmp") for p in (ROOT, venv_prefix, real_python))
@@ -381,7 +388,6 @@ def write_job(results: Path, python: str, pytest_args: list[str], time_scale: fl
         "PYTHONUNBUFFERED": "1",
         "PYTHONDONTWRITEBYTECODE": "1",  # the host root is read-only in the guest
         "CANDIAG_VM": "1",
-        "CANDIAG_TIME_SCALE": f"{time_scale:g}",
     }
     if not tmpfs_tmp:
         # /tmp stays the host's (the project or its Python lives there), so the
@@ -393,10 +399,20 @@ def write_job(results: Path, python: str, pytest_args: list[str], time_scale: fl
         key, _, value = item.partition("=")
         env[key] = value
     argv = [python, "-m", "pytest", "-p", "no:cacheprovider", *pytest_args]
+    env_i = "env -i " + " ".join(shlex.quote(f"{k}={v}") for k, v in env.items())
     job = ["#!/bin/sh", "# written by tools/vmtest/run.py; runs in the guest's chroot",
-           f"cd {shlex.quote(str(ROOT))} || exit 125",
-           "exec env -i " + " ".join(shlex.quote(f"{k}={v}") for k, v in env.items())
-           + " " + " ".join(shlex.quote(a) for a in argv), ""]
+           f"cd {shlex.quote(str(ROOT))} || exit 125"]
+    if time_scale is None:
+        scale_env = results / "scale.env"
+        calibrate = [python, str(CALIBRATE), "scale", "--reference", str(results / "host.json"),
+                     "--margin", f"{margin:g}", "--floor", f"{floor:g}",
+                     "--env-out", str(scale_env)]
+        job += [f"{env_i} {shlex.join(calibrate)} || exit 125",
+                f". {shlex.quote(str(scale_env))} || exit 125",
+                f'exec {env_i} "CANDIAG_TIME_SCALE=$CANDIAG_TIME_SCALE" '
+                f'"CANDIAG_GUEST_FACTOR=$CANDIAG_GUEST_FACTOR" {shlex.join(argv)}', ""]
+    else:
+        job += [f"exec {env_i} CANDIAG_TIME_SCALE={time_scale:g} {shlex.join(argv)}", ""]
     (results / "job.sh").write_text("\n".join(job))
     conf = {"VM_RESULTS": str(results), "VM_TMPFS_TMP": "1" if tmpfs_tmp else "0",
             "VM_VCAN": " ".join(vcan), "VM_HOSTROOT_CACHE": hostroot_cache}
@@ -479,8 +495,12 @@ def run_vm(args: argparse.Namespace, pytest_args: list[str]) -> int:
     proc = None
     try:
         os.chmod(results, 0o755)
+        if args.time_scale is None:
+            host = measure_host(args.python, results / "host.json")
+            if host is None:
+                return EXIT_VM_FAILED
         write_job(results, args.python, pytest_args, args.time_scale, args.env, args.vcan,
-                  args.hostroot_cache)
+                  args.hostroot_cache, args.scale_margin, args.scale_floor)
         argv = qemu_argv(qemu, vmlinuz, initramfs, results, args.mem, args.smp)
         if args.verbose:
             log("$ " + shlex.join(argv))
@@ -513,13 +533,41 @@ def run_vm(args: argparse.Namespace, pytest_args: list[str]) -> int:
         if console.job_started is not None:
             boot = console.job_started - t_boot
             job = (console.job_ended or t_end) - console.job_started
-            log(f"pytest exit status {status}; boot to pytest {boot:.1f} s, pytest {job:.1f} s, "
-                f"whole run {t_end - t0:.1f} s")
+            scale = _scale_line(results / "scale.env", args.time_scale)
+            log(f"pytest exit status {status}; {scale}; boot to pytest {boot:.1f} s, "
+                f"pytest {job:.1f} s (calibration included), whole run {t_end - t0:.1f} s")
         return status
     finally:
         if proc is not None:
             stop(proc)
         shutil.rmtree(results, ignore_errors=True)
+
+
+def _scale_line(scale_env: Path, fixed: float | None) -> str:
+    if fixed is not None:
+        return f"CANDIAG_TIME_SCALE={fixed:g} (given)"
+    try:
+        values = dict(line.split("=", 1) for line in scale_env.read_text().split())
+        return (f"CANDIAG_TIME_SCALE={values['CANDIAG_TIME_SCALE']} (guest measured "
+                f"{values['CANDIAG_GUEST_FACTOR']}x slower)")
+    except (OSError, ValueError, KeyError):
+        return "no measured scale"
+
+
+def measure_host(python: str, out: Path) -> dict | None:
+    """The host's figures for calibrate.py's workload (one copy, the best of
+    three rounds: the host CPU's own speed), written to ``out``; None on failure."""
+    t0 = time.monotonic()
+    result = _run([python, str(CALIBRATE), "measure", "--repeat", "3"], stdin=subprocess.DEVNULL)
+    if result.returncode != 0:
+        log(f"measuring the host failed: {result.stderr.strip()[-500:]}")
+        return None
+    out.write_text(result.stdout)
+    host = json.loads(result.stdout)
+    log("host measured: " + ", ".join(f"{p} {host[p] * 1000:.0f} ms" for p in
+                                      ("startup", "frames", "cpu"))
+        + f" (frames on {host['interface']}; {time.monotonic() - t0:.1f} s)")
+    return host
 
 
 def _print_tail(console: Console) -> None:
@@ -548,8 +596,13 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
         epilog="Exit status: pytest's; 77 VM unavailable here; 124 timeout; 125 VM failure.")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
                    help="seconds for the whole run, preparing included (default %(default)g)")
-    p.add_argument("--time-scale", type=float, default=DEFAULT_TIME_SCALE,
-                   help="CANDIAG_TIME_SCALE in the guest (default %(default)g)")
+    p.add_argument("--time-scale", type=float, default=None,
+                   help="CANDIAG_TIME_SCALE in the guest (default: measured at boot by "
+                        "calibrate.py against the host)")
+    p.add_argument("--scale-margin", type=float, default=1.5,
+                   help="the measured scale is margin x the guest's slowdown (default %(default)g)")
+    p.add_argument("--scale-floor", type=float, default=3.0,
+                   help="the least measured scale (default %(default)g)")
     p.add_argument("--python", default=default_python(),
                    help="the interpreter that runs pytest in the guest (default %(default)s)")
     p.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
