@@ -18,13 +18,13 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/candiag demo
 
-# The socketcan tier (tests/socketcan) runs inside the suite where the host
-# has vcan0; otherwise in the project's VM (tools/vmtest: Debian's kernel
-# under qemu), skipped with one line where qemu is missing.
+# Every tier (tools/run-tests): first what the tests need from Debian, installed
+# where missing (as root, apt-get, once); then the pytest tier; then the
+# socketcan tier (tests/socketcan), inside the suite where the host has vcan0,
+# otherwise in the project's VM (tools/vmtest: Debian's kernel under qemu).
+# What could not be installed is said on one line, and skipped.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
-	@if [ -e /sys/class/net/vcan0 ]; then echo "socketcan tier: ran above on vcan0"; \
-	else $(BIN)/python tools/vmtest/run.py --skip-if-unavailable -- -q -rs -m socketcan tests/socketcan; fi
+	@tools/run-tests $(BIN)/python
 
 test-socketcan: $(STAMP)
 	$(BIN)/python tools/vmtest/run.py -- -q -rs -m socketcan tests/socketcan
