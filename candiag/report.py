@@ -25,10 +25,14 @@ def build_report(model: Model, logics: Mapping[str, ObserverLogic], now: float, 
     elapsed = max(now - started, 1e-9) if started is not None else None
     observers = [logic.status(now) for logic in logics.values()]
     violated = [o["id"] for o in observers if o["state"] == ObserverState.VIOLATED.value]
+    # healthy means every observer seen ok: one still unknown (start-up, a
+    # reset, a stale trigger) says nothing yet, and the report names it
+    unknown = [o["id"] for o in observers if o["state"] == ObserverState.UNKNOWN.value]
     report: dict[str, Any] = {
         "model": model.name,
-        "healthy": not violated,
+        "healthy": not violated and not unknown,
         "violated": violated,
+        "unknown": unknown,
         "uptime_s": round(elapsed, 3) if elapsed is not None else None,
         "buses": [_bus(model, cid, logics, routers.get(cid), now, elapsed)
                   for cid, c in model.components.items() if c.kind is Kind.BUS],
@@ -138,11 +142,18 @@ def _service(model: Model, cid: str, logics, samples, cpu_percent, now: float) -
     }
 
 
+def _verdict(report: dict) -> str:
+    if report["violated"]:
+        return f"FAULTS ({', '.join(report['violated'])})"
+    if report.get("unknown"):
+        return f"NOT HEALTHY: unknown ({', '.join(report['unknown'])})"
+    return "healthy" if report["healthy"] else "NOT HEALTHY"
+
+
 def render_report(report: dict) -> str:
     """The report at a glance, for a terminal."""
     mark = {"ok": "ok ", "violated": "BAD", "unknown": " ? "}
-    lines = [f"candiag: model {report['model']}: "
-             + ("healthy" if report["healthy"] else f"FAULTS ({', '.join(report['violated'])})")]
+    lines = [f"candiag: model {report['model']}: " + _verdict(report)]
     agent = report.get("agent")
     if agent:
         lines.append(f"  agent {agent.get('phase', '?')}"

@@ -33,6 +33,7 @@ import pytest
 import yaml
 
 from tests import netns_helper
+from tests.mqtt_fixtures import mosquitto  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_YAML = ROOT / "models" / "robot.yaml"
@@ -446,3 +447,56 @@ def _record(line: bytes) -> dict | None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None
     return record if isinstance(record, dict) and "event" in record and "wall" in record else None
+
+
+# -- an agent just started: unknown is not healthy ------------------------------------
+def test_status_of_a_just_started_agent_names_the_unknown_and_exits_1_then_0(tmp_path, mosquitto):
+    """Nothing published yet on the watched topic: the observer is unknown,
+    and status says so (exit 1) until the first event makes it ok (exit 0)."""
+    model = tmp_path / "tick.yaml"
+    model.write_text(f"""\
+name: tick
+brokers:
+  mqtt: {{host: {mosquitto.host}, port: {mosquitto.port}}}
+services:
+  Ticker: {{run: [{sys.executable}, -c, "pass"]}}
+connections:
+  Tick: {{type: event, from: Ticker, to: [], via: mqtt, topic: test/{tmp_path.name}/tick}}
+observers:
+  tick: {{type: periodic_event, event: Tick, max_gap_ms: 60000}}
+""")
+    sock = tmp_path / "agent.sock"
+    agent = subprocess.Popen([sys.executable, "-m", "candiag", "run", str(model), "--dry-run",
+                              "--event-log", str(tmp_path / "events.jsonl"), "--socket", str(sock),
+                              "--log-dir", str(tmp_path / "logs")], cwd=tmp_path,
+                             stdout=subprocess.DEVNULL, stderr=open(tmp_path / "agent.err", "w"))
+    publisher = None
+    try:
+        assert wait_until(sock.exists, 20), (tmp_path / "agent.err").read_text()
+        proc = candiag("status", "--json", "--socket", str(sock))
+        assert proc.returncode == 1, proc.stdout + proc.stderr
+        report = json.loads(proc.stdout)
+        assert (report["healthy"], report["violated"], report["unknown"]) == (False, [], ["tick"])
+        text = candiag("status", "--socket", str(sock))
+        assert text.returncode == 1 and "NOT HEALTHY: unknown (tick)" in text.stdout
+
+        import paho.mqtt.client as paho
+        from paho.mqtt.enums import CallbackAPIVersion
+
+        publisher = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+        publisher.connect(mosquitto.host, mosquitto.port)
+        publisher.loop_start()
+
+        def healthy() -> bool:
+            publisher.publish(f"test/{tmp_path.name}/tick", b"{}")
+            return candiag("status", "--socket", str(sock)).returncode == 0
+
+        assert wait_until(healthy, 20, 0.2), "status never exited 0 after the first events"
+        report = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+        assert (report["healthy"], report["unknown"]) == (True, [])
+    finally:
+        if publisher is not None:
+            publisher.disconnect()
+            publisher.loop_stop()
+        agent.send_signal(signal.SIGINT)
+        agent.wait(timeout=20)

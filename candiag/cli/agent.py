@@ -38,8 +38,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
     status = subparsers.add_parser(
         "status", help="health report of a running agent",
-        description="Ask a running agent. Exit 0 all healthy, 1 faults present, 2 error "
-                    "(no agent, bad arguments).")
+        description="Ask a running agent. Exit 0 all healthy (every observer ok), 1 faults "
+                    "present or observers still unknown, 2 error (no agent, bad arguments).")
     status.add_argument("--socket", default=None, help="the agent's control socket")
     status.add_argument("--json", action="store_true", help="print the report object")
     status.add_argument("--watch", nargs="?", type=float, const=1.0, metavar="S",
@@ -49,8 +49,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     check = subparsers.add_parser(
         "check", help="health report without an agent",
         description="Listen on the model's buses and event channel and sample its processes for "
-                    "S seconds, then report. Nothing is changed. Exit 0 all healthy, 1 faults "
-                    "present, 2 error.")
+                    "S seconds, then report. Nothing is changed. Exit 0 all healthy (every "
+                    "observer ok), 1 faults present or observers still unknown, 2 error.")
     check.add_argument("model", help="model file (YAML)")
     check.add_argument("--duration", type=float, default=2.0, metavar="S", help="seconds (default 2)")
     check.add_argument("--json", action="store_true", help="print the report object")
