@@ -158,6 +158,10 @@ def render_report(report: dict) -> str:
     if agent:
         lines.append(f"  agent {agent.get('phase', '?')}"
                      + (f", given up: {', '.join(agent['given_up'])}" if agent.get("given_up") else ""))
+        log = agent.get("event_log")
+        if log and not log["ok"]:
+            lines.append(f"  event log failed: {log['error']}; {log['pending']} events waiting"
+                         + (f", {log['dropped']} dropped" if log["dropped"] else ""))
         diag = agent.get("last_diagnosis")
         if diag:
             lines.append(f"  last diagnosis: {{{', '.join(diag['components'])}}} ({diag.get('ago_s', '?')} s ago)")

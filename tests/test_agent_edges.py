@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import stat
+import subprocess
+import sys
 
 import pytest
 
@@ -14,6 +17,11 @@ from candiag.agent.control import ControlServer, query
 from candiag.agent.eventlog import EventLog, read_events, repair_history
 from candiag.agent.sdnotify import SdNotify
 from candiag.errors import CandiagError
+
+from . import fullfs_helper
+
+_NO_FULLFS = fullfs_helper.unavailable()
+needs_fullfs = pytest.mark.skipif(_NO_FULLFS is not None, reason=_NO_FULLFS or "")
 
 
 def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path, caplog):
@@ -32,6 +40,95 @@ def test_event_log_is_append_only_and_survives_a_torn_line(tmp_path, caplog):
     assert events[0] == {"wall": 1000.0, "t": 5.0, "event": "violated", "observer": "motion_delta"}
     assert [r.getMessage() for r in caplog.records if r.name == "candiag.agent.eventlog"] == [
         f"event log: unreadable lines skipped: path={path} lines=1 first=3"]
+
+
+def test_a_torn_last_line_is_skipped_when_read_back(tmp_path):
+    path = tmp_path / "events.jsonl"
+    log = EventLog(path, wall=iter([100.0, 150.0]).__next__, clock=lambda: 0.0)
+    log.append("plan", {"restart": ["WorldModel"]})
+    log.append("plan", {"restart": ["Motion"]})
+    log.close()
+    path.write_bytes(path.read_bytes()[:-7])  # the last line cut, no newline
+    assert [e["restart"] for e in read_events(path)] == [["WorldModel"]]
+    assert repair_history(path, now_wall=200.0, now_mono=10.0) == {"WorldModel": [-90.0]}
+
+
+# the event log on a real, tiny file system filled to the last byte: the
+# scenario runs inside the helper's mount namespace and prints what it saw
+FULL_DISK_PY = """\
+import json, os, sys
+from candiag.agent.eventlog import EventLog
+d = sys.argv[1]
+path = os.path.join(d, "events.jsonl")
+now = [0.0]
+log = EventLog(path, wall=lambda: 1000.0 + now[0], clock=lambda: now[0], ring_size=50)
+log.append("started", {})
+with open(os.path.join(d, "fill"), "ab", buffering=0) as f:  # the disk full but for the log's own page
+    try:
+        while True:
+            f.write(b"x" * 4096)
+            f.flush()
+    except OSError:
+        pass
+out = {}
+n = 0
+while log.error is None:  # until the log's page is full: one write stops short there
+    n += 1
+    log.append("violated", {"observer": "o%d" % n, "detail": "y" * 300})
+out["written_before"] = n - 1
+out["error"] = log.error
+out["whole_while_full"] = open(path, "rb").read().endswith(b"\\n")
+for k in range(80):
+    n += 1
+    log.append("violated", {"observer": "o%d" % n, "detail": "y" * 300})
+out["status_full"] = log.status()
+out["count"] = log.count
+os.remove(os.path.join(d, "fill"))
+out["retry_too_soon"] = log.retry()
+now[0] += 1.0
+out["retry"] = log.retry()
+out["status_after"] = log.status()
+log.append("ok", {"observer": "o1"})
+log.close()
+out["lines"] = open(path, "rb").read().decode().split("\\n")
+print(json.dumps(out))
+"""
+
+
+@needs_fullfs
+def test_a_full_disk_keeps_the_events_in_a_ring_and_writes_only_whole_lines(tmp_path):
+    mnt = tmp_path / "fs"
+    mnt.mkdir()
+    proc = subprocess.run(fullfs_helper.wrap(mnt, "64k", [sys.executable, "-c", FULL_DISK_PY,
+                                                          str(mnt)]),
+                          cwd=fullfs_helper.ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    # the write that reaches the end of the space stops short (cut off again); or, when a
+    # line fitted exactly, the next one gets ENOSPC
+    assert out["error"] == "No space left on device" or \
+        re.fullmatch(r"short write: \d+ of \d+ bytes", out["error"]), out["error"]
+    assert out["whole_while_full"] is True
+    assert out["written_before"] >= 1
+    failed = 1 + 80  # the append that failed first, then 80 more
+    assert out["status_full"] == {"ok": False, "error": out["error"],
+                                  "pending": 50, "dropped": failed - 50}
+    assert out["count"] == 1 + out["written_before"] + failed
+    assert out["retry_too_soon"] is False  # retries wait retry_s (the fake clock)
+    assert out["retry"] is True
+    assert out["status_after"] == {"ok": True, "error": None, "pending": 0, "dropped": 0}
+    assert "event log failed: path=" in proc.stderr and f"error={out['error']}" in proc.stderr
+    assert "event log recovered: path=" in proc.stderr and "written=50 dropped=31" in proc.stderr
+    *lines, last = out["lines"]
+    assert last == ""  # the file ends with a newline
+    records = [json.loads(line) for line in lines]  # every line whole
+    observers = [r.get("observer") for r in records if r["event"] == "violated"]
+    kept = [f"o{k}" for k in range(1, out["written_before"] + 1)] + \
+        [f"o{k}" for k in range(out["written_before"] + failed - 49, out["written_before"] + failed + 1)]
+    assert observers == kept  # the first ones, then the ring's in order: none twice
+    assert [r["event"] for r in records][-2:] == ["event log recovered", "ok"]
+    assert records[-2]["written"] == 50 and records[-2]["dropped"] == failed - 50
+    assert records[-2]["failed_wall"] == 1000.0
 
 
 def test_repair_history_for_the_rate_limit(tmp_path):

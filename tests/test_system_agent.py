@@ -32,7 +32,7 @@ import psutil
 import pytest
 import yaml
 
-from tests import netns_helper
+from tests import fullfs_helper, netns_helper
 from tests.mqtt_fixtures import mosquitto  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -500,3 +500,83 @@ observers:
             publisher.loop_stop()
         agent.send_signal(signal.SIGINT)
         agent.wait(timeout=20)
+
+
+# -- the event log on a full disk ---------------------------------------------------
+_NO_FULLFS = fullfs_helper.unavailable()
+
+
+@pytest.mark.skipif(_NO_FULLFS is not None, reason=_NO_FULLFS or "")
+def test_an_agent_whose_event_log_fills_the_disk_keeps_repairing_and_writes_it_later(tmp_path):
+    """The event log on a tiny tmpfs, filled while a service hangs: the agent
+    repairs all the same, says ``event log failed`` (stderr and status),
+    and once space is back the log holds every event, in whole lines."""
+    script = tmp_path / "hangs.py"
+    script.write_text(FLAKY_PY.replace("0.6", "1.5"))
+    model = tmp_path / "hangs.yaml"
+    model.write_text(f"""\
+name: hangs
+settle_ms: 200
+defaults:
+  repair:
+    stop_delays_s: [0.2, 0.2]
+    start_timeout_s: 5
+    rate_limit: {{burst: 2, interval_s: 300}}
+services:
+  Flaky: {{run: [{sys.executable}, {script}]}}
+observers:
+  flaky_alive: {{type: alive, service: Flaky}}
+  flaky_progress: {{type: progress, service: Flaky, within_ms: 300}}
+""")
+    fs, sock, err = tmp_path / "fs", tmp_path / "agent.sock", tmp_path / "agent.err"
+    fs.mkdir()
+    log = fs / "events.jsonl"
+    agent = subprocess.Popen(fullfs_helper.wrap(fs, "256k", [
+        sys.executable, "-m", "candiag", "run", str(model), "--launch", "--stop-on-exit",
+        "--event-log", str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]),
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=open(err, "w"))
+    try:
+        assert wait_until(sock.exists, 20), err.read_text()
+        fullfs_helper.fill(agent.pid, fs)
+
+        def agent_report() -> dict:
+            proc = candiag("status", "--json", "--socket", str(sock))
+            return json.loads(proc.stdout) if proc.stdout else {}
+
+        def repaired_while_full() -> dict | None:
+            report = agent_report().get("agent", {})
+            failed = report.get("event_log", {}).get("ok") is False
+            return report if failed and report.get("last_repair") else None
+
+        during = wait_until(repaired_while_full, 30, 0.2)
+        assert during, err.read_text()
+        assert during["event_log"]["pending"] > 0
+        assert during["last_repair"]["components"] == ["Flaky"]
+        text = candiag("status", "--socket", str(sock)).stdout
+        assert "event log failed: No space left on device" in text or \
+            "event log failed: short write" in text, text
+        assert "event log failed: path=" in err.read_text()
+        assert agent.poll() is None
+
+        fullfs_helper.free(agent.pid, fs)
+        assert wait_until(lambda: agent_report().get("agent", {}).get("event_log", {}).get(
+            "pending") == 0, 20, 0.2), err.read_text()
+        assert "event log recovered: path=" in err.read_text()
+        content = fullfs_helper.inside(agent.pid, ["cat", str(log)]).stdout
+    finally:
+        agent.send_signal(signal.SIGINT)
+        try:
+            agent.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+            agent.wait(timeout=10)
+        _kill_flaky(script)
+    assert content.endswith("\n")
+    records = [json.loads(line) for line in content.splitlines()]  # every line whole
+    verbs = [r["event"] for r in records]
+    assert verbs[:2] == ["launched", "started"]
+    assert "plan" in verbs and "event log recovered" in verbs
+    assert verbs.index("plan") < verbs.index("event log recovered")  # written once space was back
+    walls = [r["wall"] for r in records if r["event"] != "event log recovered"]
+    assert walls == sorted(walls)  # in their order
+    assert len(set(content.splitlines())) == len(records)  # none twice

@@ -207,6 +207,8 @@ class Agent:
                     self._execute(decision)
                 for source in self.sources.values():
                     source.check()
+                if self.log.pending:  # a full disk: write what waits once it takes it
+                    self.log.retry()
                 if self.notify.watchdog_s and now >= next_watchdog:
                     self.notify.watchdog()
                     next_watchdog = now + self.notify.watchdog_s / 2
@@ -346,6 +348,7 @@ class Agent:
                 agent["last_diagnosis"]["ago_s"] = round(now - agent["last_diagnosis"]["at"], 3)
             agent["dry_run"] = self.dry_run
             agent["events"] = self.log.count
+            agent["event_log"] = self.log.status()
             report = build_report(self.model, self.logics, now, routers=self.routers,
                                 samples=self.samples, cpu_percent=self.cpu_percent,
                                 started=self.started, agent=agent,
