@@ -189,3 +189,59 @@ def test_sd_notify_sends_ready_and_watchdog(tmp_path):
         sink.close()
     off = SdNotify({})
     assert not off.enabled and off.ready() is False and off.sent == []
+
+
+# -- safe-state commands: real processes ------------------------------------------
+def _safe_state(tmp_path, timeout_s=30.0):
+    from candiag.agent.safestate import SafeState
+
+    events: list[tuple[str, dict]] = []
+    runner = SafeState(lambda verb, fields: events.append((verb, fields)), tmp_path / "logs")
+    runner.timeout_s = timeout_s
+    return runner, events
+
+
+def test_a_safe_state_command_runs_beside_the_loop_and_is_killed_after_its_timeout(tmp_path):
+    runner, events = _safe_state(tmp_path, timeout_s=1.0)
+    marker = tmp_path / "ran"
+    runner.run("Motion", [sys.executable, "-c",
+                          f"import pathlib, time; pathlib.Path({str(marker)!r}).touch(); "
+                          "time.sleep(60)"])
+    # run() came back while the command runs: it does not hold the agent's loop
+    entry = runner.status()["Motion"]
+    assert entry["state"] == "running" and events == []
+    assert runner.join(20) == []
+    assert events == [("safe state failed", {"component": "Motion", "argv": events[0][1]["argv"],
+                                             "error": "still running after 1 s: killed"})]
+    assert marker.exists()
+    status = runner.status()["Motion"]
+    assert status["state"] == "failed" and status["error"] == "still running after 1 s: killed"
+    with pytest.raises(ProcessLookupError):
+        os.kill(status["pid"], 0)  # killed and reaped
+
+
+@pytest.mark.parametrize("argv, error", [
+    (["/nonexistent/stop-motors", "--now"], "No such file or directory: /nonexistent/stop-motors"),
+    ([], "empty command"),
+    (["stop\0motors"], "embedded null byte"),
+    ([sys.executable, "-c", "raise SystemExit(3)"], "exit status 3"),
+    ([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGTERM)"],
+     "killed by SIGTERM"),
+])
+def test_a_failing_safe_state_command_is_reported_never_raised(tmp_path, argv, error):
+    runner, events = _safe_state(tmp_path)
+    runner.run("Motion", argv)
+    assert runner.join(20) == []
+    ((verb, fields),) = events
+    assert (verb, fields["component"], fields["error"]) == ("safe state failed", "Motion", error)
+    assert runner.status()["Motion"]["state"] == "failed"
+
+
+def test_a_safe_state_command_that_works_is_reported_with_its_output_logged(tmp_path):
+    runner, events = _safe_state(tmp_path)
+    runner.run("Motion", [sys.executable, "-c", "print('motors stopped')"])
+    assert runner.join(20) == []
+    assert events == [("safe state", {"component": "Motion", "argv": events[0][1]["argv"],
+                                      "exit": 0})]
+    assert runner.status()["Motion"]["state"] == "done"
+    assert (tmp_path / "logs" / "Motion.safe-state.log").read_text() == "motors stopped\n"

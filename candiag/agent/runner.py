@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from ..waker import Waker
 from .control import ControlServer
 from .core import AgentCore, Decision, Phase
 from .eventlog import EventLog, repair_history
+from .safestate import SafeState
 from .sdnotify import SdNotify
 from .wiring import ObserverSink, fed_by, feed_samples, process_observers
 
@@ -81,6 +81,7 @@ class Agent:
         self.supervisor = Supervisor(model, log_dir, executors={
             "reinit": self._reinit, "stop": self._stop_other, "start": self._start_other})
         self.processes = self._process_source()
+        self.safe_state = SafeState(self.emit, log_dir)
         self.samples: dict = {}
         self.cpu_percent: dict[str, float] = {}
         self._last_cpu: dict[str, tuple[float, float, int]] = {}
@@ -177,6 +178,9 @@ class Agent:
                         logger.warning("stop on exit failed: service=%s error=%s", cid, exc)
         if self.control is not None:
             self.control.stop()
+        running = self.safe_state.join(SAFE_STATE_EXIT_WAIT_S)
+        if running:
+            logger.warning("safe state still running at exit: components=%s", ",".join(running))
         self.emit("stopped", {})
         self.log.close()
 
@@ -291,11 +295,7 @@ class Agent:
         if dry_run:
             self.emit("safe state", {"component": comp, "argv": list(argv), "dry_run": True})
             return
-        try:
-            proc = subprocess.run(list(argv), capture_output=True, text=True, timeout=30)
-            self.emit("safe state", {"component": comp, "argv": list(argv), "exit": proc.returncode})
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            self.emit("safe state failed", {"component": comp, "argv": list(argv), "error": str(exc)})
+        self.safe_state.run(comp, argv)  # in a thread of its own: the loop goes on watching
 
     def _node_repairer(self, bus: str) -> Any:
         repairer = self._node_repairers.get(bus)
@@ -349,6 +349,7 @@ class Agent:
             agent["dry_run"] = self.dry_run
             agent["events"] = self.log.count
             agent["event_log"] = self.log.status()
+            agent["safe_state"] = self.safe_state.status()
             report = build_report(self.model, self.logics, now, routers=self.routers,
                                 samples=self.samples, cpu_percent=self.cpu_percent,
                                 started=self.started, agent=agent,
@@ -367,6 +368,9 @@ class Agent:
             return self.report()
         return {"error": f"unknown command {cmd!r}; known: ping, status"}
 
+
+#: how long the agent, exiting, waits for safe-state commands still running
+SAFE_STATE_EXIT_WAIT_S = 5.0
 
 #: the MQTT tap's batches are this far apart at most
 MAX_CHANNEL_COALESCE_S = 0.05
