@@ -580,3 +580,68 @@ observers:
     walls = [r["wall"] for r in records if r["event"] != "event log recovered"]
     assert walls == sorted(walls)  # in their order
     assert len(set(content.splitlines())) == len(records)  # none twice
+
+
+# -- a safe-state command that hangs ------------------------------------------------
+def test_a_hanging_safe_state_command_does_not_hold_the_agent(tmp_path):
+    """Given up after one repair, the agent runs a safe-state command that
+    never ends: status answers meanwhile, with the command running, and
+    the agent's observers go on being evaluated."""
+    script = tmp_path / "hangs.py"
+    script.write_text(FLAKY_PY)
+    marker = tmp_path / "safe-state.pid"
+    model = tmp_path / "hangs.yaml"
+    model.write_text(f"""\
+name: hangs
+settle_ms: 200
+defaults:
+  repair:
+    stop_delays_s: [0.2, 0.2]
+    start_timeout_s: 5
+    rate_limit: {{burst: 1, interval_s: 300}}
+services:
+  Flaky:
+    run: [{sys.executable}, {script}]
+    repair:
+      safe_state: [{sys.executable}, -c, "import os, time; open('{marker}', 'w').write(str(os.getpid())); time.sleep(120)"]
+observers:
+  flaky_alive: {{type: alive, service: Flaky}}
+  flaky_progress: {{type: progress, service: Flaky, within_ms: 300}}
+""")
+    sock, err = tmp_path / "agent.sock", tmp_path / "agent.err"
+    agent = subprocess.Popen([sys.executable, "-m", "candiag", "run", str(model), "--launch",
+                              "--stop-on-exit", "--event-log", str(tmp_path / "events.jsonl"),
+                              "--socket", str(sock), "--log-dir", str(tmp_path / "logs")],
+                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=open(err, "w"))
+    try:
+        assert wait_until(marker.exists, 30), err.read_text()
+        first = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+        assert first["agent"]["given_up"] == ["Flaky"]
+        assert first["agent"]["safe_state"]["Flaky"]["state"] == "running"
+        # the loop goes on: the service killed now, its observers still change state
+        _kill_flaky(script)
+
+        def noticed() -> dict | None:
+            report = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+            states = {o["id"]: o["state"] for o in report["observers"]}
+            return report if states["flaky_alive"] == "violated" else None
+
+        later = wait_until(noticed, 10, 0.1)
+        assert later, "the agent stopped evaluating while its safe-state command ran"
+        assert later["agent"]["safe_state"]["Flaky"]["state"] == "running"
+        assert agent.poll() is None
+    finally:
+        agent.send_signal(signal.SIGINT)
+        try:
+            agent.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+            agent.wait(timeout=10)
+        _kill_flaky(script)
+        if marker.exists():
+            try:
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+    assert agent.returncode == 0, err.read_text()
+    assert "safe state still running at exit: components=Flaky" in err.read_text()
