@@ -214,13 +214,13 @@ def child_idle(seconds: float) -> int:
 def in_namespace(args: list[str], timeout: float) -> tuple[dict | None, str]:
     """This script with ``args`` as PID 1 of private network and PID
     namespaces; its JSON answer (None if it failed) and its stderr."""
+    from candiag.demo import environment
+
     tmp = tempfile.mkdtemp(prefix="cdr-")  # the demo's control socket and work folder
     env = dict(os.environ, CANDIAG_DEMO_NETNS="1", TMPDIR=tmp)
-    cmd = ["unshare", "--net", "--pid", "--fork", "--mount-proc", "--kill-child", "--",
-           sys.executable, str(Path(__file__).resolve()), *args]
-    try:
-        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                              timeout=timeout)
+    cmd = [*environment.UNSHARE, sys.executable, str(Path(__file__).resolve()), *args]
+    try:  # SIGTERM, SIGHUP or the death of this script end the child as SIGINT does
+        proc = environment.run_child(cmd, cwd=ROOT, env=env, capture=True, timeout=timeout)
     except subprocess.TimeoutExpired as exc:
         return None, f"timed out after {timeout:g} s\n{exc.stderr or ''}"
     finally:
@@ -337,6 +337,10 @@ def main() -> int:
     parser.add_argument("--child-idle", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args()
 
+    if args.child_run or args.child_idle is not None:
+        from candiag.demo import environment
+
+        environment.end_with_parent()
     if args.child_run:
         return child_run([f for f in (args.faults or []) if f != "none"])
     if args.child_idle is not None:

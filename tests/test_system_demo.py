@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -163,3 +165,44 @@ def test_an_unknown_fault_exits_2_before_anything_starts(tmp_path):
     for name in RESTARTED:
         assert name in proc.stderr
     assert not list(tmp_path.iterdir()), "the demo made its work folder before refusing"
+
+
+@needs_netns
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_the_demo_inside_its_namespace_ends_with_the_outer_process(tmp_path, how):
+    """``candiag demo --keep-running`` as a user runs it (it re-executes
+    itself under unshare): SIGTERM or SIGHUP to the outer process end the
+    demo inside as Ctrl-C does, and so does the outer process's death."""
+    env = {k: v for k, v in os.environ.items() if k != netns_helper.NETNS_ENV}
+    env.update(TMPDIR=str(tmp_path), PYTHONUNBUFFERED="1")
+    out_path = tmp_path / "demo.out"
+    with open(out_path, "w") as out:
+        outer = subprocess.Popen([sys.executable, "-m", "candiag", "demo", "--faults", "none",
+                                  "--keep-running"], cwd=ROOT, env=env, stdout=out,
+                                 stderr=subprocess.STDOUT)
+    inside: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 90
+        while "the robot keeps running" not in out_path.read_text() and outer.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert "the robot keeps running" in out_path.read_text(), out_path.read_text()
+        inside = psutil.Process(outer.pid).children(recursive=True)
+        # unshare, the demo, the broker, the emulator and the nine services at least
+        assert len(inside) >= 13, [p.cmdline() for p in inside]
+        outer.send_signal(getattr(signal, how))
+        outer.wait(timeout=60)
+        _gone, alive = psutil.wait_procs(inside, timeout=60)
+        assert alive == [], [p.cmdline() for p in alive]
+    finally:
+        if outer.poll() is None:
+            outer.kill()
+            outer.wait()
+        for proc in inside:  # a failed test leaves nothing behind (unshare's first)
+            try:
+                proc.kill()
+            except psutil.NoSuchProcess:
+                pass
+    if how != "SIGKILL":
+        assert outer.returncode == 130, out_path.read_text()  # as after Ctrl-C
+    assert not list(tmp_path.glob("candiag-demo-*")), "the demo did not clean up"

@@ -65,6 +65,7 @@ def _do_demo(args: argparse.Namespace) -> int:
         return environment.reexec_in_netns(sys.argv[1:] if sys.argv[1:] and sys.argv[1] == "demo"
                                            else ["demo", *sys.argv[1:]])
     if environment.in_private_netns():
+        environment.end_with_parent()
         environment.setup_loopback()
     return run_demo(bus, faults, as_json=args.json, keep_running=args.keep_running,
                     settle_s=args.settle_ms / 1e3 if args.settle_ms else None)
