@@ -301,6 +301,37 @@ def test_a_malformed_call_is_counted_and_skipped(mosquitto: BrokerAddress, tap_f
         (3, 1, 4, 0)
 
 
+def test_oversized_messages_are_skipped_without_losing_the_connection(
+        mosquitto_restartable: MosquittoBroker, tap_for, publish,
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A retained 1 MiB message and a stream of larger ones, up to 5 MiB:
+    each read and dropped, counted, reported once; the connection stays and
+    the messages around them arrive (before, every retained 1 MiB message
+    closed the connection, again at each reconnect)."""
+    broker = mosquitto_restartable
+    caplog.set_level(logging.DEBUG, logger="candiag.sources.mqtt")
+    pub = publish(broker)
+    pub.client.publish(EVENT, bytes(1 << 20), retain=True).wait_for_publish(WAIT_S)
+    tap, sink = tap_for(broker)
+    pub.send(EVENT, b"before")
+    for n in range(5):
+        pub.send(EVENT, bytes((1 << 20) + n * (1 << 20)))
+    pub.send(EVENT, b"after")
+    sink.wait(lambda s: [e[3] for e in s.of("event")] == [b"before", b"after"])
+    stats = tap.stats()
+    assert (stats["oversized"], stats["losses"], stats["ups"]) == (6, 0, 1)
+    assert stats["messages"] == 8 and stats["events"] == 2 and stats["malformed"] == 6
+    assert sink.channel() == [True] and tap.connected
+    assert [m[2] for m in sink.of("malformed")] == [EVENT] * 6
+    size = len(mqttwire.publish(EVENT, bytes(1 << 20)))  # the retained one, first
+    assert sink.of("malformed")[0][3] == f"oversized: {size} bytes (at most 1048576)"
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert warnings == [f"oversized message skipped: broker=127.0.0.1:{broker.port} topic={EVENT}"
+                        f" bytes={size} max=1048576 (counted; further"
+                        " ones at DEBUG)"]
+    pub.client.publish(EVENT, b"", retain=True).wait_for_publish(WAIT_S)  # (clear it)
+
+
 def test_only_the_named_topics_are_delivered(mosquitto: BrokerAddress, tap_for, publish) -> None:
     tap, sink = tap_for(mosquitto)
     pub = publish(mosquitto)

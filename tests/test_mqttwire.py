@@ -105,8 +105,12 @@ def test_the_largest_remaining_length_decodes_before_its_body() -> None:
     decoder = Decoder(max_packet=wire.MAX_REMAINING_LENGTH + 5)
     assert packets(b"\x30\xff\xff\xff\x7f", decoder=decoder) == []
     assert decoder.pending == 5  # waiting for 268435455 bytes, none buffered yet
-    with pytest.raises(ProtocolError, match="packet too large: PUBLISH of 268435460 bytes"):
-        packets(b"\x30\xff\xff\xff\x7f")  # the default bound, 1 MiB
+    # over the default bound (1 MiB) a PUBLISH is skipped, however large MQTT lets it be
+    skipping = Decoder()
+    assert packets(b"\x30\xff\xff\xff\x7f", decoder=skipping) == [(wire.OVERSIZED, 0, b"")]
+    assert skipping.oversized == 268435460 and skipping.pending == 0
+    with pytest.raises(ProtocolError, match="packet too large: SUBACK of 268435460 bytes"):
+        packets(b"\x90\xff\xff\xff\x7f")  # any other packet is refused
 
 
 def test_a_fifth_remaining_length_byte_is_refused() -> None:
@@ -122,9 +126,42 @@ def test_a_fifth_remaining_length_byte_is_refused() -> None:
 
 def test_an_oversized_packet_is_refused_from_its_header() -> None:
     decoder = Decoder(max_packet=100)
-    assert packets(b"\x30\x62" + bytes(98), decoder=decoder)[0][2] == bytes(98)  # 100: fine
-    with pytest.raises(ProtocolError, match=r"packet too large: PUBLISH of 101 bytes \(at most 100\)"):
-        packets(b"\x30\x63", decoder=decoder)  # the header alone says it
+    assert packets(b"\x90\x62" + bytes(98), decoder=decoder)[0][2] == bytes(98)  # 100: fine
+    with pytest.raises(ProtocolError, match=r"packet too large: SUBACK of 101 bytes \(at most 100\)"):
+        packets(b"\x90\x63", decoder=decoder)  # the header alone says it
+
+
+@pytest.mark.parametrize("cut", [1, 2, 3, 7, 64, 1000, 5000])
+def test_an_oversized_publish_is_skipped_and_the_stream_goes_on(cut: int) -> None:
+    """Whatever the reads cut: the packets around it come out whole, the
+    skipped one as (OVERSIZED, flags, head) with its topic readable, and
+    nothing of it is buffered."""
+    big = wire.publish("robot/event/map", bytes(range(256)) * 20, retain=True)  # 5,137 bytes
+    before, after = wire.publish("a", b"1"), wire.publish("b", b"2")
+    stream = before + big + after + big + b"\xd0\x00"
+    decoder = Decoder(max_packet=1000)
+    got, most_pending = [], 0
+    for i in range(0, len(stream), cut):
+        got += decoder.feed(stream[i:i + cut])
+        most_pending = max(most_pending, decoder.pending)
+    assert [(k, f) for k, f, _ in got] == [(wire.PUBLISH, 0), (wire.OVERSIZED, 1),
+                                           (wire.PUBLISH, 0), (wire.OVERSIZED, 1),
+                                           (wire.PINGRESP, 0)]
+    assert [wire.decode_publish(0, b) for k, _, b in got if k == wire.PUBLISH] == \
+        [("a", b"1"), ("b", b"2")]
+    heads = [b for k, _, b in got if k == wire.OVERSIZED]
+    if cut >= 64:  # the head came with the header
+        assert [wire.oversized_topic(h) for h in heads] == ["robot/event/map"] * 2
+    assert all(big[3:3 + len(h)] == h for h in heads)  # the start of its body (header: 3 bytes)
+    assert decoder.oversized == len(big) and decoder.pending == 0
+    assert most_pending < 1000  # never buffered
+
+
+def test_the_topic_of_an_oversized_publish_needs_its_whole_head() -> None:
+    assert wire.oversized_topic(b"\x00\x03abcdef") == "abc"
+    assert wire.oversized_topic(b"\x00\x03ab") is None
+    assert wire.oversized_topic(b"\x00") is None
+    assert wire.oversized_topic(b"\x00\x01\xff") is None
 
 
 STREAM_PARTS = [

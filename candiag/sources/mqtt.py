@@ -18,10 +18,13 @@ topic is logged), PUBLISH received, PINGREQ/PINGRESP, DISCONNECT on
 :meth:`MqttTap.stop`. A QoS 1 or 2 PUBLISH (which a broker must not send a
 QoS 0 subscriber) is delivered but never acknowledged; PUBACK, PUBREC,
 PUBREL, PUBCOMP, UNSUBACK and acknowledgements out of turn are skipped;
-both are counted in :attr:`MqttTap.unexpected`. Anything else from the
-broker (a bad or oversized packet, a packet type a server never sends) is a
-protocol error: the connection is closed, reported lost with the reason,
-and made again.
+both are counted in :attr:`MqttTap.unexpected`. A PUBLISH over 1 MiB is
+read and dropped (up to MQTT's own limit, 256 MiB) without buffering it:
+counted in ``oversized``, logged once, and on a watched topic told to the
+sink as malformed; the connection stays. Anything else from the broker (a
+bad packet, any other packet over 1 MiB, a packet type a server never
+sends) is a protocol error: the connection is closed, reported lost with
+the reason, and made again.
 
 Why not paho-mqtt (which the tap used before, and the robot's services and
 the tests' publishers still use): the tap needs a sliver of MQTT, and
@@ -36,7 +39,8 @@ thread; docs/event-channel.md has the figures).
 
 Log lines (``candiag.sources.mqtt``): ``channel up: broker=HOST:PORT
 topics=N``, ``channel lost: broker=... reason=...``, ``channel down:
-broker=... reason=...`` (never up yet), ``subscribe refused: broker=...
+broker=... reason=...`` (never up yet), ``oversized message skipped:
+broker=... topic=... bytes=N max=M`` (once), ``subscribe refused: broker=...
 topic=... reason=...``, ``unexpected packets: broker=... first=...`` (at most
 once per connection), ``sink failed: broker=... callback=... errors=N
 quiet=M`` (with traceback, at most one ERROR line per ``sink_error_log_s``;
@@ -65,7 +69,7 @@ from .channel import ChannelSink, call_pair, correlation_id
 logger = logging.getLogger(__name__)
 
 #: The counters of :meth:`MqttTap.stats`.
-STAT_KEYS = ("messages", "events", "requests", "responses", "malformed",
+STAT_KEYS = ("messages", "events", "requests", "responses", "malformed", "oversized",
              "sink_errors", "ups", "losses", "connect_failures")
 
 #: One ``recv()``.
@@ -79,7 +83,7 @@ NO_KEEPALIVE_WAIT_S = 10.0
 _POLLIN = select.POLLIN | select.POLLPRI | select.POLLHUP | select.POLLERR
 # the session's states
 _CONNACK, _SUBACK, _UP = 0, 1, 2
-_PUBLISH, _PINGRESP = wire.PUBLISH, wire.PINGRESP
+_PUBLISH, _PINGRESP, _OVERSIZED = wire.PUBLISH, wire.PINGRESP, wire.OVERSIZED
 
 
 class _Closed(Exception):
@@ -166,6 +170,7 @@ class MqttTap:
         self._state = _CONNACK
         self._sub_id = 0
         self._warned_unexpected = False
+        self._warned_oversized = False  # once per tap
         # the horizon: the last wake-up's now; _gen is odd while one is being read
         self._horizon = -math.inf
         self._horizon_seen = -math.inf
@@ -260,7 +265,9 @@ class MqttTap:
 
     def stats(self) -> dict[str, int]:
         """``messages`` received in all; of them ``events``, ``requests``,
-        ``responses`` and ``malformed`` (call payloads skipped); ``sink_errors``
+        ``responses``, ``malformed`` (call payloads skipped, and messages
+        skipped as oversized on a watched topic) and ``oversized`` (PUBLISH
+        packets over 1 MiB, read and dropped, on any topic); ``sink_errors``
         (exceptions the sink raised); ``ups`` and ``losses`` (transitions
         reported to the sink); ``connect_failures`` (attempts that failed
         before the channel was up, the first one and every retry: no TCP
@@ -500,6 +507,10 @@ class MqttTap:
                         if response is not None:
                             self._call("responses", "on_call_response", now, response, topic,
                                        payload)
+                    elif kind == _OVERSIZED:
+                        if now is None:
+                            now = self.clock()
+                        self._oversized(now, decoder, body)
                     elif kind != _PINGRESP:
                         now = self._control(kind, body, now)
                 total += len(data)
@@ -548,6 +559,26 @@ class MqttTap:
             name = wire.PACKET_NAMES.get(kind, f"reserved type {kind}")
             raise wire.ProtocolError(f"unexpected packet from the broker: {name}")
         return now
+
+    def _oversized(self, now: float, decoder: wire.Decoder, head: bytes) -> None:
+        """A PUBLISH over the decoder's bound, skipped (its rest is read
+        and dropped): counted, logged once, and on a watched topic told to
+        the sink as malformed (it is not the event)."""
+        self._counts["messages"] += 1
+        self._counts["oversized"] += 1
+        topic = wire.oversized_topic(head)
+        reason = f"oversized: {decoder.oversized} bytes (at most {decoder.max_packet})"
+        if not self._warned_oversized:
+            self._warned_oversized = True
+            logger.warning("oversized message skipped: broker=%s topic=%s bytes=%d max=%d"
+                           " (counted; further ones at DEBUG)", self.broker, topic,
+                           decoder.oversized, decoder.max_packet)
+        else:
+            logger.debug("oversized message skipped: broker=%s topic=%s bytes=%d", self.broker,
+                         topic, decoder.oversized)
+        if topic is not None and topic in self._routes:
+            self._counts["malformed"] += 1
+            self._feed("on_malformed", now, topic, reason)
 
     def _came_up(self, now: float | None) -> float:
         if now is None:

@@ -7,7 +7,7 @@ Sent by the tap: :func:`connect` (clean session, keepalive, client id),
 
 Received: :class:`Decoder` turns a byte stream into packets ``(type,
 flags, body)``, whatever the reads cut (a packet split across reads, many
-packets in one); :func:`decode_connack`, :func:`decode_suback` and
+packets in one), and skips a PUBLISH over its bound (:data:`OVERSIZED`); :func:`decode_connack`, :func:`decode_suback` and
 :func:`decode_publish` read the bodies the tap expects. Anything that breaks
 the protocol raises :class:`ProtocolError`; the connection is then unusable
 (close it and connect again).
@@ -50,6 +50,9 @@ PACKET_NAMES = {
 MAX_REMAINING_LENGTH = 268_435_455
 #: The decoder's default bound on a whole packet (fixed header included).
 DEFAULT_MAX_PACKET = 1 << 20
+#: What :meth:`Decoder.feed` yields for a PUBLISH larger than its bound, in
+#: place of the packet type (not an MQTT type: those are four bits).
+OVERSIZED = 16
 
 #: CONNACK return codes (3.2.2.3); 0 is "connection accepted".
 CONNACK_REASONS = {
@@ -164,19 +167,27 @@ def _check_packet_id(packet_id: int) -> None:
 # -- decoding -----------------------------------------------------------------
 class Decoder:
     """A stream of packets from the bytes read. :meth:`feed` keeps what is
-    incomplete for the next call. A packet larger than ``max_packet`` bytes
-    (fixed header included) is refused as soon as its header is read,
-    before its body is buffered. After a :class:`ProtocolError` the decoder
-    refuses everything: make a new one for the next connection."""
+    incomplete for the next call. A PUBLISH larger than ``max_packet`` bytes
+    (fixed header included) is skipped, up to MQTT's own limit: it is
+    yielded as ``(OVERSIZED, flags, head)``, ``head`` the start of its body
+    that came with its header (enough for :func:`oversized_topic`
+    normally), :attr:`oversized` its size, and the rest of it is read and
+    dropped as it comes, never buffered; the stream goes on after it. Any
+    other packet larger than ``max_packet`` is refused as soon as its header
+    is read. After a :class:`ProtocolError` the decoder refuses everything:
+    make a new one for the next connection."""
 
-    __slots__ = ("max_packet", "_buf", "_need", "_error")
+    __slots__ = ("max_packet", "oversized", "_buf", "_need", "_skip", "_error")
 
     def __init__(self, max_packet: int = DEFAULT_MAX_PACKET) -> None:
         if not 2 <= max_packet <= MAX_REMAINING_LENGTH + 5:
             raise ValueError(f"bad max_packet: {max_packet!r}")
         self.max_packet = max_packet
+        #: the size (fixed header included) of the last PUBLISH skipped
+        self.oversized = 0
         self._buf = bytearray()  # the start of an incomplete packet
         self._need = 0  # how many bytes (from the packet's start) it needs at least
+        self._skip = 0  # bytes of a skipped PUBLISH still to drop
         self._error: str | None = None
 
     @property
@@ -192,6 +203,12 @@ class Decoder:
         stream breaks, after the good packets before it."""
         if self._error is not None:
             raise ProtocolError(self._error)
+        if self._skip:  # the rest of a skipped PUBLISH
+            drop = min(self._skip, len(data))
+            self._skip -= drop
+            if self._skip:
+                return
+            data = data[drop:]
         buf = self._buf
         if buf:
             buf += data
@@ -225,11 +242,18 @@ class Decoder:
                                 "bad remaining length: a fifth byte (at most four, 2.2.3)")
                         shift += 7
                 size = head + length
-                if size > max_packet:
-                    name = PACKET_NAMES.get(first >> 4, f"type {first >> 4}")
-                    raise ProtocolError(f"packet too large: {name} of {size} bytes"
-                                        f" (at most {max_packet})")
                 end = pos + size
+                if size > max_packet:
+                    if first >> 4 != PUBLISH:
+                        name = PACKET_NAMES.get(first >> 4, f"type {first >> 4}")
+                        raise ProtocolError(f"packet too large: {name} of {size} bytes"
+                                            f" (at most {max_packet})")
+                    start = pos + head
+                    pos = min(end, n)
+                    self._skip = end - pos
+                    self.oversized = size
+                    yield OVERSIZED, first & 0x0F, data[start:min(pos, start + 0x10001)]
+                    continue
                 if end > n:
                     self._need = size
                     return
@@ -244,6 +268,20 @@ class Decoder:
         finally:
             if pos < n:
                 buf += memoryview(data)[pos:]
+
+
+def oversized_topic(head: bytes) -> str | None:
+    """The topic of a skipped PUBLISH from the ``head`` of its body, or
+    None when the head does not hold it whole (or it is not UTF-8)."""
+    if len(head) < 2:
+        return None
+    end = 2 + (head[0] << 8 | head[1])
+    if len(head) < end:
+        return None
+    try:
+        return head[2:end].decode("utf-8")
+    except UnicodeDecodeError:
+        return None
 
 
 def decode_connack(body: bytes) -> tuple[bool, int]:
