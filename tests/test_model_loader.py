@@ -247,3 +247,32 @@ def test_consumer_twice_and_broker_without_command():
         "for backend process, got nothing",
         "m.yaml:4:33: connections.e.to: expected each consumer once, got 'B' more than once",
     ]
+
+
+MATCH_MODEL = """\
+    brokers: {mqtt: {host: 127.0.0.1, port: 1883}}
+    services: {Motion: {run: [m]}, WM: {run: [w]}}
+    connections:
+      MotionDelta: {type: event, from: Motion, to: [WM], via: mqtt, topic: t/md}
+    observers:
+      md: {type: periodic_event, event: MotionDelta, max_gap_ms: 150, %s}
+    """
+
+
+def test_an_event_observer_may_state_what_a_valid_payload_holds():
+    model = parse_model(textwrap.dedent(MATCH_MODEL % "match: {source: Motion, v: 1}"), "m.yaml")
+    assert model.observers["md"].params["match"] == {"source": "Motion", "v": 1}
+    model = parse_model(textwrap.dedent(MATCH_MODEL % "match: [seq]"), "m.yaml")
+    assert model.observers["md"].params["match"] == ("seq",)
+
+
+@pytest.mark.parametrize("match, got", [
+    ("match: source", "'source'"),
+    ("match: {}", "a mapping"),
+    ("match: {source: [Motion]}", "a mapping"),
+    ("match: [1]", "a list"),
+])
+def test_a_bad_match_is_refused_with_its_position(match, got):
+    assert problems(MATCH_MODEL % match) == [
+        f"m.yaml:6:74: observers.md.match: expected a mapping of JSON fields to the values they "
+        f"must have, or a list of the fields that must be there, got {got}"]

@@ -5,17 +5,20 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping
 
 from ..model.types import ConnectionType, Model, ObserverType
 from ..observers import Calls, Conditional, Periodic, ProcessSample
 from ..observers.base import ObserverLogic
 from ..observers.process import ProcessObserver
+from ..sources.channel import event_mismatch
 
 logger = logging.getLogger(__name__)
 
 Feed = Callable[[float], None]
 CallFeed = Callable[[float, object], None]
+#: an event feed and the observer's ``match`` (None: any payload is the event)
+EventFeed = tuple[Feed, Any, str]
 
 
 class ObserverSink:
@@ -30,7 +33,8 @@ class ObserverSink:
         self.on_report = on_report or (lambda verb, fields: None)
         self.connected: bool | None = None
         self.malformed = 0
-        self.events: dict[str, list[Feed]] = {}
+        self._warned_mismatch: set[str] = set()  # the observers whose mismatch was logged
+        self.events: dict[str, list[EventFeed]] = {}
         self.requests: dict[str, list[CallFeed]] = {}
         self.responses: dict[str, list[CallFeed]] = {}
         for oid, spec in model.observers.items():
@@ -40,23 +44,46 @@ class ObserverSink:
             conn = model.connections[spec.connection]
             if conn.topic is None or (broker is not None and conn.via != broker):
                 continue
+            match = spec.params.get("match")
             if spec.type is ObserverType.PERIODIC_EVENT and isinstance(logic, Periodic):
-                self.events.setdefault(conn.topic, []).append(logic.feed)
+                self.events.setdefault(conn.topic, []).append((logic.feed, match, oid))
             elif spec.type is ObserverType.CONDITIONAL_EVENT and isinstance(logic, Conditional):
-                self.events.setdefault(conn.topic, []).append(logic.respond)
+                self.events.setdefault(conn.topic, []).append((logic.respond, match, oid))
                 after = model.connections[spec.params["after"]]
                 if after.topic is not None and after.type is ConnectionType.EVENT:
-                    self.events.setdefault(after.topic, []).append(logic.trigger)
+                    self.events.setdefault(after.topic, []).append((logic.trigger, None, oid))
             elif spec.type is ObserverType.PERIODIC_CALL and isinstance(logic, Calls):
                 self.requests.setdefault(conn.topic, []).append(logic.request)
                 self.responses.setdefault(conn.topic, []).append(logic.response)
 
     def on_event(self, now: float, topic: str, payload: bytes) -> None:
+        """Feed the observers of ``topic``; one that states a ``match`` only
+        with a payload that matches (else the message counts as malformed,
+        once however many observers refuse it)."""
         feeds = self.events.get(topic)
-        if feeds:
-            with self.lock:
-                for feed in feeds:
-                    feed(now)
+        if not feeds:
+            return
+        refused = False
+        with self.lock:
+            for feed, match, oid in feeds:
+                if match is not None:
+                    reason = event_mismatch(payload, match)
+                    if reason is not None:
+                        refused = True
+                        self._mismatch(oid, topic, reason)
+                        continue
+                feed(now)
+            if refused:
+                self.malformed += 1
+
+    def _mismatch(self, oid: str, topic: str, reason: str) -> None:
+        if oid in self._warned_mismatch:
+            logger.debug("event not matching: observer=%s topic=%s reason=%s", oid, topic, reason)
+            return
+        self._warned_mismatch.add(oid)
+        logger.warning("event not matching: broker=%s observer=%s topic=%s reason=%s (counted as"
+                       " malformed, not as the event; further ones at DEBUG)", self.broker, oid,
+                       topic, reason)
 
     def on_call_request(self, now: float, topic: str, corr_id: object) -> None:
         feeds = self.requests.get(topic)

@@ -145,6 +145,24 @@ def _env(value: Any) -> dict[str, str]:
 ENV = Check("a mapping of variable names to strings", _env)
 
 
+def _match(value: Any) -> dict[str, Any] | tuple[str, ...]:
+    if isinstance(value, dict) and value:
+        out = {}
+        for key, item in value.items():
+            if not isinstance(key, str) or not key or isinstance(item, (dict, list)):
+                raise ValueError
+            out[key] = item
+        return out
+    if isinstance(value, list) and value and all(isinstance(v, str) and v for v in value):
+        return tuple(value)
+    raise ValueError
+
+
+#: what an event's payload must hold (docs/event-channel.md)
+MATCH = Check("a mapping of JSON fields to the values they must have, or a list of the "
+              "fields that must be there", _match)
+
+
 def choice(values: Iterable[str]) -> Check:
     values = list(values)
 

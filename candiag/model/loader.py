@@ -12,7 +12,7 @@ import yaml
 from ..errors import ModelError
 from . import canopen_ids
 from .fields import (
-    ARGV, ENV, FLAG, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
+    ARGV, ENV, FLAG, MATCH, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
 )
 from .located import LMap, Mark, load as load_located
@@ -46,9 +46,11 @@ DELAY = number(0.0, what="a time in s")
 # kinds or connection types, required params, optional params)
 _POS_INT = integer(1)
 OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dict[str, Check]]] = {
-    ObserverType.PERIODIC_EVENT: ("event", True, (ConnectionType.EVENT,), {"max_gap_ms": POS_MS}, {}),
+    ObserverType.PERIODIC_EVENT: ("event", True, (ConnectionType.EVENT,), {"max_gap_ms": POS_MS},
+                                  {"match": MATCH}),
     ObserverType.CONDITIONAL_EVENT: ("event", True, (ConnectionType.EVENT,),
-                                     {"after": TEXT, "within_ms": POS_MS}, {"stale_ms": POS_MS}),
+                                     {"after": TEXT, "within_ms": POS_MS},
+                                     {"stale_ms": POS_MS, "match": MATCH}),
     ObserverType.PERIODIC_CALL: ("call", True, (ConnectionType.CALL,),
                                  {"client": TEXT, "max_gap_ms": POS_MS},
                                  {"answer_within_ms": POS_MS}),

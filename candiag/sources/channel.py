@@ -6,16 +6,17 @@ never publishes on them. It feeds a :class:`ChannelSink` from its own
 thread, each call stamped with ``now`` from the tap's injected monotonic
 clock. An event is one message on its topic; a call is a message on
 ``<topic>/request`` answered on ``<topic>/response``, both carrying the same
-correlation id ``"id"`` in a JSON object. This module is pure (standard
-library and candiag only): the MQTT tap is in ``mqtt.py``; a ROS 2 or
-ZeroMQ tap would sit beside it and use :func:`correlation_id`,
+correlation id ``"id"`` in a JSON object; an observer may ask more of an
+event's payload (its ``match``: :func:`event_mismatch`). This module is
+pure (standard library and candiag only): the MQTT tap is in ``mqtt.py``;
+a ROS 2 or ZeroMQ tap would sit beside it and use :func:`correlation_id`,
 :func:`call_pair` and :func:`watched_topics` too.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Protocol, Union, runtime_checkable
+from typing import Any, Mapping, Protocol, Sequence, Union, runtime_checkable
 
 from ..model.types import ConnectionType, Model
 
@@ -79,23 +80,53 @@ def call_pair(topic: str) -> tuple[str, str]:
     return topic + REQUEST_SUFFIX, topic + RESPONSE_SUFFIX
 
 
-def correlation_id(payload: bytes) -> CorrId:
-    """The ``"id"`` of a call payload (a JSON object, UTF-8). Raises
-    ``ValueError`` whose message is the reason when there is none: not JSON,
-    not an object, no id, or an id that is neither a string nor an integer
-    (booleans and floats are refused)."""
+def json_object(payload: bytes) -> dict:
+    """A payload as a JSON object (UTF-8). Raises ``ValueError`` whose
+    message is the reason when it is not one: not JSON, not an object."""
     try:
         doc = json.loads(payload)
     except (ValueError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
         raise ValueError(f"not JSON: {exc}") from None
     if not isinstance(doc, dict):
         raise ValueError(f"not a JSON object: {type(doc).__name__}")
+    return doc
+
+
+def correlation_id(payload: bytes) -> CorrId:
+    """The ``"id"`` of a call payload (a JSON object, UTF-8). Raises
+    ``ValueError`` whose message is the reason when there is none: not JSON,
+    not an object, no id, or an id that is neither a string nor an integer
+    (booleans and floats are refused)."""
+    doc = json_object(payload)
     if "id" not in doc:
         raise ValueError("no id")
     corr_id = doc["id"]
     if isinstance(corr_id, bool) or not isinstance(corr_id, (str, int)):
         raise ValueError(f"id is neither a string nor an integer: {corr_id!r}")
     return corr_id
+
+
+def event_mismatch(payload: bytes, match: Mapping[str, Any] | Sequence[str]) -> str | None:
+    """Why an event's ``payload`` is not what an observer's ``match`` asks
+    for (a mapping: those fields with those values; a list: those fields
+    there), or None when it is. A value matches only a JSON value of the
+    same kind (``true`` is not ``1``)."""
+    try:
+        doc = json_object(payload)
+    except ValueError as exc:
+        return str(exc)
+    if isinstance(match, Mapping):
+        for name, want in match.items():
+            if name not in doc:
+                return f"no {name}"
+            got = doc[name]
+            if got != want or isinstance(got, bool) != isinstance(want, bool):
+                return f"{name} is {json.dumps(got)}, expected {json.dumps(want)}"
+        return None
+    for name in match:
+        if name not in doc:
+            return f"no {name}"
+    return None
 
 
 def watched_topics(model: Model, broker: str | None = None) -> tuple[list[str], list[str]]:
