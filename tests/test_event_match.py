@@ -113,3 +113,25 @@ def test_through_the_tap_a_message_that_does_not_match_is_malformed(mosquitto: B
     finally:
         pub.close()
         tap.stop()
+
+
+def test_a_gap_of_the_taps_making_resets_the_brokers_observers_only():
+    """What the observers made of a loss the tap caused is no evidence: they
+    are reset (unknown, watching afresh) and the agent hears of it."""
+    model = parse_model(MODEL % {"topic": "t"} + "  other: {type: alive, service: WM}\n",
+                        "m.yaml")
+    monitor = Monitor(model, 0.5)
+    monitor.reset(0.0)
+    reports = []
+    sink = ObserverSink(model, monitor.logics, threading.Lock(), "mqtt",
+                        on_report=lambda verb, fields: reports.append((verb, fields)),
+                        monitor=monitor)
+    monitor.tick(1.0)  # no MotionDelta for 1 s: violated
+    assert monitor.states()["md"] is ObserverState.VIOLATED
+    sink.on_gap(1.0, "tap failed")
+    states = monitor.states()
+    assert {o: states[o] for o in ("md", "md_any", "world")} == \
+        dict.fromkeys(("md", "md_any", "world"), ObserverState.UNKNOWN)
+    assert monitor.logics["md"].started == 1.0 and monitor.logics["other"].started == 0.0
+    assert reports == [("channel gap", {"broker": "mqtt", "reason": "tap failed",
+                                        "reset": ["md", "md_any", "world"]})]

@@ -72,6 +72,9 @@ class RecordingSink:
     def on_malformed(self, now: float, topic: str, reason: str) -> None:
         self._add("malformed", now, topic, reason)
 
+    def on_gap(self, now: float, reason: str) -> None:
+        self._add("gap", now, reason)
+
     def of(self, kind: str) -> list[tuple[Any, ...]]:
         with self._cond:
             return [r for r in self.records if r[0] == kind]
@@ -332,6 +335,45 @@ def test_oversized_messages_are_skipped_without_losing_the_connection(
     pub.client.publish(EVENT, b"", retain=True).wait_for_publish(WAIT_S)  # (clear it)
 
 
+class ArmedClock:
+    """The monotonic clock, but for one call that raises once armed (a bug
+    in the tap's thread, as the tap sees it)."""
+
+    def __init__(self) -> None:
+        self.armed = False
+
+    def __call__(self) -> float:
+        if self.armed:
+            self.armed = False
+            raise RuntimeError("a bug")
+        return time.monotonic()
+
+
+def test_a_loss_the_tap_caused_itself_is_a_gap_not_evidence(mosquitto: BrokerAddress, tap_for,
+                                                           publish) -> None:
+    """The tap's own fault drops the connection: its horizon holds at its
+    last read until it is up again, and the sink then hears of the gap; a
+    loss the broker caused is no gap (test_broker_loss_... below)."""
+    clock = ArmedClock()
+    tap, sink = tap_for(mosquitto, clock=clock, reconnect_min_s=0.3, reconnect_max_s=0.3)
+    pub = publish(mosquitto)
+    pub.send(EVENT, b"1")
+    sink.wait(lambda s: len(s.of("event")) == 1)
+    read_at = sink.of("event")[0][1]
+    clock.armed = True
+    pub.send(EVENT, b"2")  # its read raises: "tap failed"
+    sink.wait(lambda s: s.channel() == [True, False])
+    assert sink.of("channel")[1][3] == "tap failed"
+    held = tap.horizon
+    assert read_at <= held < sink.of("channel")[1][1]  # not the clock: the last read's
+    sink.wait(lambda s: s.channel() == [True, False, True])
+    (gap,) = sink.of("gap")
+    assert gap[2] == "tap failed" and gap[1] >= sink.of("channel")[2][1]
+    assert tap.horizon >= gap[1]  # up again: the horizon follows the clock
+    stats = tap.stats()
+    assert (stats["gaps"], stats["losses"], stats["ups"]) == (1, 1, 2)
+
+
 def test_only_the_named_topics_are_delivered(mosquitto: BrokerAddress, tap_for, publish) -> None:
     tap, sink = tap_for(mosquitto)
     pub = publish(mosquitto)
@@ -419,8 +461,9 @@ def test_broker_loss_is_reported_once_and_the_tap_reconnects_by_itself(
     sink.wait(lambda s: len(s.of("event")) == 2)
     assert sink.of("event")[1][3] == b"after"
     assert sink.channel() == [True, False, True]
+    assert sink.of("gap") == []  # the broker's loss: evidence, no gap
     stats = tap.stats()
-    assert (stats["ups"], stats["losses"]) == (2, 1)
+    assert (stats["ups"], stats["losses"], stats["gaps"]) == (2, 1, 0)
     address = f"broker={broker.host}:{broker.port}"
     lines = [r.getMessage() for r in caplog.records if r.name == "candiag.sources.mqtt"]
     assert lines == [f"channel up: {address} topics=3",

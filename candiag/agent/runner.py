@@ -120,7 +120,8 @@ class Agent:
             events, calls = watched_topics(self.model, cid)
             if not events and not calls:
                 continue
-            sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit)
+            sink = ObserverSink(self.model, self.logics, self.lock, cid, on_report=self.emit,
+                                monitor=self.monitor)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
                           coalesce_s=self.channel_coalesce_s)

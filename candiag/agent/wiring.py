@@ -8,6 +8,7 @@ import threading
 from typing import Any, Callable, Mapping
 
 from ..model.types import ConnectionType, Model, ObserverType
+from ..monitor import Monitor
 from ..observers import Calls, Conditional, Periodic, ProcessSample
 from ..observers.base import ObserverLogic
 from ..observers.process import ProcessObserver
@@ -27,8 +28,12 @@ class ObserverSink:
 
     def __init__(self, model: Model, logics: Mapping[str, ObserverLogic], lock: threading.Lock,
                  broker: str | None = None,
-                 on_report: Callable[[str, dict], None] | None = None) -> None:
+                 on_report: Callable[[str, dict], None] | None = None,
+                 monitor: Monitor | None = None) -> None:
         self.lock = lock
+        #: on a gap of the tap's own making, the observers it feeds are reset here
+        self.monitor = monitor
+        self.fed = fed_by(model, broker) if broker is not None else []
         self.broker = broker
         self.on_report = on_report or (lambda verb, fields: None)
         self.connected: bool | None = None
@@ -106,6 +111,15 @@ class ObserverSink:
 
     def on_malformed(self, now: float, topic: str, reason: str) -> None:
         self.malformed += 1
+
+    def on_gap(self, now: float, reason: str) -> None:
+        """The tap lost the connection by a fault of its own: what its
+        observers made of the gap is no evidence; they watch afresh."""
+        if self.monitor is not None:
+            with self.lock:
+                self.monitor.reset(now, self.fed)
+        self.on_report("channel gap", {"broker": self.broker, "reason": reason,
+                                       "reset": list(self.fed) if self.monitor else []})
 
 
 def fed_by(model: Model, source: str) -> list[str]:

@@ -50,6 +50,12 @@ class ChannelSink(Protocol):
         """A call message without a usable id, skipped (``topic`` as
         received, with its suffix)."""
 
+    def on_gap(self, now: float, reason: str) -> None:
+        """The channel is up again after a loss the tap caused itself
+        (``reason``: a fault of the tap's own, not the channel's): what came
+        meanwhile was not seen, and that is no evidence against the channel
+        or its producers. Called right after ``on_channel(now, True, ...)``."""
+
 
 @runtime_checkable
 class ChannelTap(Protocol):

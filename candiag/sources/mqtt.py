@@ -24,7 +24,10 @@ counted in ``oversized``, logged once, and on a watched topic told to the
 sink as malformed; the connection stays. Anything else from the broker (a
 bad packet, any other packet over 1 MiB, a packet type a server never
 sends) is a protocol error: the connection is closed, reported lost with
-the reason, and made again.
+the reason, and made again. A loss the tap caused itself (``tap failed``,
+a bug of its own) is no evidence against the broker: until the channel is
+up again the tap's :attr:`~MqttTap.horizon` holds at its last read, and then
+the sink hears of the gap (``on_gap``).
 
 Why not paho-mqtt (which the tap used before, and the robot's services and
 the tests' publishers still use): the tap needs a sliver of MQTT, and
@@ -70,7 +73,7 @@ logger = logging.getLogger(__name__)
 
 #: The counters of :meth:`MqttTap.stats`.
 STAT_KEYS = ("messages", "events", "requests", "responses", "malformed", "oversized",
-             "sink_errors", "ups", "losses", "connect_failures")
+             "sink_errors", "ups", "losses", "gaps", "connect_failures")
 
 #: One ``recv()``.
 READ_SIZE = 65536
@@ -163,6 +166,7 @@ class MqttTap:
         self._counts = dict.fromkeys(STAT_KEYS, 0)
         self._unexpected = 0
         self._up: bool | None = None  # None: never connected yet
+        self._own_loss: str | None = None  # why the tap itself dropped the connection
         self._last_sink_log: float | None = None
         self._quiet_sink_errors = 0
         self._packet_id = 0
@@ -244,7 +248,9 @@ class MqttTap:
         """The tap's clock time up to which every message that reached the
         socket has been fed to the sink (see the class docstring)."""
         now = self.clock()
-        if self._up is not True or self._stopped:
+        if self._own_loss is not None and not self._stopped:
+            horizon = self._horizon  # down by a fault of its own: unseen is not unsent
+        elif self._up is not True or self._stopped:
             horizon = now
         else:
             gen = self._gen
@@ -269,7 +275,8 @@ class MqttTap:
         skipped as oversized on a watched topic) and ``oversized`` (PUBLISH
         packets over 1 MiB, read and dropped, on any topic); ``sink_errors``
         (exceptions the sink raised); ``ups`` and ``losses`` (transitions
-        reported to the sink); ``connect_failures`` (attempts that failed
+        reported to the sink); ``gaps`` (losses the tap caused itself, told
+        to the sink with ``on_gap`` once up again); ``connect_failures`` (attempts that failed
         before the channel was up, the first one and every retry: no TCP
         connection, refused, or no acknowledgement in time)."""
         return dict(self._counts)
@@ -283,6 +290,9 @@ class MqttTap:
             except Exception:  # a bug of ours: say so, and try again
                 logger.exception("tap failed: broker=%s", self.broker)
                 self._close()
+                # the loss is the tap's own: its horizon holds until it is up
+                # again, and then the sink hears of the gap (no evidence)
+                self._own_loss = "tap failed"
                 self._down("tap failed")
                 was_up = False
             if self._stop_event.is_set():
@@ -633,6 +643,10 @@ class MqttTap:
         self._counts["ups"] += 1
         logger.info("channel up: broker=%s topics=%d", self.broker, len(self.subscriptions))
         self._feed("on_channel", now, True, "subscribed")
+        if self._own_loss is not None:
+            reason, self._own_loss = self._own_loss, None
+            self._counts["gaps"] += 1
+            self._feed("on_gap", now, reason)
 
     def _down(self, reason: str) -> None:
         if self._up is False or self._stopped:
