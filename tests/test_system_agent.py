@@ -502,6 +502,38 @@ observers:
         agent.wait(timeout=20)
 
 
+# -- a service that hangs: the agent's own faults around it -----------------------------
+def hangs_model(tmp_path: Path, *, burst: int, works_s: float = 0.6,
+                safe_state: list[str] | None = None) -> tuple[Path, Path]:
+    """FLAKY_PY working ``works_s`` then hanging, repaired ``burst`` times
+    at most; its script and its model."""
+    script = tmp_path / "hangs.py"
+    script.write_text(FLAKY_PY.replace("0.6", str(works_s)))
+    service: dict = {"run": [sys.executable, str(script)]}
+    if safe_state is not None:
+        service["repair"] = {"safe_state": safe_state}
+    model = tmp_path / "hangs.yaml"
+    model.write_text(yaml.safe_dump({
+        "name": "hangs", "settle_ms": 200,
+        "defaults": {"repair": {"stop_delays_s": [0.2, 0.2], "start_timeout_s": 5,
+                                "rate_limit": {"burst": burst, "interval_s": 300}}},
+        "services": {"Flaky": service},
+        "observers": {"flaky_alive": {"type": "alive", "service": "Flaky"},
+                      "flaky_progress": {"type": "progress", "service": "Flaky",
+                                         "within_ms": 300}}}))
+    return script, model
+
+
+def _stop_agent(agent: subprocess.Popen, script: Path) -> None:
+    agent.send_signal(signal.SIGINT)
+    try:
+        agent.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        agent.kill()
+        agent.wait(timeout=10)
+    _kill_flaky(script)
+
+
 # -- the event log on a full disk ---------------------------------------------------
 _NO_FULLFS = fullfs_helper.unavailable()
 
@@ -511,23 +543,7 @@ def test_an_agent_whose_event_log_fills_the_disk_keeps_repairing_and_writes_it_l
     """The event log on a tiny tmpfs, filled while a service hangs: the agent
     repairs all the same, says ``event log failed`` (stderr and status),
     and once space is back the log holds every event, in whole lines."""
-    script = tmp_path / "hangs.py"
-    script.write_text(FLAKY_PY.replace("0.6", "1.5"))
-    model = tmp_path / "hangs.yaml"
-    model.write_text(f"""\
-name: hangs
-settle_ms: 200
-defaults:
-  repair:
-    stop_delays_s: [0.2, 0.2]
-    start_timeout_s: 5
-    rate_limit: {{burst: 2, interval_s: 300}}
-services:
-  Flaky: {{run: [{sys.executable}, {script}]}}
-observers:
-  flaky_alive: {{type: alive, service: Flaky}}
-  flaky_progress: {{type: progress, service: Flaky, within_ms: 300}}
-""")
+    script, model = hangs_model(tmp_path, burst=2, works_s=1.5)
     fs, sock, err = tmp_path / "fs", tmp_path / "agent.sock", tmp_path / "agent.err"
     fs.mkdir()
     log = fs / "events.jsonl"
@@ -564,13 +580,7 @@ observers:
         assert "event log recovered: path=" in err.read_text()
         content = fullfs_helper.inside(agent.pid, ["cat", str(log)]).stdout
     finally:
-        agent.send_signal(signal.SIGINT)
-        try:
-            agent.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            agent.kill()
-            agent.wait(timeout=10)
-        _kill_flaky(script)
+        _stop_agent(agent, script)
     assert content.endswith("\n")
     records = [json.loads(line) for line in content.splitlines()]  # every line whole
     verbs = [r["event"] for r in records]
@@ -587,27 +597,10 @@ def test_a_hanging_safe_state_command_does_not_hold_the_agent(tmp_path):
     """Given up after one repair, the agent runs a safe-state command that
     never ends: status answers meanwhile, with the command running, and
     the agent's observers go on being evaluated."""
-    script = tmp_path / "hangs.py"
-    script.write_text(FLAKY_PY)
     marker = tmp_path / "safe-state.pid"
-    model = tmp_path / "hangs.yaml"
-    model.write_text(f"""\
-name: hangs
-settle_ms: 200
-defaults:
-  repair:
-    stop_delays_s: [0.2, 0.2]
-    start_timeout_s: 5
-    rate_limit: {{burst: 1, interval_s: 300}}
-services:
-  Flaky:
-    run: [{sys.executable}, {script}]
-    repair:
-      safe_state: [{sys.executable}, -c, "import os, time; open('{marker}', 'w').write(str(os.getpid())); time.sleep(120)"]
-observers:
-  flaky_alive: {{type: alive, service: Flaky}}
-  flaky_progress: {{type: progress, service: Flaky, within_ms: 300}}
-""")
+    script, model = hangs_model(tmp_path, burst=1, safe_state=[
+        sys.executable, "-c",
+        f"import os, time; open({str(marker)!r}, 'w').write(str(os.getpid())); time.sleep(120)"])
     sock, err = tmp_path / "agent.sock", tmp_path / "agent.err"
     agent = subprocess.Popen([sys.executable, "-m", "candiag", "run", str(model), "--launch",
                               "--stop-on-exit", "--event-log", str(tmp_path / "events.jsonl"),
@@ -631,13 +624,7 @@ observers:
         assert later["agent"]["safe_state"]["Flaky"]["state"] == "running"
         assert agent.poll() is None
     finally:
-        agent.send_signal(signal.SIGINT)
-        try:
-            agent.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            agent.kill()
-            agent.wait(timeout=10)
-        _kill_flaky(script)
+        _stop_agent(agent, script)
         if marker.exists():
             try:
                 os.kill(int(marker.read_text()), signal.SIGKILL)
