@@ -131,6 +131,24 @@ def test_a_full_disk_keeps_the_events_in_a_ring_and_writes_only_whole_lines(tmp_
     assert records[-2]["failed_wall"] == 1000.0
 
 
+def test_a_log_that_cannot_even_be_opened_keeps_its_records_until_it_can(tmp_path):
+    blocker = tmp_path / "run"
+    blocker.write_text("a file where the log's folder should be")
+    now = [0.0]
+    log = EventLog(blocker / "events.jsonl", wall=lambda: 1000.0 + now[0], clock=lambda: now[0])
+    assert log.status()["ok"] is False and log.status()["error"] in ("File exists", "Not a directory")
+    log.append("started", {})
+    log.append("violated", {"observer": "motion_delta"})
+    assert log.status()["pending"] == 2 and log.count == 2
+    blocker.unlink()
+    assert log.retry() is False  # not before retry_s (the fake clock)
+    now[0] = 1.0
+    assert log.retry() is True
+    log.close()
+    assert [e["event"] for e in read_events(blocker / "events.jsonl")] == \
+        ["started", "violated", "event log recovered"]
+
+
 def test_repair_history_for_the_rate_limit(tmp_path):
     path = tmp_path / "events.jsonl"
     log = EventLog(path, wall=iter([100.0, 150.0, 160.0]).__next__, clock=lambda: 0.0)

@@ -4,7 +4,7 @@ event counts as reported (an agent killed at any moment loses nothing it
 reported).
 
 A log that cannot be written (a full file system: ENOSPC, or EIO, EDQUOT,
-...) never stops the agent: the records it could not write wait in a
+...), or not even opened, never stops the agent: the records it could not write wait in a
 bounded ring (the oldest dropped past :attr:`EventLog.ring_size`, and
 counted), every append tries again (at most once a ``retry_s``, and
 :meth:`EventLog.retry` from the agent's loop when nothing else is
@@ -37,8 +37,6 @@ class EventLog:
                  wall: Any = time.time, clock: Any = time.monotonic,
                  ring_size: int = RING_SIZE, retry_s: float = 1.0) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o640)
         self._fsync = fsync
         self._wall, self._clock = wall, clock
         self._lock = threading.Lock()
@@ -51,10 +49,26 @@ class EventLog:
         self.error: str | None = None
         self._failed_wall: float | None = None
         self._next_try = -float("inf")
-        size = os.fstat(self._fd).st_size
-        # end a line torn by a kill, so the next record stays whole (with the
-        # next record, if the file system takes nothing now)
-        self._torn = bool(size) and os.pread(self._fd, 1, size - 1) != b"\n"
+        self._fd = -1
+        self._closed = False
+        self._torn = False
+        try:
+            self._open()
+        except OSError as exc:  # (a file system full or read-only): the ring takes the records
+            self._failed(exc)
+
+    def _open(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
+        try:
+            size = os.fstat(fd).st_size
+            # end a line torn by a kill, so the next record stays whole (with
+            # the next record, if the file system takes nothing now)
+            self._torn = bool(size) and os.pread(fd, 1, size - 1) != b"\n"
+        except OSError:
+            os.close(fd)
+            raise
+        self._fd = fd
 
     @property
     def pending(self) -> int:
@@ -84,10 +98,12 @@ class EventLog:
             return not self._pending
 
     def status(self) -> dict:
-        """For the health report: ``ok``, ``error``, ``pending``, ``dropped``."""
-        with self._lock:
-            return {"ok": self.error is None, "error": self.error, "pending": len(self._pending),
-                    "dropped": self.dropped}
+        """For the health report: ``ok``, ``error``, ``pending``, ``dropped``
+        (without the lock: a write stuck in a failing disk must not hold
+        ``candiag status``)."""
+        error = self.error
+        return {"ok": error is None, "error": error, "pending": len(self._pending),
+                "dropped": self.dropped}
 
     def close(self) -> None:
         with self._lock:
@@ -97,6 +113,7 @@ class EventLog:
             if self._pending:
                 logger.error("event log lost: path=%s records=%d error=%s", self.path,
                              len(self._pending), self.error)
+            self._closed = True
             if self._fd >= 0:
                 os.close(self._fd)
                 self._fd = -1
@@ -109,8 +126,14 @@ class EventLog:
         self._pending.append(line)
 
     def _drain(self, now: float) -> None:
-        if now < self._next_try or self._fd < 0:
+        if now < self._next_try or self._closed:
             return
+        if self._fd < 0:
+            try:
+                self._open()
+            except OSError as exc:
+                self._failed(exc)
+                return
         written = 0
         while self._pending:
             if not self._write(self._pending[0]):
