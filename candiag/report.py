@@ -158,6 +158,9 @@ def render_report(report: dict) -> str:
     if agent:
         lines.append(f"  agent {agent.get('phase', '?')}"
                      + (f", given up: {', '.join(agent['given_up'])}" if agent.get("given_up") else ""))
+        for comp, safe in (agent.get("safe_state") or {}).items():
+            lines.append(f"  safe state {comp}: {safe['state']}"
+                         + (f" ({safe['error']})" if safe.get("error") else ""))
         log = agent.get("event_log")
         if log and not log["ok"]:
             lines.append(f"  event log failed: {log['error']}; {log['pending']} events waiting"

@@ -611,6 +611,7 @@ def test_a_hanging_safe_state_command_does_not_hold_the_agent(tmp_path):
         first = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
         assert first["agent"]["given_up"] == ["Flaky"]
         assert first["agent"]["safe_state"]["Flaky"]["state"] == "running"
+        assert "safe state Flaky: running" in candiag("status", "--socket", str(sock)).stdout
         # the loop goes on: the service killed now, its observers still change state
         _kill_flaky(script)
 
