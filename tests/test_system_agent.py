@@ -32,7 +32,8 @@ import psutil
 import pytest
 import yaml
 
-from tests import netns_helper
+from tests import fullfs_helper, netns_helper
+from tests.mqtt_fixtures import mosquitto  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_YAML = ROOT / "models" / "robot.yaml"
@@ -446,3 +447,189 @@ def _record(line: bytes) -> dict | None:
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None
     return record if isinstance(record, dict) and "event" in record and "wall" in record else None
+
+
+# -- an agent just started: unknown is not healthy ------------------------------------
+def test_status_of_a_just_started_agent_names_the_unknown_and_exits_1_then_0(tmp_path, mosquitto):
+    """Nothing published yet on the watched topic: the observer is unknown,
+    and status says so (exit 1) until the first event makes it ok (exit 0)."""
+    model = tmp_path / "tick.yaml"
+    model.write_text(f"""\
+name: tick
+brokers:
+  mqtt: {{host: {mosquitto.host}, port: {mosquitto.port}}}
+services:
+  Ticker: {{run: [{sys.executable}, -c, "pass"]}}
+connections:
+  Tick: {{type: event, from: Ticker, to: [], via: mqtt, topic: test/{tmp_path.name}/tick}}
+observers:
+  tick: {{type: periodic_event, event: Tick, max_gap_ms: 60000}}
+""")
+    sock = tmp_path / "agent.sock"
+    agent = subprocess.Popen([sys.executable, "-m", "candiag", "run", str(model), "--dry-run",
+                              "--event-log", str(tmp_path / "events.jsonl"), "--socket", str(sock),
+                              "--log-dir", str(tmp_path / "logs")], cwd=tmp_path,
+                             stdout=subprocess.DEVNULL, stderr=open(tmp_path / "agent.err", "w"))
+    publisher = None
+    try:
+        assert wait_until(sock.exists, 20), (tmp_path / "agent.err").read_text()
+        proc = candiag("status", "--json", "--socket", str(sock))
+        assert proc.returncode == 1, proc.stdout + proc.stderr
+        report = json.loads(proc.stdout)
+        assert (report["healthy"], report["violated"], report["unknown"]) == (False, [], ["tick"])
+        text = candiag("status", "--socket", str(sock))
+        assert text.returncode == 1 and "NOT HEALTHY: unknown (tick)" in text.stdout
+
+        import paho.mqtt.client as paho
+        from paho.mqtt.enums import CallbackAPIVersion
+
+        publisher = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+        publisher.connect(mosquitto.host, mosquitto.port)
+        publisher.loop_start()
+
+        def healthy() -> bool:
+            publisher.publish(f"test/{tmp_path.name}/tick", b"{}")
+            return candiag("status", "--socket", str(sock)).returncode == 0
+
+        assert wait_until(healthy, 20, 0.2), "status never exited 0 after the first events"
+        report = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+        assert (report["healthy"], report["unknown"]) == (True, [])
+    finally:
+        if publisher is not None:
+            publisher.disconnect()
+            publisher.loop_stop()
+        agent.send_signal(signal.SIGINT)
+        agent.wait(timeout=20)
+
+
+# -- a service that hangs: the agent's own faults around it -----------------------------
+def hangs_model(tmp_path: Path, *, burst: int, works_s: float = 0.6,
+                safe_state: list[str] | None = None) -> tuple[Path, Path]:
+    """FLAKY_PY working ``works_s`` then hanging, repaired ``burst`` times
+    at most; its script and its model."""
+    script = tmp_path / "hangs.py"
+    script.write_text(FLAKY_PY.replace("0.6", str(works_s)))
+    service: dict = {"run": [sys.executable, str(script)]}
+    if safe_state is not None:
+        service["repair"] = {"safe_state": safe_state}
+    model = tmp_path / "hangs.yaml"
+    model.write_text(yaml.safe_dump({
+        "name": "hangs", "settle_ms": 200,
+        "defaults": {"repair": {"stop_delays_s": [0.2, 0.2], "start_timeout_s": 5,
+                                "rate_limit": {"burst": burst, "interval_s": 300}}},
+        "services": {"Flaky": service},
+        "observers": {"flaky_alive": {"type": "alive", "service": "Flaky"},
+                      "flaky_progress": {"type": "progress", "service": "Flaky",
+                                         "within_ms": 300}}}))
+    return script, model
+
+
+def _stop_agent(agent: subprocess.Popen, script: Path) -> None:
+    agent.send_signal(signal.SIGINT)
+    try:
+        agent.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        agent.kill()
+        agent.wait(timeout=10)
+    _kill_flaky(script)
+
+
+# -- the event log on a full disk ---------------------------------------------------
+_NO_FULLFS = fullfs_helper.unavailable()
+
+
+@pytest.mark.skipif(_NO_FULLFS is not None, reason=_NO_FULLFS or "")
+def test_an_agent_whose_event_log_fills_the_disk_keeps_repairing_and_writes_it_later(tmp_path):
+    """The event log on a tiny tmpfs, filled while a service hangs: the agent
+    repairs all the same, says ``event log failed`` (stderr and status),
+    and once space is back the log holds every event, in whole lines."""
+    script, model = hangs_model(tmp_path, burst=2, works_s=1.5)
+    fs, sock, err = tmp_path / "fs", tmp_path / "agent.sock", tmp_path / "agent.err"
+    fs.mkdir()
+    log = fs / "events.jsonl"
+    agent = subprocess.Popen(fullfs_helper.wrap(fs, "256k", [
+        sys.executable, "-m", "candiag", "run", str(model), "--launch", "--stop-on-exit",
+        "--event-log", str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]),
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=open(err, "w"))
+    try:
+        assert wait_until(sock.exists, 20), err.read_text()
+        fullfs_helper.fill(agent.pid, fs)
+
+        def agent_report() -> dict:
+            proc = candiag("status", "--json", "--socket", str(sock))
+            return json.loads(proc.stdout) if proc.stdout else {}
+
+        def repaired_while_full() -> dict | None:
+            report = agent_report().get("agent", {})
+            failed = report.get("event_log", {}).get("ok") is False
+            return report if failed and report.get("last_repair") else None
+
+        during = wait_until(repaired_while_full, 30, 0.2)
+        assert during, err.read_text()
+        assert during["event_log"]["pending"] > 0
+        assert during["last_repair"]["components"] == ["Flaky"]
+        text = candiag("status", "--socket", str(sock)).stdout
+        assert "event log failed: No space left on device" in text or \
+            "event log failed: short write" in text, text
+        assert "event log failed: path=" in err.read_text()
+        assert agent.poll() is None
+
+        fullfs_helper.free(agent.pid, fs)
+        assert wait_until(lambda: agent_report().get("agent", {}).get("event_log", {}).get(
+            "pending") == 0, 20, 0.2), err.read_text()
+        assert "event log recovered: path=" in err.read_text()
+        content = fullfs_helper.inside(agent.pid, ["cat", str(log)]).stdout
+    finally:
+        _stop_agent(agent, script)
+    assert content.endswith("\n")
+    records = [json.loads(line) for line in content.splitlines()]  # every line whole
+    verbs = [r["event"] for r in records]
+    assert verbs[:2] == ["launched", "started"]
+    assert "plan" in verbs and "event log recovered" in verbs
+    assert verbs.index("plan") < verbs.index("event log recovered")  # written once space was back
+    walls = [r["wall"] for r in records if r["event"] != "event log recovered"]
+    assert walls == sorted(walls)  # in their order
+    assert len(set(content.splitlines())) == len(records)  # none twice
+
+
+# -- a safe-state command that hangs ------------------------------------------------
+def test_a_hanging_safe_state_command_does_not_hold_the_agent(tmp_path):
+    """Given up after one repair, the agent runs a safe-state command that
+    never ends: status answers meanwhile, with the command running, and
+    the agent's observers go on being evaluated."""
+    marker = tmp_path / "safe-state.pid"
+    script, model = hangs_model(tmp_path, burst=1, safe_state=[
+        sys.executable, "-c",
+        f"import os, time; open({str(marker)!r}, 'w').write(str(os.getpid())); time.sleep(120)"])
+    sock, err = tmp_path / "agent.sock", tmp_path / "agent.err"
+    agent = subprocess.Popen([sys.executable, "-m", "candiag", "run", str(model), "--launch",
+                              "--stop-on-exit", "--event-log", str(tmp_path / "events.jsonl"),
+                              "--socket", str(sock), "--log-dir", str(tmp_path / "logs")],
+                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=open(err, "w"))
+    try:
+        assert wait_until(marker.exists, 30), err.read_text()
+        first = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+        assert first["agent"]["given_up"] == ["Flaky"]
+        assert first["agent"]["safe_state"]["Flaky"]["state"] == "running"
+        assert "safe state Flaky: running" in candiag("status", "--socket", str(sock)).stdout
+        # the loop goes on: the service killed now, its observers still change state
+        _kill_flaky(script)
+
+        def noticed() -> dict | None:
+            report = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
+            states = {o["id"]: o["state"] for o in report["observers"]}
+            return report if states["flaky_alive"] == "violated" else None
+
+        later = wait_until(noticed, 10, 0.1)
+        assert later, "the agent stopped evaluating while its safe-state command ran"
+        assert later["agent"]["safe_state"]["Flaky"]["state"] == "running"
+        assert agent.poll() is None
+    finally:
+        _stop_agent(agent, script)
+        if marker.exists():
+            try:
+                os.kill(int(marker.read_text()), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+    assert agent.returncode == 0, err.read_text()
+    assert "safe state still running at exit: components=Flaky" in err.read_text()
