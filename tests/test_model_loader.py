@@ -247,3 +247,103 @@ def test_consumer_twice_and_broker_without_command():
         "for backend process, got nothing",
         "m.yaml:4:33: connections.e.to: expected each consumer once, got 'B' more than once",
     ]
+
+
+# -- hostile and malformed files: bounded, positioned, never a traceback ------
+
+def _bomb(levels: int) -> str:
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    for i in range(1, levels + 1):
+        lines.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]")
+    return "\n".join(lines) + "\n"
+
+
+def test_alias_bomb_is_refused_before_it_expands():
+    assert problems(_bomb(6)) == [
+        "m.yaml:6:5: document: expected at most 100000 values once aliases are expanded, got more"]
+    assert all(": expected one of the keys" in line for line in problems(_bomb(2)))  # 81 values
+
+
+def test_too_many_aliases():
+    text = "a: &a x\nb: [" + ", ".join(["*a"] * 1001) + "]\n"
+    got = problems(text)
+    assert got == ["m.yaml:2:" + str(5 + 4 * 1000) + ": document: expected at most 1000 aliases, got more"]
+
+
+def test_recursive_alias_is_refused():
+    assert problems("a: &a [*a]\n") == [
+        "m.yaml:1:4: document: expected no alias inside its own anchor's value, got a recursive alias"]
+    assert problems("b: &b {<<: *b}\n") == [
+        "m.yaml:1:4: document: expected no alias inside its own anchor's value, got a recursive alias"]
+
+
+def test_deep_nesting_is_refused_where_it_passes_the_bound():
+    assert problems("a: " + "[" * 5000 + "]" * 5000 + "\n") == [
+        "m.yaml:1:35: document: expected at most 32 levels of mappings and lists, got more"]
+
+
+def test_aliases_cannot_stack_nesting_past_the_bound():
+    lines = ["a0: &a0 " + "[" * 20 + "]" * 20]
+    lines += [f"a{i}: &a{i} " + "[" * 20 + f"*a{i - 1}" + "]" * 20 for i in range(1, 3)]
+    assert problems("\n".join(lines) + "\n") == [
+        "m.yaml:2:16: document: expected at most 32 levels of mappings and lists once aliases "
+        "are expanded, got more"]
+
+
+def test_file_not_utf8_names_the_byte(tmp_path):
+    latin = tmp_path / "latin.yaml"
+    latin.write_bytes("name: x\n# 20 °C at startup\n".encode("latin-1"))
+    utf16 = tmp_path / "utf16.yaml"
+    utf16.write_bytes("name: x\n".encode("utf-16"))
+    bare16 = tmp_path / "bare16.yaml"
+    bare16.write_bytes("name: x\n".encode("utf-16-le"))
+    assert _file_problems(latin) == [f"{latin}:2:6: document: expected UTF-8 text, got byte 0xB0"]
+    assert _file_problems(utf16) == [
+        f"{utf16}:1:1: document: expected UTF-8 text, got a UTF-16 byte order mark 0xFFFE"]
+    assert _file_problems(bare16) == [
+        f"{bare16}:1:2: document: expected UTF-8 text without NUL bytes, got byte 0x00 (a UTF-16 file?)"]
+    good = tmp_path / "bom.yaml"
+    good.write_bytes("\ufeffname: x # 20 °C\n".encode("utf-8"))
+    assert load_model(good).name == "x"
+
+
+def test_oversized_file_is_refused_before_it_is_read(tmp_path):
+    big = tmp_path / "big.yaml"
+    with big.open("w") as out:
+        out.write("observers:\n")
+        for i in range(250_000):
+            out.write(f"  o{i}: {{type: alive, service: A}}\n")
+    assert _file_problems(big) == [
+        f"{big}:1:1: document: expected a model file of at most 524288 bytes, got more"]
+
+
+def test_huge_and_not_finite_numbers_are_rejected():
+    got = problems(f"""\
+        settle_ms: {"9" * 5000}
+        services:
+          A: {{run: [a], prior: .nan}}
+          B: {{run: [b], repair: {{stop_delays_s: [.inf, 1]}}}}
+        """)
+    assert got == [
+        "m.yaml:1:12: settle_ms: expected a time in ms > 0, got '999999999999999999999999999999'... "
+        "(5000 characters)",
+        "m.yaml:3:29: services.A.prior: expected a probability in (0, 1), got nan",
+        "m.yaml:4:26: services.B.repair.stop_delays_s: expected two times in s (after SIGINT, "
+        "after SIGTERM), got a list",
+    ]
+    assert problems("settle_ms: .nan\n") == ["m.yaml:1:12: settle_ms: expected a time in ms > 0, got nan"]
+    assert problems("settle_ms: 1e400\n") == ["m.yaml:1:12: settle_ms: expected a time in ms > 0, got inf"]
+
+
+def test_scalars_that_only_look_typed_are_judged_as_text():
+    got = problems("""\
+        name: 2020-13-45
+        settle_ms: !!int ""
+        """)
+    assert got == ['m.yaml:2:12: settle_ms: expected a time in ms > 0, got \'\'']
+
+
+def _file_problems(path: Path) -> list[str]:
+    with pytest.raises(ModelError) as info:
+        load_model(path)
+    return info.value.problems

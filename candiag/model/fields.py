@@ -9,6 +9,8 @@ from typing import Any, Callable, Iterable
 from .located import LList, LMap, Mark
 
 MISSING = object()
+#: A value longer than this is shown shortened after ``got``.
+LONG = 60
 
 
 def describe(value: Any) -> str:
@@ -20,11 +22,15 @@ def describe(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
+        if len(value) > LONG:
+            return f"{value[:LONG // 2]!r}... ({len(value)} characters)"
         return repr(value)
     if isinstance(value, dict):
         return "a mapping"
     if isinstance(value, list):
         return "a list"
+    if isinstance(value, int) and len(text := str(value)) > LONG:
+        return f"{text[:LONG // 2]}... ({len(text)} digits)"
     return str(value)
 
 

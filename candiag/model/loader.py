@@ -15,7 +15,7 @@ from .fields import (
     ARGV, ENV, FLAG, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
 )
-from .located import LMap, Mark, load as load_located
+from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_located
 from .types import (
     CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
     Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
@@ -75,21 +75,38 @@ def load_model(path: str | Path) -> Model:
     every problem."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as file:  # read no more than the bound (a FIFO, /dev/zero)
+            data = file.read(MAX_BYTES + 1)
     except OSError as exc:
         raise ModelError([f"{path}: expected a readable model file, got {exc.strerror}"]) from exc
+    if len(data) > MAX_BYTES:
+        raise ModelError([f"{path}:1:1: document: expected a model file of at most {MAX_BYTES} "
+                          "bytes, got more"])
+    try:
+        text = decode(data)
+    except LoadProblem as exc:
+        raise ModelError([_document_problem(str(path), exc)]) from None
     return parse_model(text, str(path), base_dir=path.parent)
 
 
 def parse_model(text: str, source: str = "<model>", base_dir: Path | None = None) -> Model:
+    if len(text) > MAX_BYTES:
+        raise ModelError([f"{source}:1:1: document: expected a model of at most {MAX_BYTES} "
+                          f"characters, got {len(text)}"])
     try:
         document, mark = load_located(text, source)
+    except LoadProblem as exc:
+        raise ModelError([_document_problem(source, exc)]) from None
     except yaml.YAMLError as exc:
         problem_mark = getattr(exc, "problem_mark", None)
         where = f"{problem_mark.line + 1}:{problem_mark.column + 1}" if problem_mark else "1:1"
         problem = getattr(exc, "problem", None) or str(exc)
         raise ModelError([f"{source}:{where}: document: expected valid YAML, got {problem}"]) from None
     return _Builder(source, base_dir or Path(".")).build(document, mark)
+
+
+def _document_problem(source: str, exc: LoadProblem) -> str:
+    return f"{source}:{exc.mark.line}:{exc.mark.col}: document: expected {exc.expected}, got {exc.got}"
 
 
 class _Builder:
