@@ -327,12 +327,35 @@ def test_huge_and_not_finite_numbers_are_rejected():
     assert got == [
         "m.yaml:1:12: settle_ms: expected a time in ms > 0, got '999999999999999999999999999999'... "
         "(5000 characters)",
-        "m.yaml:3:29: services.A.prior: expected a probability in (0, 1), got nan",
-        "m.yaml:4:26: services.B.repair.stop_delays_s: expected two times in s (after SIGINT, "
-        "after SIGTERM), got a list",
+        "m.yaml:3:24: services.A.prior: expected a probability in (0, 1), got nan",
+        "m.yaml:4:41: services.B.repair.stop_delays_s: expected two times in s, each 0..86400 "
+        "(after SIGINT, after SIGTERM), got a list",
     ]
     assert problems("settle_ms: .nan\n") == ["m.yaml:1:12: settle_ms: expected a time in ms > 0, got nan"]
-    assert problems("settle_ms: 1e400\n") == ["m.yaml:1:12: settle_ms: expected a time in ms > 0, got inf"]
+    assert problems("settle_ms: 1.0e+400\n") == ["m.yaml:1:12: settle_ms: expected a time in ms > 0, got inf"]
+
+
+def test_numbers_open_above_have_a_bound():
+    got = problems("""\
+        settle_ms: 1.0e+12
+        buses: {can0: {interface: virtual, channel: c, options: {receive_own_messages: true, x: .nan}}}
+        nodes:
+          n: {node_id: 2, bus: can0, sdo: [{index: 0x1017, value: 70000, size: 2}, {index: 0x1018, value: .inf}]}
+        services:
+          A: {run: [a], repair: {rate_limit: {burst: 10000000}}}
+        observers:
+          t: {type: threads, service: A, min: 6}
+        """)
+    assert got == [
+        "m.yaml:1:12: settle_ms: expected a time in ms of at most 86400000, got 1000000000000.0",
+        "m.yaml:2:89: buses.can0.options.x: expected a string, a finite number, true or false, got nan",
+        "m.yaml:4:59: nodes.n.sdo[0].value: expected an integer that fits in 2 bytes, a finite number "
+        "or a string, got 70000",
+        "m.yaml:4:99: nodes.n.sdo[1].value: expected an integer that fits in 8 bytes, a finite number "
+        "or a string, got inf",
+        "m.yaml:6:46: services.A.repair.rate_limit.burst: expected an integer of at most 1000000, "
+        "got 10000000",
+    ]
 
 
 def test_scalars_that_only_look_typed_are_judged_as_text():

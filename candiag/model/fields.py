@@ -3,6 +3,7 @@ problem as ``FILE:LINE:COL: path: expected WHAT, got VALUE``."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
@@ -75,12 +76,26 @@ def _int(value: Any) -> int:
     return value
 
 
-def integer(lo: int | None = None, hi: int | None = None, what: str = "an integer") -> Check:
+def _bounded(what: str, cap: float | None) -> Callable[[int | float], int | float]:
+    """The upper bound every number has (``cap``): past it the message says
+    so, in place of the check's own."""
+    def check(value: int | float) -> int | float:
+        if cap is not None and value > cap:
+            raise ValueError(f"{what} of at most {cap:.15g}")
+        return value
+
+    return check
+
+
+def integer(lo: int | None = None, hi: int | None = None, what: str = "an integer",
+            *, cap: int | None = None) -> Check:
+    capped = _bounded(what, cap)
+
     def convert(value: Any) -> int:
         value = _int(value)
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             raise ValueError
-        return value
+        return capped(value)
 
     if lo is not None and hi is not None:
         what = f"{what} in {lo}..{hi}"
@@ -90,15 +105,18 @@ def integer(lo: int | None = None, hi: int | None = None, what: str = "an intege
 
 
 def number(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False,
-           open_hi: bool = False, what: str = "a number") -> Check:
+           open_hi: bool = False, what: str = "a number", cap: float | None = None) -> Check:
+    """A finite number in the range; ``cap`` bounds a range open above."""
+    capped = _bounded(what, cap)
+
     def convert(value: Any) -> int | float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError
         if lo is not None and (value < lo or (open_lo and value == lo)):
             raise ValueError
         if hi is not None and (value > hi or (open_hi and value == hi)):
             raise ValueError
-        return value
+        return capped(value)
 
     if lo is not None and hi is not None:
         left, right = ("(" if open_lo else "["), (")" if open_hi else "]")
@@ -204,8 +222,9 @@ class Fields:
         value = self.m[key]
         try:
             return check.convert(value)
-        except (ValueError, TypeError):
-            self.p.add(self.mark(key), self.sub(key), check.expected, value)
+        except (ValueError, TypeError) as exc:
+            expected = exc.args[0] if isinstance(exc, ValueError) and exc.args else check.expected
+            self.p.add(self.mark(key), self.sub(key), expected, value)
             return default
 
     def mapping(self, key: str, required: bool = False) -> LMap | None:

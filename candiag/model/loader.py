@@ -3,6 +3,7 @@ at once with its position."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -38,13 +39,18 @@ KIND_KEYS = {
     Kind.BUS: ("interface", "channel", "bitrate", "fd", "restart_ms", "options"),
     Kind.BROKER: ("host", "port", "run", "backend", "unit", "cwd", "env"),
 }
+#: The upper bounds of numbers that have no natural one: a day in ms or s,
+#: a million of a count.
+DAY_MS, DAY_S, MANY = 86_400_000, 86_400, 1_000_000
 PROB = number(0.0, 1.0, open_lo=True, open_hi=True, what="a probability")
-POS_MS = number(0.0, open_lo=True, what="a time in ms")
-DELAY = number(0.0, what="a time in s")
+POS_MS = number(0.0, open_lo=True, what="a time in ms", cap=DAY_MS)
+POS_S = number(0.0, open_lo=True, what="a time in s", cap=DAY_S)
+BITRATE = integer(1, 8_000_000, "a bitrate in bit/s")
+PORT = integer(1, 65535, "a port")
 
 # Observer type -> (target key, target is a connection?, allowed target
 # kinds or connection types, required params, optional params)
-_POS_INT = integer(1)
+_POS_INT = integer(1, cap=MANY)
 OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dict[str, Check]]] = {
     ObserverType.PERIODIC_EVENT: ("event", True, (ConnectionType.EVENT,), {"max_gap_ms": POS_MS}, {}),
     ObserverType.CONDITIONAL_EVENT: ("event", True, (ConnectionType.EVENT,),
@@ -62,11 +68,11 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
                              {"states": NAMES, "consumer_ms": POS_MS, "mandatory": FLAG}),
     ObserverType.EMCY: ("node", False, (Kind.CANOPEN_NODE,), {}, {}),
     ObserverType.BUS_STATE: ("bus", False, (Kind.BUS,), {},
-                             {"max_error_rate": number(0.0, what="error frames per second"),
+                             {"max_error_rate": number(0.0, what="error frames per second", cap=MANY),
                               "silent_ms": POS_MS}),
     ObserverType.ALIVE: ("service", False, (Kind.SERVICE, Kind.BROKER), {}, {}),
     ObserverType.PROGRESS: ("service", False, (Kind.SERVICE,), {"within_ms": POS_MS}, {}),
-    ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB")}, {}),
+    ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB", cap=MANY)}, {}),
 }
 
 
@@ -173,19 +179,20 @@ class _Builder:
         if f.has("stop_delays_s"):
             raw = f.raw("stop_delays_s")
             if (isinstance(raw, list) and len(raw) == 2
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in raw)):
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= DAY_S
+                            for v in raw)):
                 delays = (float(raw[0]), float(raw[1]))
             else:
                 self.p.add(f.mark("stop_delays_s"), f.sub("stop_delays_s"),
-                           "two times in s (after SIGINT, after SIGTERM)", raw)
-        start_timeout = f.get("start_timeout_s", number(0.0, open_lo=True, what="a time in s"),
+                           f"two times in s, each 0..{DAY_S} (after SIGINT, after SIGTERM)", raw)
+        start_timeout = f.get("start_timeout_s", POS_S,
                               default=base.start_timeout_s)
         rate = base.rate_limit
         rate_map = f.mapping("rate_limit")
         if rate_map is not None:
             rf = Fields(self.p, rate_map, f.sub("rate_limit"), ("burst", "interval_s"))
             rate = RateLimit(rf.get("burst", _POS_INT, default=rate.burst),
-                             rf.get("interval_s", number(0.0, open_lo=True, what="a time in s"),
+                             rf.get("interval_s", POS_S,
                                     default=rate.interval_s))
         safe = f.get("safe_state", ARGV, default=base.safe_state)
         return RepairSettings(delays, start_timeout, rate, safe)
@@ -253,7 +260,7 @@ class _Builder:
                 self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
                            "for backend process", MISSING)
             return {"host": f.get("host", TEXT, default="127.0.0.1"),
-                    "port": f.get("port", integer(1, 65535, "a port"), default=1883),
+                    "port": f.get("port", PORT, default=1883),
                     "run": run,
                     "backend": backend,
                     "unit": f.get("unit", TEXT), "cwd": f.get("cwd", TEXT),
@@ -263,11 +270,11 @@ class _Builder:
             return {"interface": f.get("interface", TEXT, required=True),
                     "channel": f.get("channel", Check("a channel name or number",
                                                       _channel), required=True),
-                    "bitrate": f.get("bitrate", integer(1, 8_000_000, "a bitrate in bit/s"),
+                    "bitrate": f.get("bitrate", BITRATE,
                                      default=500_000),
                     "fd": f.get("fd", FLAG, default=False),
-                    "restart_ms": f.get("restart_ms", integer(0, None, "a time in ms")),
-                    "options": MappingProxyType(dict(options or {}))}
+                    "restart_ms": f.get("restart_ms", integer(0, None, "a time in ms", cap=DAY_MS)),
+                    "options": MappingProxyType(self._options(options, f.sub("options")))}
         if kind is Kind.CAN_NODE:
             return {"bus": self._ref_later(f, "bus")}
         # CANopen node
@@ -284,6 +291,18 @@ class _Builder:
                 "sdo": tuple(self._sdo_list(f)),
                 "emulate": f.get("emulate", FLAG, default=False),
                 "boot_timeout_ms": f.get("boot_timeout_ms", POS_MS, default=2000.0)}
+
+    def _options(self, options: LMap | None, path: str) -> dict[str, Any]:
+        out = {}
+        for key, value, key_mark, value_mark in _items(options or LMap()):
+            if not isinstance(key, str) or not key:
+                self.p.add(key_mark, path, "python-can keyword arguments (names)", key)
+            elif not _scalar_option(value):
+                self.p.add(value_mark, f"{path}.{key}", "a string, a finite number, true or false",
+                           value)
+            else:
+                out[key] = value
+        return out
 
     def _ref_later(self, f: Fields, key: str) -> str | None:
         value = f.get(key, TEXT, required=True)
@@ -308,11 +327,12 @@ class _Builder:
             index = sf.get("index", integer(0x1000, 0xFFFF, "an object index"), required=True)
             sub = sf.get("subindex", integer(0, 255, "a subindex"), default=0)
             value = sf.raw("value")
-            if value is MISSING or isinstance(value, (dict, list, bool)) or value is None:
-                self.p.add(sf.mark("value") if value is not MISSING else item.mark, f"{path}.value",
-                           "an integer, number or string", value)
-                continue
             size = sf.get("size", choice_int((1, 2, 4, 8)))
+            if not _sdo_value(value, size or 8):
+                self.p.add(sf.mark("value") if value is not MISSING else item.mark, f"{path}.value",
+                           f"an integer that fits in {size or 8} bytes, a finite number or a string",
+                           value)
+                continue
             if index is not None:
                 writes.append(SdoWrite(index, sub, value, size))
         return writes
@@ -656,6 +676,21 @@ def _channel(value: Any) -> str | int:
     if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
         raise ValueError
     return value
+
+
+def _sdo_value(value: Any, size: int) -> bool:
+    if isinstance(value, str):
+        return True
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return (isinstance(value, int) and not isinstance(value, bool)
+            and -(1 << (8 * size - 1)) <= value < 1 << (8 * size))
+
+
+def _scalar_option(value: Any) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return isinstance(value, (str, int))  # bool is an int
 
 
 def choice_int(values: tuple[int, ...]) -> Check:

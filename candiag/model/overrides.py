@@ -9,10 +9,14 @@ from types import MappingProxyType
 from typing import Iterable
 
 from ..errors import ModelError
+from .fields import describe
+from .loader import BITRATE, PORT
 from .types import Model
 
 #: the settings that may be changed this way, by component kind
 SETTABLE = {"bus": ("interface", "channel", "bitrate"), "broker": ("host", "port")}
+#: the settings that are numbers, checked as the model file's are
+NUMERIC = {"bitrate": BITRATE, "port": PORT}
 
 
 def apply_overrides(model: Model, items: Iterable[str]) -> Model:
@@ -35,10 +39,17 @@ def apply_overrides(model: Model, items: Iterable[str]) -> Model:
                     "a bus's interface, channel or bitrate or a broker's host or port")
             problems.append(f"--set {item}: expected {what}, got {param!r}")
             continue
-        converted: object = int(value) if value.isdigit() and param in ("bitrate", "port") else value
-        if param in ("bitrate", "port") and not isinstance(converted, int):
-            problems.append(f"--set {item}: expected an integer, got {value!r}")
-            continue
+        converted: object = value
+        check = NUMERIC.get(param)
+        if check is not None:
+            if not (value.isascii() and value.isdigit()):
+                problems.append(f"--set {item}: expected an integer, got {value!r}")
+                continue
+            try:
+                converted = check.convert(int(value) if len(value) < 20 else value)
+            except ValueError:
+                problems.append(f"--set {param}: expected {check.expected}, got {describe(value)}")
+                continue
         components[cid] = replace(comp, params=MappingProxyType({**comp.params, param: converted}))
     if problems:
         raise ModelError(problems)
