@@ -325,8 +325,7 @@ def test_huge_and_not_finite_numbers_are_rejected():
           B: {{run: [b], repair: {{stop_delays_s: [.inf, 1]}}}}
         """)
     assert got == [
-        "m.yaml:1:12: settle_ms: expected a time in ms > 0, got '999999999999999999999999999999'... "
-        "(5000 characters)",
+        "m.yaml:1:12: settle_ms: expected a time in ms > 0, got '" + "9" * 100 + "'... (5000 characters)",
         "m.yaml:3:24: services.A.prior: expected a probability in (0, 1), got nan",
         "m.yaml:4:41: services.B.repair.stop_delays_s: expected two times in s, each 0..86400 "
         "(after SIGINT, after SIGTERM), got a list",
@@ -370,3 +369,56 @@ def _file_problems(path: Path) -> list[str]:
     with pytest.raises(ModelError) as info:
         load_model(path)
     return info.value.problems
+
+
+def test_commands_with_nul_or_empty_items_are_refused():
+    got = problems("""\
+        defaults: {repair: {safe_state: [/bin/true, ""]}}
+        services:
+          A: {run: ["a\\0b"], env: {X: "1\\0"}}
+          B: {run: [b], cwd: "/tmp\\0x"}
+        """)
+    assert got == [
+        "m.yaml:1:45: defaults.repair.safe_state[1]: expected a non-empty string without NUL bytes, got ''",
+        "m.yaml:3:13: services.A.run[0]: expected a non-empty string without NUL bytes, got 'a\\x00b'",
+        "m.yaml:3:27: services.A.env: expected a mapping of variable names to strings, got a mapping",
+        "m.yaml:4:22: services.B.cwd: expected a string without NUL bytes, got '/tmp\\x00x'",
+    ]
+
+
+def test_a_program_not_found_is_a_warning(tmp_path):
+    tool = tmp_path / "bin" / "motiond"
+    tool.parent.mkdir()
+    tool.write_text("#!/bin/sh\n")
+    tool.chmod(0o755)
+    model = parse_model(textwrap.dedent(f"""\
+        defaults: {{repair: {{safe_state: [no-such-stop-motors-xyz]}}}}
+        services:
+          A: {{run: [motiond], env: {{PATH: "{tool.parent}"}}}}
+          B: {{run: [bin/motiond], cwd: "{tmp_path}"}}
+          C: {{run: [bin/motiond]}}
+          D: {{run: [{tmp_path}/motiond-missing, --now]}}
+          E: {{run: [sh, -c, "true"]}}
+        """), "m.yaml")
+    assert model.warnings == (
+        "m.yaml:1:34: warning: defaults.repair.safe_state[0]: expected an executable program, "
+        "absolute or on PATH, got 'no-such-stop-motors-xyz'",
+        "m.yaml:5:13: warning: services.C.run[0]: expected an executable program, absolute or on "
+        "PATH, got 'bin/motiond'",
+        f"m.yaml:6:13: warning: services.D.run[0]: expected an executable program, absolute or on "
+        f"PATH, got '{tmp_path}/motiond-missing'",
+    )
+    assert model.components["A"].params["backend"] == "process"
+
+
+def test_unit_means_systemd_on_brokers_as_on_services():
+    model = parse_model(textwrap.dedent("""\
+        brokers: {mqtt: {unit: mosquitto.service}, tap: {}}
+        services: {A: {unit: a.service}}
+        """))
+    assert model.components["mqtt"].params["backend"] == "systemd"
+    assert model.components["mqtt"].restartable
+    assert model.components["tap"].params["backend"] == "observe"
+    assert model.components["A"].params["backend"] == "systemd"
+    assert problems("brokers: {mqtt: {backend: systemd}}\n") == [
+        "m.yaml:1:17: brokers.mqtt.unit: expected a systemd unit name for backend systemd, got nothing"]

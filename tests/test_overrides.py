@@ -32,7 +32,7 @@ def test_numeric_overrides_are_range_checked(robot):
         apply_overrides(robot, ["mqtt.port=70000", "can0.bitrate=" + "9" * 5000, "can0.bitrate=²"])
     assert info.value.problems == [
         "--set port: expected a port in 1..65535, got '70000'",
-        "--set bitrate: expected a bitrate in bit/s in 1..8000000, got '999999999999999999999999999999'..."
-        " (5000 characters)",
+        "--set bitrate: expected a bitrate in bit/s in 1..8000000, got '" + "9" * 100
+        + "'... (5000 characters)",
         "--set can0.bitrate=²: expected an integer, got '²'",
     ]

@@ -13,6 +13,7 @@ from ..agent.control import default_socket_path, query
 from ..errors import CandiagError
 from ..model import load_model
 from ..report import render_report
+from .model import print_warnings
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -67,7 +68,9 @@ def _set_option(parser: argparse.ArgumentParser) -> None:
 def _model(args: argparse.Namespace):
     from ..model.overrides import apply_overrides
 
-    return apply_overrides(load_model(args.model), args.set)
+    model = load_model(args.model)
+    print_warnings(model)
+    return apply_overrides(model, args.set)
 
 
 def _do_run(args: argparse.Namespace) -> int:

@@ -41,9 +41,18 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 def _do_check(args: argparse.Namespace) -> int:
     model = load_model(args.model)
+    print_warnings(model)
+    warned = len(model.warnings)
     print(f"{args.model}: ok ({len(model.components)} components, "
-          f"{len(model.connections)} connections, {len(model.observers)} observers)")
+          f"{len(model.connections)} connections, {len(model.observers)} observers"
+          + (f", {warned} warning{'s' if warned != 1 else ''})" if warned else ")"))
     return 0
+
+
+def print_warnings(model: Model) -> None:
+    """The model's warnings (a program not found, ...), one a line on stderr."""
+    for line in model.warnings:
+        print(line, file=sys.stderr)
 
 
 def model_json(model: Model) -> dict:

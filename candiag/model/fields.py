@@ -11,7 +11,7 @@ from .located import LList, LMap, Mark
 
 MISSING = object()
 #: A value longer than this is shown shortened after ``got``.
-LONG = 60
+LONG = 200
 
 
 def describe(value: Any) -> str:
@@ -41,6 +41,7 @@ class Problems:
     def __init__(self, source: str) -> None:
         self.source = source
         self._items: list[tuple[int, int, int, str]] = []
+        self._warnings: list[tuple[int, int, int, str]] = []
 
     def add(self, mark: Mark, path: str, expected: str, got: Any) -> None:
         text = f"{self.source}:{mark.line}:{mark.col}: {path}: expected {expected}, got {describe(got)}"
@@ -50,8 +51,16 @@ class Problems:
         text = f"{self.source}:{mark.line}:{mark.col}: {path}: expected {expected}, got {got_text}"
         self._items.append((mark.line, mark.col, len(self._items), text))
 
+    def warn(self, mark: Mark, path: str, expected: str, got: Any) -> None:
+        """Not an error (the model loads), but likely to fail when used."""
+        text = f"{self.source}:{mark.line}:{mark.col}: warning: {path}: expected {expected}, got {describe(got)}"
+        self._warnings.append((mark.line, mark.col, len(self._warnings), text))
+
     def lines(self) -> list[str]:
         return [item[3] for item in sorted(self._items)]
+
+    def warnings(self) -> list[str]:
+        return [item[3] for item in sorted(self._warnings)]
 
     def __bool__(self) -> bool:
         return bool(self._items)
@@ -129,6 +138,8 @@ def number(lo: float | None = None, hi: float | None = None, *, open_lo: bool = 
 def _text(value: Any) -> str:
     if not isinstance(value, str) or not value:
         raise ValueError
+    if "\0" in value:  # the OS refuses it in a name, a path or an argument, and only when used
+        raise ValueError("a string without NUL bytes")
     return value
 
 
@@ -160,7 +171,8 @@ def _env(value: Any) -> dict[str, str]:
         raise ValueError
     out = {}
     for key, item in value.items():
-        if not isinstance(key, str) or isinstance(item, (dict, list)) or item is None:
+        if not isinstance(key, str) or not key or "=" in key or isinstance(item, (dict, list)) \
+                or item is None or "\0" in key or (isinstance(item, str) and "\0" in item):
             raise ValueError
         out[key] = item if isinstance(item, str) else describe(item)
     return out
@@ -226,6 +238,19 @@ class Fields:
             expected = exc.args[0] if isinstance(exc, ValueError) and exc.args else check.expected
             self.p.add(self.mark(key), self.sub(key), expected, value)
             return default
+
+    def argv(self, key: str, default: Any = None) -> tuple[str, ...] | None:
+        """A command (:data:`ARGV`), an empty or NUL-holding item reported
+        where it stands: the OS would refuse it only when the command runs."""
+        raw = self.raw(key)
+        if isinstance(raw, LList):
+            bad = [(i, item, mark) for i, (item, mark) in enumerate(zip(raw, raw.item_marks))
+                   if isinstance(item, str) and (not item or "\0" in item)]
+            for i, item, mark in bad:
+                self.p.add(mark, f"{self.sub(key)}[{i}]", "a non-empty string without NUL bytes", item)
+            if bad:
+                return default
+        return self.get(key, ARGV, default=default)
 
     def mapping(self, key: str, required: bool = False) -> LMap | None:
         if key not in self.m:

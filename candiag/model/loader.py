@@ -4,6 +4,8 @@ at once with its position."""
 from __future__ import annotations
 
 import math
+import os
+import shutil
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -160,6 +162,7 @@ class _Builder:
             observers=MappingProxyType(self.observers),
             settle_ms=settle_ms,
             source=self.source,
+            warnings=tuple(self.p.warnings()),
         )
 
     def _defaults(self, mapping: LMap) -> None:
@@ -194,7 +197,9 @@ class _Builder:
             rate = RateLimit(rf.get("burst", _POS_INT, default=rate.burst),
                              rf.get("interval_s", POS_S,
                                     default=rate.interval_s))
-        safe = f.get("safe_state", ARGV, default=base.safe_state)
+        safe = f.argv("safe_state", default=base.safe_state)
+        if f.has("safe_state"):
+            self._check_program(f, "safe_state", safe, {})
         return RepairSettings(delays, start_timeout, rate, safe)
 
     def _duplicates(self, mapping: LMap, section: str, expected: str) -> None:
@@ -237,34 +242,20 @@ class _Builder:
             self.component_marks[cid] = key_mark
 
     def _params(self, kind: Kind, f: Fields) -> dict[str, Any]:
+        if kind in (Kind.SERVICE, Kind.BROKER):
+            env = f.get("env", ENV, default={})
+            run = f.argv("run")
+            cwd = f.get("cwd", TEXT)
+            self._check_program(f, "run", run, env, cwd)
+            common = {"run": run, "backend": self._backend(f, run), "unit": f.get("unit", TEXT),
+                      "cwd": cwd, "env": MappingProxyType(env)}
         if kind is Kind.SERVICE:
-            run = f.get("run", ARGV)
-            backend_default = Backend.PROCESS.value if run else (
-                Backend.SYSTEMD.value if f.has("unit") else Backend.OBSERVE.value)
-            backend = f.get("backend", choice([b.value for b in Backend]), default=backend_default)
-            if backend == Backend.PROCESS.value and run is None and not f.has("run"):
-                self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
-                           "for backend process", MISSING)
-            if backend == Backend.SYSTEMD.value and not f.has("unit"):
-                self.p.add(f.m.mark, f.sub("unit"), "a systemd unit name for backend systemd", MISSING)
-            return {"run": run, "backend": backend, "cwd": f.get("cwd", TEXT),
-                    "env": MappingProxyType(f.get("env", ENV, default={})),
-                    "unit": f.get("unit", TEXT), "pid_file": f.get("pid_file", TEXT),
+            return {**common, "pid_file": f.get("pid_file", TEXT),
                     "match": f.get("match", TEXT), "ready_event": f.get("ready_event", TEXT),
                     "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep")}
         if kind is Kind.BROKER:
-            run = f.get("run", ARGV)
-            backend = f.get("backend", choice([b.value for b in Backend]),
-                            default=Backend.PROCESS.value if run else Backend.OBSERVE.value)
-            if backend == Backend.PROCESS.value and run is None and not f.has("run"):
-                self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
-                           "for backend process", MISSING)
             return {"host": f.get("host", TEXT, default="127.0.0.1"),
-                    "port": f.get("port", PORT, default=1883),
-                    "run": run,
-                    "backend": backend,
-                    "unit": f.get("unit", TEXT), "cwd": f.get("cwd", TEXT),
-                    "env": MappingProxyType(f.get("env", ENV, default={}))}
+                    "port": f.get("port", PORT, default=1883), **common}
         if kind is Kind.BUS:
             options = f.mapping("options")
             return {"interface": f.get("interface", TEXT, required=True),
@@ -303,6 +294,38 @@ class _Builder:
             else:
                 out[key] = value
         return out
+
+    def _backend(self, f: Fields, run: tuple[str, ...] | None) -> str:
+        """A service's or a broker's: ``process`` if it has ``run``,
+        ``systemd`` if it has ``unit``, else ``observe``."""
+        default = Backend.PROCESS.value if run else (
+            Backend.SYSTEMD.value if f.has("unit") else Backend.OBSERVE.value)
+        backend = f.get("backend", choice([b.value for b in Backend]), default=default)
+        if backend == Backend.PROCESS.value and run is None and not f.has("run"):
+            self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
+                       "for backend process", MISSING)
+        if backend == Backend.SYSTEMD.value and not f.has("unit"):
+            self.p.add(f.m.mark, f.sub("unit"), "a systemd unit name for backend systemd", MISSING)
+        return backend
+
+    def _check_program(self, f: Fields, key: str, argv: tuple[str, ...] | None,
+                       env: dict[str, str], cwd: str | None = None) -> None:
+        """Warns of a program the agent will not find when it runs the
+        command: neither absolute (or relative to the service's ``cwd``) nor
+        on PATH (the service's own, if its env sets one, else candiag's)."""
+        if not argv:
+            return
+        program = argv[0]
+        if "/" in program:
+            path = os.path.join(cwd or "", program)  # an absolute program stays itself
+            found = (os.path.isabs(program) or cwd is not None) and os.path.isfile(path) \
+                and os.access(path, os.X_OK)
+        else:
+            found = shutil.which(program, path=env.get("PATH", os.environ.get("PATH", os.defpath))) \
+                is not None
+        if not found:
+            mark = list_marks(f.raw(key), f.mark(key))[0]
+            self.p.warn(mark, f"{f.sub(key)}[0]", "an executable program, absolute or on PATH", program)
 
     def _ref_later(self, f: Fields, key: str) -> str | None:
         value = f.get(key, TEXT, required=True)

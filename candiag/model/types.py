@@ -248,6 +248,9 @@ class Model:
     observers: Mapping[str, Observer]
     settle_ms: float | None = None
     source: str = "<model>"
+    #: ``FILE:LINE:COL: warning: ...`` lines: not errors, but likely to fail
+    #: when used (a program that is not found)
+    warnings: tuple[str, ...] = ()
 
     # -- derived views (cheap; the kernel compiles its own index) --------
     def outputs(self, component: str) -> list[Connection]:
