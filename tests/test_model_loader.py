@@ -422,3 +422,55 @@ def test_unit_means_systemd_on_brokers_as_on_services():
     assert model.components["A"].params["backend"] == "systemd"
     assert problems("brokers: {mqtt: {backend: systemd}}\n") == [
         "m.yaml:1:17: brokers.mqtt.unit: expected a systemd unit name for backend systemd, got nothing"]
+
+
+def test_one_frame_connection_per_can_id_and_bus():
+    got = problems("""\
+        buses: {a: {interface: virtual, channel: a}, b: {interface: virtual, channel: b}}
+        services: {A: {run: [a]}, B: {run: [b]}}
+        connections:
+          f1: {type: frame, from: A, to: [B], bus: a, cob_id: 0x123}
+          f2: {type: frame, from: B, to: [A], bus: a, cob_id: 0x123}
+          f3: {type: frame, from: B, to: [A], bus: b, cob_id: 0x123}
+          f4: {type: frame, from: B, to: [A], bus: a, cob_id: 0x123, extended: true}
+        """)
+    assert got == [
+        "m.yaml:5:3: connections.f2.cob_id: expected a CAN id no other frame on bus a has, got 0x123, "
+        "already f1 (line 4)"]
+
+
+def test_canopen_ids_used_as_the_protocol_does():
+    got = problems("""\
+        buses: {can0: {interface: virtual, channel: c}, plain: {interface: virtual, channel: p}}
+        nodes: {drive: {node_id: 2, bus: can0}, sonar: {node_id: 3, bus: can0}}
+        can_nodes: {lidar: {bus: can0}, j1939: {bus: plain}}
+        services: {CAN: {run: [a]}}
+        connections:
+          SYNC: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: 0x080}
+          SYNC2: {type: frame, from: drive, to: [sonar], cob_id: 0x080}
+          nmt: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: 0x000}
+          nmt2: {type: frame, from: lidar, to: [drive], cob_id: 0x000}
+          lsync: {type: frame, from: lidar, to: [drive], cob_id: 0x080}
+          emcy5: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: 0x085}
+          hb5: {type: frame, from: lidar, to: [CAN], cob_id: 0x705}
+          hb2: {type: frame, from: drive, to: [CAN], cob_id: heartbeat}
+          link: {type: frame, from: drive, to: [sonar], cob_id: sonar.rpdo1}
+          pdo5: {type: frame, from: CAN, to: [drive], bus: can0, cob_id: 0x185}
+          free: {type: frame, from: j1939, to: [CAN], cob_id: 0x085}
+        """)
+    assert got == [
+        "m.yaml:7:3: connections.SYNC2.cob_id: expected a CAN id no other frame on bus can0 has, "
+        "got 0x080, already SYNC (line 6)",
+        "m.yaml:9:3: connections.nmt2.cob_id: expected NMT commands (0x000) from a master, not a node, "
+        "got 0x000 from lidar",
+        "m.yaml:10:3: connections.lsync.cob_id: expected SYNC (0x080) from a master or a CANopen node, "
+        "not a plain CAN node, got 0x080 from lidar",
+        "m.yaml:11:3: connections.emcy5.cob_id: expected the EMCY of a node of the model (0x085 is the "
+        "EMCY of node_id 5, and no node on bus can0 has that node_id), got one from CAN",
+        "m.yaml:12:3: connections.hb5.cob_id: expected the HEARTBEAT of a node of the model (0x705 is "
+        "the HEARTBEAT of node_id 5, and no node on bus can0 has that node_id), got one from lidar",
+        "m.yaml:13:3: connections.hb2.cob_id: expected a CAN id no other frame on bus can0 has, "
+        "got 0x702, already drive.heartbeat (line 2)",
+        "m.yaml:14:3: connections.link.cob_id: expected a frame for sonar from a master, not from "
+        "another node (0x203 is the RPDO1 of node_id 3), got one from drive",
+    ]

@@ -30,13 +30,13 @@ def cob_id(name: str, node_id: int) -> int:
     return ALL[name] + node_id
 
 
-def owner(cob: int, node_ids: dict[str, int]) -> tuple[str, str, bool] | None:
-    """Which node's standard COB-ID ``cob`` is: (node, object name,
-    transmitted by that node) or None."""
-    for node, node_id in node_ids.items():
-        for name, base in ALL.items():
-            if base + node_id == cob:
-                return node, name, name in TRANSMIT
+def split(cob: int) -> tuple[str, int] | None:
+    """The object name and node id of a standard COB-ID of the predefined
+    connection set (``0x182`` -> ``("tpdo1", 2)``), or None (NMT, SYNC and
+    the ids outside the set)."""
+    for name, base in ALL.items():
+        if 1 <= cob - base <= 127:
+            return name, cob - base
     return None
 
 

@@ -18,6 +18,7 @@ from .fields import (
     ARGV, ENV, FLAG, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
 )
+from .frames import check_cob_ids
 from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_located
 from .types import (
     CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
@@ -130,6 +131,7 @@ class _Builder:
         self.priors: dict[Kind, float] = dict(DEFAULT_PRIORS)
         self.repair_default = RepairSettings()
         self._pending_bus_refs: list[tuple[str, Mark, str]] = []
+        self.implicit: set[str] = set()  # connections the loader made (NODE.heartbeat)
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -148,7 +150,8 @@ class _Builder:
         raw_connections = top.mapping("connections")
         pending_inputs = self._connections(raw_connections) if raw_connections else {}
         self._resolve_inputs(pending_inputs)
-        self._check_cob_ids()
+        check_cob_ids(self.p, self.components, self.connections, self.connection_marks,
+                      self.implicit)
         self._check_strong_cycles()
         observers = top.mapping("observers")
         if observers is not None:
@@ -382,6 +385,7 @@ class _Builder:
                 hb, ConnectionType.FRAME, cid, (), False, (), via=bus,
                 cob_id=canopen_ids.hb_cob_id(node_id))
             self.connection_marks[hb] = self.component_marks[cid]
+            self.implicit.add(hb)
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)
@@ -529,31 +533,6 @@ class _Builder:
             else:
                 inputs = tuple(own)
             self.connections[cid] = _replace_inputs(conn, inputs)
-
-    def _check_cob_ids(self) -> None:
-        by_bus: dict[str, dict[str, int]] = {}
-        for comp in self.components.values():
-            if comp.kind is Kind.CANOPEN_NODE and comp.params["node_id"] is not None:
-                by_bus.setdefault(comp.params["bus"], {})[comp.id] = comp.params["node_id"]
-        for conn in self.connections.values():
-            if conn.cob_id is None or conn.extended or conn.id.endswith(".heartbeat"):
-                continue
-            owner = canopen_ids.owner(conn.cob_id, by_bus.get(conn.via, {}))
-            mark = self.connection_marks[conn.id]
-            path = f"connections.{conn.id}.cob_id"
-            if conn.cob_id == canopen_ids.NMT and self.components[conn.producer].kind is Kind.CANOPEN_NODE:
-                self.p.add_text(mark, path, "NMT commands (0x000) from a master, not a node",
-                                f"0x000 from {conn.producer}")
-            if owner is None:
-                continue
-            node, obj, transmitted = owner
-            node_id = by_bus[conn.via][node]
-            if transmitted and conn.producer != node:
-                self.p.add_text(mark, path, f"a frame produced by {node} (0x{conn.cob_id:03X} is the "
-                                f"{obj.upper()} of node_id {node_id})", f"one from {conn.producer}")
-            elif not transmitted and conn.producer == node:
-                self.p.add_text(mark, path, f"a COB-ID that {node} transmits (0x{conn.cob_id:03X} is "
-                                f"its own {obj.upper()})", f"0x{conn.cob_id:03X} from {node}")
 
     def _check_strong_cycles(self) -> None:
         deps: dict[str, set[str]] = {}
