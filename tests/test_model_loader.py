@@ -93,7 +93,7 @@ def test_duplicate_ids_across_kinds_and_within_sections():
     assert got == [
         "m.yaml:4:3: services.X: expected a component id used once, got 'X', already defined at line 2",
         "m.yaml:7:3: connections.e: expected a connection id used once, got 'e', already defined at line 6",
-        "m.yaml:9:29: observers.o.service: expected a service or a broker, got bus 'X'",
+        # no "observers.o.service: expected a service, got bus 'X'": the service X is reported above
         "m.yaml:10:3: observers.o: expected an observer id used once, got 'o', already defined at line 9",
     ]
 
@@ -473,4 +473,32 @@ def test_canopen_ids_used_as_the_protocol_does():
         "got 0x702, already drive.heartbeat (line 2)",
         "m.yaml:14:3: connections.link.cob_id: expected a frame for sonar from a master, not from "
         "another node (0x203 is the RPDO1 of node_id 3), got one from drive",
+    ]
+
+
+def test_the_first_definition_in_the_file_stands_and_references_to_a_dropped_one_are_quiet():
+    got = problems("""\
+        nodes: {X: {node_id: 2, bus: can0}}
+        buses: {can0: {interface: virtual, channel: c}}
+        services:
+          X: {run: [a]}
+          Y: {run: [b]}
+        connections:
+          e: {type: event, from: Yy, to: [X]}
+          f: {type: event, from: Y, to: [X], inputs: [e]}
+          g: 5
+        observers:
+          o: {type: alive, service: X}
+          p: {type: periodic_event, event: e, max_gap_ms: 10}
+          q: {type: conditional_event, event: f, after: g, within_ms: 10}
+          r: {type: periodic_event, event: nope, max_gap_ms: 10}
+          s: {type: heartbeat, node: X, consumer_ms: 500}
+        """)
+    assert got == [
+        "m.yaml:1:9: nodes.X.heartbeat_ms: expected a heartbeat period in ms > 0 (observer s consumes "
+        "it), got 0",
+        "m.yaml:4:3: services.X: expected a component id used once, got 'X', already defined at line 1",
+        "m.yaml:7:26: connections.e.from: expected one of the known components (X, Y, can0), got 'Yy'",
+        "m.yaml:9:6: connections.g: expected a mapping, got 5",
+        "m.yaml:14:36: observers.r.event: expected one of the known event connections (f), got 'nope'",
     ]

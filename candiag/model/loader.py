@@ -132,6 +132,10 @@ class _Builder:
         self.repair_default = RepairSettings()
         self._pending_bus_refs: list[tuple[str, Mark, str]] = []
         self.implicit: set[str] = set()  # connections the loader made (NODE.heartbeat)
+        # ids defined but left out for a problem of their own (reported once, there):
+        # a reference to one is no second problem
+        self.dropped: dict[str, set[Kind]] = {}
+        self.dropped_connections: set[str] = set()
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -144,8 +148,9 @@ class _Builder:
         defaults = top.mapping("defaults")
         if defaults is not None:
             self._defaults(defaults)
-        for section, kind in KIND_SECTION.items():
-            self._components(top, section, kind)
+        for section in root:  # in the file's order: the first definition of an id stands
+            if section in KIND_SECTION:
+                self._components(top, section, KIND_SECTION[section])
         self._implicit_connections()
         raw_connections = top.mapping("connections")
         pending_inputs = self._connections(raw_connections) if raw_connections else {}
@@ -224,12 +229,14 @@ class _Builder:
             if cid in self.components:
                 self.p.add_text(key_mark, path, "a component id used once",
                            f"{cid!r}, already defined at line {self.component_marks[cid].line}")
+                self.dropped.setdefault(cid, set()).add(kind)
                 continue
             if body is None:
                 body = LMap()
                 body.mark, body.key_marks, body.value_marks, body.duplicate_keys = value_mark, {}, {}, []
             body = as_map(self.p, body, value_mark, path)
             if body is None:
+                self.dropped.setdefault(cid, set()).add(kind)
                 continue
             f = Fields(self.p, body, path, COMMON_KEYS + KIND_KEYS[kind])
             prior = f.get("prior", PROB, default=self.priors[kind])
@@ -389,6 +396,8 @@ class _Builder:
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)
+        if self.dropped.get(ref, set()) & set(kinds):
+            return comp is not None and comp.kind in kinds  # its definition's problem is reported
         if comp is None:
             names = [c for c, v in self.components.items() if v.kind in kinds]
             self.p.add(mark, path, f"one of the known {_plural(kinds)} ({known(names)})", ref)
@@ -397,6 +406,13 @@ class _Builder:
             self.p.add_text(mark, path, what, f"{comp.kind.value} {ref!r}")
             return False
         return True
+
+    def _expect_component(self, ref: str, mark: Mark, path: str) -> bool:
+        if ref in self.components:
+            return True
+        if ref not in self.dropped:  # else its definition's problem is reported
+            self.p.add(mark, path, f"one of the known components ({known(self.components)})", ref)
+        return False
 
     def _connections(self, mapping: LMap) -> dict[str, tuple[Any, Mark, str]]:
         pending: dict[str, tuple[Any, Mark, str]] = {}
@@ -413,6 +429,7 @@ class _Builder:
                 continue
             body = as_map(self.p, body, value_mark, path)
             if body is None:
+                self.dropped_connections.add(cid)
                 continue
             f = Fields(self.p, body, path, ("type", "from", "to", "via", "bus", "topic", "cob_id",
                                             "mask", "extended", "inputs", "strong", "description"))
@@ -420,17 +437,13 @@ class _Builder:
             producer = f.get("from", TEXT, required=True)
             consumers = f.get("to", NAMES, default=())
             ok = ctype_raw is not None and producer is not None
-            if producer is not None and producer not in self.components:
-                self.p.add(f.mark("from"), f.sub("from"),
-                           f"one of the known components ({known(self.components)})", producer)
-                ok = False
+            if producer is not None:
+                ok = self._expect_component(producer, f.mark("from"), f.sub("from")) and ok
             to_marks = list_marks(f.raw("to"), f.mark("to")) or [f.mark("to")] * len(consumers)
             for consumer, mark in zip(consumers, to_marks):
-                if consumer not in self.components:
-                    self.p.add(mark, f.sub("to"),
-                               f"one of the known components ({known(self.components)})", consumer)
-                    ok = False
+                ok = self._expect_component(consumer, mark, f.sub("to")) and ok
             if not ok:
+                self.dropped_connections.add(cid)
                 continue
             ctype = ConnectionType(ctype_raw)
             strong = f.get("strong", FLAG, default=ctype.strong_by_default)
@@ -523,7 +536,7 @@ class _Builder:
                     continue
                 marks = list_marks(raw, mark) or [mark] * len(names)
                 for name, item_mark in zip(names, marks):
-                    if name not in own:
+                    if name not in own and name not in self.dropped_connections:
                         self.p.add(item_mark, path, f"a connection that {conn.producer} consumes "
                                    f"({known(own)})", name)
                 inputs = tuple(n for n in names if n in own)
@@ -663,9 +676,11 @@ class _Builder:
 
     def _expect_connection(self, ref: str, mark: Mark, path: str, types: tuple) -> bool:
         conn = self.connections.get(ref)
-        names = [c for c, v in self.connections.items() if v.type in types]
+        if conn is None and ref in self.dropped_connections:
+            return False  # its definition's problem is reported
         what = " or ".join(t.value for t in types)
         if conn is None:
+            names = [c for c, v in self.connections.items() if v.type in types]
             self.p.add(mark, path, f"one of the known {what} connections ({known(names)})", ref)
             return False
         if conn.type not in types:
