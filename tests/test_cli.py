@@ -141,3 +141,77 @@ def test_model_import_broken_xml_exits_2(capsys, tmp_path):
     bad.write_text("<model><component id='A'>\n")
     code, out, err = run(capsys, "model", "import", str(bad))
     assert code == 2 and out == "" and err.startswith(f"{bad}:")
+
+
+def test_diagnose_usage_errors_exit_2(capsys):
+    for argv in (["--limit", "-1"], ["--limit", "x"], ["--all-minimal", "0"]):
+        try:
+            main(["diagnose", ROBOT, *argv])
+        except SystemExit as exc:
+            assert exc.code == 2, argv
+        else:  # pragma: no cover
+            raise AssertionError(f"no usage error for {argv}")
+        assert "error: argument --" in capsys.readouterr().err
+    code, out, err = run(capsys, "diagnose", ROBOT, "--violated", "motion_delta,drive_heartbeat",
+                         "--ok", "drive_heartbeat")
+    assert code == 2 and out == ""
+    assert err == "error: observer drive_heartbeat given both --violated and --ok\n"
+
+
+def test_diagnose_inconsistent_observations_count_no_diagnosis(capsys, tmp_path):
+    model = tmp_path / "m.yaml"
+    model.write_text(
+        "services:\n  A: {run: [sh], fault_mode: all_outputs_fail}\n  B: {run: [sh]}\n"
+        "connections:\n  x: {type: event, from: A, to: [B]}\n  y: {type: event, from: A, to: [B]}\n"
+        "observers:\n  ox: {type: periodic_event, event: x, max_gap_ms: 10}\n"
+        "  oy: {type: periodic_event, event: y, max_gap_ms: 10}\n")
+    code, out, _ = run(capsys, "diagnose", str(model), "--ok", "ox", "--violated", "oy", "--json")
+    doc = json.loads(out)
+    assert code == 1 and doc["inconsistent"] and doc["unexplained"] == ["oy"]
+    assert (doc["count"], doc["cardinality"], doc["diagnoses"], doc["groups"]) == (0, 0, [], [])
+    code, out, _ = run(capsys, "diagnose", str(model), "--ok", "ox", "--json")
+    doc = json.loads(out)
+    assert code == 0 and (doc["count"], doc["inconsistent"]) == (1, False)
+
+
+def test_model_check_prints_warnings_and_still_passes(capsys, tmp_path):
+    model = tmp_path / "m.yaml"
+    model.write_text("services:\n  A: {run: [no-such-motiond-xyz]}\n")
+    code, out, err = run(capsys, "model", "check", str(model))
+    assert code == 0
+    assert out == f"{model}: ok (1 components, 0 connections, 0 observers, 1 warning)\n"
+    assert err == (f"{model}:2:13: warning: services.A.run[0]: expected an executable program, "
+                   "absolute or on PATH, got 'no-such-motiond-xyz'\n")
+
+
+def test_hostile_model_files_exit_2_with_one_positioned_line(capsys, tmp_path):
+    bomb = tmp_path / "bomb.yaml"
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, 7)]
+    bomb.write_text("\n".join(lines) + "\n")
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
+    latin = tmp_path / "latin.yaml"
+    latin.write_bytes(b"# 20 \xb0C\nname: x\n")
+    for path, where in ((bomb, "6:5"), (deep, "1:35"), (latin, "1:6")):
+        for command in (["model", "check"], ["diagnose"], ["model", "show", "--json"]):
+            argv = [*command[:2], str(path), *command[2:]] if command[0] == "model" else [*command, str(path)]
+            code, out, err = run(capsys, *argv)
+            assert code == 2 and out == "", argv
+            first, last = err.splitlines()
+            assert first.startswith(f"{path}:{where}: document: expected ") and ", got " in first
+            assert last == "error: broken model (1 problem)"
+
+
+def test_unexpected_error_exits_2_with_one_line(capsys, tmp_path):
+    target = tmp_path / "no-such-dir" / "out.yaml"
+    code, out, err = run(capsys, "model", "import", str(MODELS / "paper-table1.xml"), "-o", str(target))
+    assert code == 2 and out == ""
+    assert err == (f"error: unexpected FileNotFoundError: [Errno 2] No such file or directory: "
+                   f"'{target}' in candiag model (--debug shows the traceback)\n")
+    code, _, err = run(capsys, "--debug", "model", "import", str(MODELS / "paper-table1.xml"),
+                       "-o", str(target))
+    assert code == 2
+    assert err.startswith("Traceback (most recent call last):")
+    assert err.endswith(f"error: unexpected FileNotFoundError: [Errno 2] No such file or directory: "
+                        f"'{target}' in candiag model\n")

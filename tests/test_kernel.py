@@ -114,6 +114,12 @@ def test_inconsistent_observations_are_named_not_a_crash():
     result = kernel.diagnose({"ox": "ok", "oy": "violated", "alive_b": "violated"})
     assert result.inconsistent and result.unexplained == ("oy",)
     assert [d.components for d in result.diagnoses()] == [("B",)]
+    # only an unexplained violation: no diagnosis at all, not the empty one of "no fault"
+    result = kernel.diagnose({"ox": "ok", "oy": "violated"})
+    assert result.inconsistent and result.fault and result.conflicts == ()
+    assert (result.count, result.cardinality, result.diagnoses(), result.groups) == (0, 0, [], ())
+    healthy = kernel.diagnose({"ox": "ok"})
+    assert (healthy.count, healthy.diagnoses()[0].components, healthy.groups) == (1, (), ((),))
     # two observers of one connection disagree: the violation wins
     result = kernel.diagnose({"ox": "ok", "ox2": "violated"})
     assert result.unexplained == () and [d.components for d in result.diagnoses()] == [("A",)]

@@ -3,7 +3,8 @@
 status.
 
 Exit status (all subcommands): 0 healthy / no fault / success, 1 faults
-found, 2 usage error, broken model or other error.
+found, 2 usage error, broken model or other error (an unexpected one too:
+one ``error:`` line, the traceback with ``--debug``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import traceback
 from typing import Sequence
 
 from .. import __version__
@@ -57,13 +59,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_ERROR
     except CandiagError as exc:
         if args.debug:
-            raise
+            traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
         return EXIT_OK
+    except Exception as exc:  # a bug or an OS error nobody translated: never "faults found"
+        if args.debug:
+            traceback.print_exc()
+        detail = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"error: unexpected {type(exc).__name__}{': ' + detail if detail else ''} in "
+              f"candiag {args.command}" + ("" if args.debug else " (--debug shows the traceback)"),
+              file=sys.stderr)
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":  # pragma: no cover

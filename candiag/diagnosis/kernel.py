@@ -48,7 +48,8 @@ class DiagnosisResult:
     """Minimal-cardinality diagnoses as groups: each group is a tuple of
     classes, each class a tuple of interchangeable components; a diagnosis
     takes one component of every class of one group. ``count`` is the exact
-    number of diagnoses."""
+    number of diagnoses: 1 (the empty one) with no fault, 0 where some
+    observations are explained by none and nothing else is in conflict."""
 
     cardinality: int
     count: int
@@ -80,8 +81,8 @@ class DiagnosisResult:
     def diagnoses(self, limit: int | None = 100) -> list[Diagnosis]:
         """The ranked diagnoses (size, then prior, then name), at most
         ``limit`` of them (None: all ``count``)."""
-        if self._make_stream is None:
-            return [Diagnosis((), 0.0)] if not self.conflicts else []
+        if self._make_stream is None:  # no conflict: the empty diagnosis, if it explains all
+            return [Diagnosis((), 0.0)] if self.count else []
         if not self._streams:
             self._streams.append(self._make_stream())  # built on first use only
         stream = self._streams[0]
@@ -160,8 +161,9 @@ class Kernel:
                           for _, comps, observers in named)
         unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
         exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
-        if not prop.conflicts:
-            return DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None)
+        if not prop.conflicts:  # no fault (one diagnosis: the empty one), or none explains
+            return (DiagnosisResult(0, 0, (), (), unexplained, exonerated, None) if unexplained
+                    else DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None))
 
         sets = [k.comps for k in prop.conflicts]
         common = frozenset.intersection(*sets) if len(sets) > 1 else sets[0]
