@@ -14,6 +14,12 @@ from typing import Any, Iterator
 import yaml
 import yaml.composer
 import yaml.constructor
+import yaml.resolver
+
+try:
+    from yaml._yaml import CParser  # libyaml's, where PyYAML was built with it
+except ImportError:  # pragma: no cover - PyYAML without libyaml
+    CParser = None
 
 #: A model file larger than this is refused before it is read in full
 #: (models/robot.yaml is 7 KB; a robot with a thousand observers about 100 KB).
@@ -88,12 +94,12 @@ def _byte_mark(data: bytes, offset: int) -> Mark:
     return Mark(data.count(b"\n", 0, offset) + 1, col)
 
 
-class _Loader(yaml.SafeLoader):
-    """The safe loader whose composer counts nesting and aliases as it goes:
-    past a bound it stops at once, before the rest of the file is parsed."""
+class _Bounded:
+    """A composer that counts nesting and aliases as it goes: past a bound
+    it stops at once, before the rest of the file is parsed."""
 
     def __init__(self, text: str) -> None:
-        super().__init__(text)
+        super().__init__(text)  # type: ignore[call-arg]
         self.depth = 0
         self.aliases = 0
 
@@ -114,6 +120,46 @@ class _Loader(yaml.SafeLoader):
             finally:
                 self.depth -= 1
         return super().compose_node(parent, index)
+
+
+class _Loader(_Bounded, yaml.SafeLoader):
+    """PyYAML's own parser: the reference, and the one whose messages a
+    broken file gets."""
+
+
+if CParser is not None:
+    class _FastLoader(_Bounded, CParser, yaml.composer.Composer, yaml.resolver.Resolver):
+        """libyaml's parser (the same events, ten times as fast) under the
+        same Python composer, so the same bounds and nodes."""
+
+        def __init__(self, text: str) -> None:
+            CParser.__init__(self, text)
+            yaml.composer.Composer.__init__(self)
+            yaml.resolver.Resolver.__init__(self)
+            self.depth = 0
+            self.aliases = 0
+
+        get_single_node = yaml.composer.Composer.get_single_node
+        compose_document = yaml.composer.Composer.compose_document
+
+
+def compose(text: str, fast: bool = True) -> yaml.Node | None:
+    """The document's node graph, bounded. With libyaml (``fast``) where it
+    is installed; a file it refuses is parsed again by PyYAML, whose error
+    (and verdict) counts."""
+    if fast and CParser is not None:
+        loader: Any = _FastLoader(text)
+        try:
+            return loader.get_single_node()
+        except yaml.YAMLError:
+            pass
+        finally:
+            loader.dispose()
+    loader = _Loader(text)
+    try:
+        return loader.get_single_node()
+    finally:
+        loader.dispose()
 
 
 def _measure(root: yaml.Node) -> None:
@@ -207,16 +253,11 @@ def _build(constructor: _Constructor, node: yaml.Node) -> Any:
 def load(text: str, name: str) -> tuple[Any, Mark]:
     """Parse one YAML document. Raises ``yaml.YAMLError`` (with its own
     marks) on a syntax error and :class:`LoadProblem` past a bound."""
-    loader = _Loader(text)
-    try:
-        node = loader.get_single_node()
-        if node is None:
-            return None, Mark(1, 1)
-        _measure(node)
-        constructor = _Constructor()
-        return _build(constructor, node), Mark.of(node)
-    finally:
-        loader.dispose()
+    node = compose(text)
+    if node is None:
+        return None, Mark(1, 1)
+    _measure(node)
+    return _build(_Constructor(), node), Mark.of(node)
 
 
 def items(mapping: LMap) -> Iterator[tuple[Any, Any, Mark, Mark]]:
