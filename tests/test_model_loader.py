@@ -502,3 +502,11 @@ def test_the_first_definition_in_the_file_stands_and_references_to_a_dropped_one
         "m.yaml:9:6: connections.g: expected a mapping, got 5",
         "m.yaml:14:36: observers.r.event: expected one of the known event connections (f), got 'nope'",
     ]
+
+
+def test_a_long_list_of_known_names_is_cut():
+    got = problems("services:\n" + "".join(f"  s{i:02}: {{run: [a]}}\n" for i in range(25))
+                   + "observers:\n  o: {type: alive, service: nope}\n")
+    assert got == ["m.yaml:28:29: observers.o.service: expected one of the known services or brokers "
+                   "(s00, s01, s02, s03, s04, s05, s06, s07, s08, s09, s10, s11, s12, s13, s14, s15, "
+                   "s16, s17, s18, s19, ... (5 more)), got 'nope'"]

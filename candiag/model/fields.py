@@ -66,8 +66,14 @@ class Problems:
         return bool(self._items)
 
 
+#: Names listed in a message about an unknown one, at most.
+KNOWN_LISTED = 20
+
+
 def known(names: Iterable[str]) -> str:
     names = sorted(names)
+    if len(names) > KNOWN_LISTED:
+        return ", ".join(names[:KNOWN_LISTED]) + f", ... ({len(names) - KNOWN_LISTED} more)"
     return ", ".join(names) if names else "none are defined"
 
 

@@ -136,6 +136,7 @@ class _Builder:
         # a reference to one is no second problem
         self.dropped: dict[str, set[Kind]] = {}
         self.dropped_connections: set[str] = set()
+        self._known_lists: dict[tuple, str] = {}
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -399,19 +400,30 @@ class _Builder:
         if self.dropped.get(ref, set()) & set(kinds):
             return comp is not None and comp.kind in kinds  # its definition's problem is reported
         if comp is None:
-            names = [c for c, v in self.components.items() if v.kind in kinds]
-            self.p.add(mark, path, f"one of the known {_plural(kinds)} ({known(names)})", ref)
+            self.p.add(mark, path, f"one of the known {_plural(kinds)} ({self._known(kinds)})", ref)
             return False
         if comp.kind not in kinds:
             self.p.add_text(mark, path, what, f"{comp.kind.value} {ref!r}")
             return False
         return True
 
+    def _known(self, kinds: tuple) -> str:
+        """The known components of these kinds or connections of these
+        types, listed once per model: asked only once the components (the
+        connections) are all read."""
+        if kinds not in self._known_lists:
+            if isinstance(kinds[0], ConnectionType):
+                names = [c for c, conn in self.connections.items() if conn.type in kinds]
+            else:
+                names = [c for c, comp in self.components.items() if comp.kind in kinds]
+            self._known_lists[kinds] = known(names)
+        return self._known_lists[kinds]
+
     def _expect_component(self, ref: str, mark: Mark, path: str) -> bool:
         if ref in self.components:
             return True
         if ref not in self.dropped:  # else its definition's problem is reported
-            self.p.add(mark, path, f"one of the known components ({known(self.components)})", ref)
+            self.p.add(mark, path, f"one of the known components ({self._known(tuple(Kind))})", ref)
         return False
 
     def _connections(self, mapping: LMap) -> dict[str, tuple[Any, Mark, str]]:
@@ -680,8 +692,7 @@ class _Builder:
             return False  # its definition's problem is reported
         what = " or ".join(t.value for t in types)
         if conn is None:
-            names = [c for c, v in self.connections.items() if v.type in types]
-            self.p.add(mark, path, f"one of the known {what} connections ({known(names)})", ref)
+            self.p.add(mark, path, f"one of the known {what} connections ({self._known(types)})", ref)
             return False
         if conn.type not in types:
             self.p.add_text(mark, path, f"a connection of type {what}", f"{conn.type.value} {ref!r}")
