@@ -215,3 +215,15 @@ def test_unexpected_error_exits_2_with_one_line(capsys, tmp_path):
     assert err.startswith("Traceback (most recent call last):")
     assert err.endswith(f"error: unexpected FileNotFoundError: [Errno 2] No such file or directory: "
                         f"'{target}' in candiag model\n")
+
+
+def test_times_on_the_command_line_are_finite_and_positive(capsys):
+    for argv in (["check", ROBOT, "--duration", "nan"], ["check", ROBOT, "--duration", "-1"],
+                 ["run", ROBOT, "--settle-ms", "inf"], ["demo", "--settle-ms", "0"]):
+        try:
+            main(argv)
+        except SystemExit as exc:
+            assert exc.code == 2, argv
+        else:  # pragma: no cover
+            raise AssertionError(f"no usage error for {argv}")
+        assert "expected a finite number > 0, got " in capsys.readouterr().err

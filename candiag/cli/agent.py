@@ -13,6 +13,7 @@ from ..agent.control import default_socket_path, query
 from ..errors import CandiagError
 from ..model import load_model
 from ..report import render_report
+from .args import positive
 from .model import print_warnings
 
 
@@ -29,7 +30,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--socket", default=None,
                      help=f"control socket for 'candiag status' (default: {default_socket_path()})")
     run.add_argument("--log-dir", default="candiag-logs", help="per-service output logs")
-    run.add_argument("--settle-ms", type=float, help="settle time (default: from the observers)")
+    run.add_argument("--settle-ms", type=positive, help="settle time (default: from the observers)")
     run.add_argument("--launch", action="store_true",
                      help="start the model's process services that are not running")
     run.add_argument("--stop-on-exit", action="store_true",
@@ -43,7 +44,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                     "(no agent, bad arguments).")
     status.add_argument("--socket", default=None, help="the agent's control socket")
     status.add_argument("--json", action="store_true", help="print the report object")
-    status.add_argument("--watch", nargs="?", type=float, const=1.0, metavar="S",
+    status.add_argument("--watch", nargs="?", type=positive, const=1.0, metavar="S",
                         help="refresh in place every S seconds (default 1)")
     status.set_defaults(func=_do_status)
 
@@ -53,7 +54,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                     "S seconds, then report. Nothing is changed. Exit 0 all healthy, 1 faults "
                     "present, 2 error.")
     check.add_argument("model", help="model file (YAML)")
-    check.add_argument("--duration", type=float, default=2.0, metavar="S", help="seconds (default 2)")
+    check.add_argument("--duration", type=positive, default=2.0, metavar="S", help="seconds (default 2)")
     check.add_argument("--json", action="store_true", help="print the report object")
     _set_option(check)
     check.set_defaults(func=_do_check)

@@ -14,6 +14,7 @@ from ..diagnosis import Kernel
 from ..model import load_model
 from ..repair import plan_repair
 from ..scenarios import scenarios_for
+from .args import positive
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "robot.yaml"
 
@@ -36,7 +37,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="only these faults (comma separated; 'none' for none)")
     parser.add_argument("--keep-running", action="store_true",
                         help="after the faults, keep the robot running for candiag inject")
-    parser.add_argument("--settle-ms", type=float, help="the agent's settle time")
+    parser.add_argument("--settle-ms", type=positive, help="the agent's settle time")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=_do_demo)
 

@@ -12,6 +12,7 @@ from ..errors import ObservationError
 from ..model import Model, load_model
 from ..repair import RepairPlan, plan_repair
 from ..simulate import FailureMode, observations as simulated
+from .args import integer
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,9 +31,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--simulate", type=_ids, default=[], metavar="COMP[:MODE][,...]",
                         help="derive the observations from failing components "
                              "(MODE crash, hang or silent; default crash)")
-    parser.add_argument("--limit", type=_at_least(0), default=20,
+    parser.add_argument("--limit", type=integer(0), default=20,
                         help="diagnoses to list (default 20)")
-    parser.add_argument("--all-minimal", type=_at_least(1), metavar="SIZE",
+    parser.add_argument("--all-minimal", type=integer(1), metavar="SIZE",
                         help="also list every subset-minimal diagnosis up to SIZE components")
     parser.add_argument("--json", action="store_true", help="print a JSON object")
     parser.set_defaults(func=_do_diagnose)
@@ -40,19 +41,6 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 def _ids(text: str) -> list[str]:
     return [part.strip() for part in text.split(",") if part.strip()]
-
-
-def _at_least(lo: int):
-    def convert(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {value}")
-        return value
-
-    return convert
 
 
 def gather_observations(model: Model, args: argparse.Namespace) -> dict[str, ObserverState]:
