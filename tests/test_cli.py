@@ -193,7 +193,7 @@ def test_hostile_model_files_exit_2_with_one_positioned_line(capsys, tmp_path):
     deep.write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
     latin = tmp_path / "latin.yaml"
     latin.write_bytes(b"# 20 \xb0C\nname: x\n")
-    for path, where in ((bomb, "6:5"), (deep, "1:35"), (latin, "1:6")):
+    for path, where in ((bomb, "5:5"), (deep, "1:35"), (latin, "1:6")):
         for command in (["model", "check"], ["diagnose"], ["model", "show", "--json"]):
             argv = [*command[:2], str(path), *command[2:]] if command[0] == "model" else [*command, str(path)]
             code, out, err = run(capsys, *argv)

@@ -260,8 +260,13 @@ def _bomb(levels: int) -> str:
 
 def test_alias_bomb_is_refused_before_it_expands():
     assert problems(_bomb(6)) == [
-        "m.yaml:6:5: document: expected at most 100000 values once aliases are expanded, got more"]
+        "m.yaml:5:5: document: expected at most 50000 values once aliases are expanded, got more"]
     assert all(": expected one of the keys" in line for line in problems(_bomb(2)))  # 81 values
+
+
+def test_too_many_values_stop_the_composer():
+    assert problems("a: [" + ", ".join(["1"] * 60_000) + "]\n") == [
+        "m.yaml:1:149996: document: expected at most 50000 values, got more"]  # the 50001st
 
 
 def test_too_many_aliases():

@@ -29,9 +29,10 @@ MAX_BYTES = 512 * 1024
 MAX_DEPTH = 32
 #: Alias uses (``*name``) in one file.
 MAX_ALIASES = 1_000
-#: Values (mappings, lists, scalars) the document holds once every alias is
-#: expanded (models/robot.yaml: about 900).
-MAX_VALUES = 100_000
+#: Values (mappings, lists, scalars) the document holds, counted as they are
+#: composed and again once every alias is expanded (models/robot.yaml: about
+#: 650; a model of 512 KB about 40,000). Composing takes about 8 us a value.
+MAX_VALUES = 50_000
 #: A number written with more characters than this is not read as a number
 #: (no check accepts it; converting it can take quadratic time).
 MAX_NUMBER_CHARS = 100
@@ -100,8 +101,7 @@ class _Bounded:
 
     def __init__(self, text: str) -> None:
         super().__init__(text)  # type: ignore[call-arg]
-        self.depth = 0
-        self.aliases = 0
+        self.depth = self.aliases = self.values = 0
 
     def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node:
         if self.check_event(yaml.AliasEvent):
@@ -110,6 +110,9 @@ class _Bounded:
                 raise LoadProblem(Mark.of(self.peek_event()), f"at most {MAX_ALIASES} aliases",
                                   "more")
             return super().compose_node(parent, index)
+        self.values += 1
+        if self.values > MAX_VALUES:
+            raise LoadProblem(Mark.of(self.peek_event()), f"at most {MAX_VALUES} values", "more")
         if self.check_event(yaml.MappingStartEvent, yaml.SequenceStartEvent):
             if self.depth >= MAX_DEPTH:
                 raise LoadProblem(Mark.of(self.peek_event()),
@@ -136,8 +139,7 @@ if CParser is not None:
             CParser.__init__(self, text)
             yaml.composer.Composer.__init__(self)
             yaml.resolver.Resolver.__init__(self)
-            self.depth = 0
-            self.aliases = 0
+            self.depth = self.aliases = self.values = 0
 
         get_single_node = yaml.composer.Composer.get_single_node
         compose_document = yaml.composer.Composer.compose_document
