@@ -12,11 +12,9 @@ import io
 import json
 import random
 import re
-import resource
 import signal
 import subprocess
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterator
@@ -33,7 +31,7 @@ CASES = 520
 #: a case that runs longer than this is a hang
 HANG_S = 5.0
 #: the child's peak RSS: the interpreter, candiag and python-can take about
-#: 60 MB; a billion-laughs model took 680 MB before loading was bounded
+#: 40 MB; a billion-laughs model took 680 MB before loading was bounded
 PEAK_MB = 150
 
 #: values put in place of a token: wrong types, bad numbers, YAML oddities

@@ -515,3 +515,9 @@ def test_a_long_list_of_known_names_is_cut():
     assert got == ["m.yaml:28:29: observers.o.service: expected one of the known services or brokers "
                    "(s00, s01, s02, s03, s04, s05, s06, s07, s08, s09, s10, s11, s12, s13, s14, s15, "
                    "s16, s17, s18, s19, ... (5 more)), got 'nope'"]
+
+
+def test_bus_channel_number_is_bounded():
+    assert problems("buses: {can0: {interface: pcan, channel: 99999999999}}\n") == [
+        "m.yaml:1:42: buses.can0.channel: expected a channel name or a number 0..1000000, got 99999999999"]
+    assert parse_model("buses: {can0: {interface: pcan, channel: 1}}\n").components["can0"].params["channel"] == 1

@@ -15,7 +15,7 @@ import yaml
 from ..errors import ModelError
 from . import canopen_ids
 from .fields import (
-    ARGV, ENV, FLAG, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
+    ENV, FLAG, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
 )
 from .frames import check_cob_ids
@@ -270,7 +270,7 @@ class _Builder:
         if kind is Kind.BUS:
             options = f.mapping("options")
             return {"interface": f.get("interface", TEXT, required=True),
-                    "channel": f.get("channel", Check("a channel name or number",
+                    "channel": f.get("channel", Check("a channel name or a number 0..1000000",
                                                       _channel), required=True),
                     "bitrate": f.get("bitrate", BITRATE,
                                      default=500_000),
@@ -703,7 +703,9 @@ class _Builder:
 def _channel(value: Any) -> str | int:
     if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
         raise ValueError
-    return value
+    if isinstance(value, int) and not 0 <= value <= MANY:
+        raise ValueError
+    return TEXT.convert(value) if isinstance(value, str) else value
 
 
 def _sdo_value(value: Any, size: int) -> bool:
