@@ -521,3 +521,11 @@ def test_bus_channel_number_is_bounded():
     assert problems("buses: {can0: {interface: pcan, channel: 99999999999}}\n") == [
         "m.yaml:1:42: buses.can0.channel: expected a channel name or a number 0..1000000, got 99999999999"]
     assert parse_model("buses: {can0: {interface: pcan, channel: 1}}\n").components["can0"].params["channel"] == 1
+
+
+def test_an_eds_path_too_long_for_the_os_is_a_problem_not_a_crash():
+    got = problems(f"""\
+        buses: {{can0: {{interface: virtual, channel: c}}}}
+        nodes: {{drive: {{node_id: 2, bus: can0, eds: {"d" * 5000}.eds}}}}
+        """)
+    assert len(got) == 1 and got[0].startswith("m.yaml:2:45: nodes.drive.eds: expected an EDS file (relative to .), got ")

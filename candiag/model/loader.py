@@ -284,7 +284,7 @@ class _Builder:
         heartbeat_ms = f.get("heartbeat_ms", integer(0, 65535, "a heartbeat period in ms"),
                              default=0)
         eds = f.get("eds", TEXT)
-        if eds is not None and not (self.base_dir / eds).is_file():
+        if eds is not None and not os.path.isfile(self.base_dir / eds):  # False on any OSError
             self.p.add(f.mark("eds"), f.sub("eds"), f"an EDS file (relative to {self.base_dir})", eds)
         return {"node_id": node_id, "bus": self._ref_later(f, "bus"),
                 "eds": str(self.base_dir / eds) if eds else None,
