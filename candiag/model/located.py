@@ -25,13 +25,14 @@ except ImportError:  # pragma: no cover - PyYAML without libyaml
 #: (models/robot.yaml is 7 KB; a robot with a thousand observers about 100 KB).
 MAX_BYTES = 512 * 1024
 #: Mappings and lists inside each other, the document's own level included
-#: (models/robot.yaml nests 7 deep).
+#: (models/robot.yaml nests 6 deep).
 MAX_DEPTH = 32
 #: Alias uses (``*name``) in one file.
 MAX_ALIASES = 1_000
 #: Values (mappings, lists, scalars) the document holds, counted as they are
-#: composed and again once every alias is expanded (models/robot.yaml: about
-#: 650; a model of 512 KB about 40,000). Composing takes about 8 us a value.
+#: composed and again once every alias is expanded (models/robot.yaml: 655;
+#: an observer takes about 14, so this is room for some 3,000 observers).
+#: Composing takes about 5 us a value: a refusal is quick.
 MAX_VALUES = 50_000
 #: A number written with more characters than this is not read as a number
 #: (no check accepts it; converting it can take quadratic time).
