@@ -382,12 +382,15 @@ def test_commands_with_nul_or_empty_items_are_refused():
         services:
           A: {run: ["a\\0b"], env: {X: "1\\0"}}
           B: {run: [b], cwd: "/tmp\\0x"}
+          C: {run: []}
         """)
     assert got == [
         "m.yaml:1:45: defaults.repair.safe_state[1]: expected a non-empty string without NUL bytes, got ''",
         "m.yaml:3:13: services.A.run[0]: expected a non-empty string without NUL bytes, got 'a\\x00b'",
         "m.yaml:3:27: services.A.env: expected a mapping of variable names to strings, got a mapping",
         "m.yaml:4:22: services.B.cwd: expected a string without NUL bytes, got '/tmp\\x00x'",
+        "m.yaml:5:12: services.C.run: expected a command as a list of strings (argv, no shell), not an "
+        "empty one, got a list",
     ]
 
 

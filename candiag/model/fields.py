@@ -162,7 +162,9 @@ FLAG = Check("true or false", _flag)
 
 
 def _argv(value: Any) -> tuple[str, ...]:
-    if not isinstance(value, list) or not value:
+    if value == []:
+        raise ValueError("a command as a list of strings (argv, no shell), not an empty one")
+    if not isinstance(value, list):
         raise ValueError
     if not all(isinstance(item, str) and item for item in value):
         raise ValueError
