@@ -3,6 +3,9 @@ at once with its position."""
 
 from __future__ import annotations
 
+import math
+import os
+import shutil
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -12,10 +15,11 @@ import yaml
 from ..errors import ModelError
 from . import canopen_ids
 from .fields import (
-    ARGV, ENV, FLAG, MATCH, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
+    ENV, FLAG, MATCH, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
 )
-from .located import LMap, Mark, load as load_located
+from .frames import check_cob_ids
+from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_located
 from .types import (
     CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
     Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
@@ -38,13 +42,18 @@ KIND_KEYS = {
     Kind.BUS: ("interface", "channel", "bitrate", "fd", "restart_ms", "options"),
     Kind.BROKER: ("host", "port", "run", "backend", "unit", "cwd", "env"),
 }
+#: The upper bounds of numbers that have no natural one: a day in ms or s,
+#: a million of a count.
+DAY_MS, DAY_S, MANY = 86_400_000, 86_400, 1_000_000
 PROB = number(0.0, 1.0, open_lo=True, open_hi=True, what="a probability")
-POS_MS = number(0.0, open_lo=True, what="a time in ms")
-DELAY = number(0.0, what="a time in s")
+POS_MS = number(0.0, open_lo=True, what="a time in ms", cap=DAY_MS)
+POS_S = number(0.0, open_lo=True, what="a time in s", cap=DAY_S)
+BITRATE = integer(1, 8_000_000, "a bitrate in bit/s")
+PORT = integer(1, 65535, "a port")
 
 # Observer type -> (target key, target is a connection?, allowed target
 # kinds or connection types, required params, optional params)
-_POS_INT = integer(1)
+_POS_INT = integer(1, cap=MANY)
 OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dict[str, Check]]] = {
     ObserverType.PERIODIC_EVENT: ("event", True, (ConnectionType.EVENT,), {"max_gap_ms": POS_MS},
                                   {"match": MATCH}),
@@ -64,11 +73,11 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
                              {"states": NAMES, "consumer_ms": POS_MS, "mandatory": FLAG}),
     ObserverType.EMCY: ("node", False, (Kind.CANOPEN_NODE,), {}, {}),
     ObserverType.BUS_STATE: ("bus", False, (Kind.BUS,), {},
-                             {"max_error_rate": number(0.0, what="error frames per second"),
+                             {"max_error_rate": number(0.0, what="error frames per second", cap=MANY),
                               "silent_ms": POS_MS}),
     ObserverType.ALIVE: ("service", False, (Kind.SERVICE, Kind.BROKER), {}, {}),
     ObserverType.PROGRESS: ("service", False, (Kind.SERVICE,), {"within_ms": POS_MS}, {}),
-    ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB")}, {}),
+    ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB", cap=MANY)}, {}),
 }
 
 
@@ -77,21 +86,38 @@ def load_model(path: str | Path) -> Model:
     every problem."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as file:  # read no more than the bound (a FIFO, /dev/zero)
+            data = file.read(MAX_BYTES + 1)
     except OSError as exc:
         raise ModelError([f"{path}: expected a readable model file, got {exc.strerror}"]) from exc
+    if len(data) > MAX_BYTES:
+        raise ModelError([f"{path}:1:1: document: expected a model file of at most {MAX_BYTES} "
+                          "bytes, got more"])
+    try:
+        text = decode(data)
+    except LoadProblem as exc:
+        raise ModelError([_document_problem(str(path), exc)]) from None
     return parse_model(text, str(path), base_dir=path.parent)
 
 
 def parse_model(text: str, source: str = "<model>", base_dir: Path | None = None) -> Model:
+    if len(text) > MAX_BYTES:
+        raise ModelError([f"{source}:1:1: document: expected a model of at most {MAX_BYTES} "
+                          f"characters, got {len(text)}"])
     try:
         document, mark = load_located(text, source)
+    except LoadProblem as exc:
+        raise ModelError([_document_problem(source, exc)]) from None
     except yaml.YAMLError as exc:
         problem_mark = getattr(exc, "problem_mark", None)
         where = f"{problem_mark.line + 1}:{problem_mark.column + 1}" if problem_mark else "1:1"
         problem = getattr(exc, "problem", None) or str(exc)
         raise ModelError([f"{source}:{where}: document: expected valid YAML, got {problem}"]) from None
     return _Builder(source, base_dir or Path(".")).build(document, mark)
+
+
+def _document_problem(source: str, exc: LoadProblem) -> str:
+    return f"{source}:{exc.mark.line}:{exc.mark.col}: document: expected {exc.expected}, got {exc.got}"
 
 
 class _Builder:
@@ -107,6 +133,12 @@ class _Builder:
         self.priors: dict[Kind, float] = dict(DEFAULT_PRIORS)
         self.repair_default = RepairSettings()
         self._pending_bus_refs: list[tuple[str, Mark, str]] = []
+        self.implicit: set[str] = set()  # connections the loader made (NODE.heartbeat)
+        # ids defined but left out for a problem of their own (reported once, there):
+        # a reference to one is no second problem
+        self.dropped: dict[str, set[Kind]] = {}
+        self.dropped_connections: set[str] = set()
+        self._known_lists: dict[tuple, str] = {}
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -119,13 +151,15 @@ class _Builder:
         defaults = top.mapping("defaults")
         if defaults is not None:
             self._defaults(defaults)
-        for section, kind in KIND_SECTION.items():
-            self._components(top, section, kind)
+        for section in root:  # in the file's order: the first definition of an id stands
+            if section in KIND_SECTION:
+                self._components(top, section, KIND_SECTION[section])
         self._implicit_connections()
         raw_connections = top.mapping("connections")
         pending_inputs = self._connections(raw_connections) if raw_connections else {}
         self._resolve_inputs(pending_inputs)
-        self._check_cob_ids()
+        check_cob_ids(self.p, self.components, self.connections, self.connection_marks,
+                      self.implicit)
         self._check_strong_cycles()
         observers = top.mapping("observers")
         if observers is not None:
@@ -139,6 +173,7 @@ class _Builder:
             observers=MappingProxyType(self.observers),
             settle_ms=settle_ms,
             source=self.source,
+            warnings=tuple(self.p.warnings()),
         )
 
     def _defaults(self, mapping: LMap) -> None:
@@ -158,21 +193,24 @@ class _Builder:
         if f.has("stop_delays_s"):
             raw = f.raw("stop_delays_s")
             if (isinstance(raw, list) and len(raw) == 2
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in raw)):
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= DAY_S
+                            for v in raw)):
                 delays = (float(raw[0]), float(raw[1]))
             else:
                 self.p.add(f.mark("stop_delays_s"), f.sub("stop_delays_s"),
-                           "two times in s (after SIGINT, after SIGTERM)", raw)
-        start_timeout = f.get("start_timeout_s", number(0.0, open_lo=True, what="a time in s"),
+                           f"two times in s, each 0..{DAY_S} (after SIGINT, after SIGTERM)", raw)
+        start_timeout = f.get("start_timeout_s", POS_S,
                               default=base.start_timeout_s)
         rate = base.rate_limit
         rate_map = f.mapping("rate_limit")
         if rate_map is not None:
             rf = Fields(self.p, rate_map, f.sub("rate_limit"), ("burst", "interval_s"))
             rate = RateLimit(rf.get("burst", _POS_INT, default=rate.burst),
-                             rf.get("interval_s", number(0.0, open_lo=True, what="a time in s"),
+                             rf.get("interval_s", POS_S,
                                     default=rate.interval_s))
-        safe = f.get("safe_state", ARGV, default=base.safe_state)
+        safe = f.argv("safe_state", default=base.safe_state)
+        if f.has("safe_state"):
+            self._check_program(f, "safe_state", safe, {})
         return RepairSettings(delays, start_timeout, rate, safe)
 
     def _duplicates(self, mapping: LMap, section: str, expected: str) -> None:
@@ -194,12 +232,14 @@ class _Builder:
             if cid in self.components:
                 self.p.add_text(key_mark, path, "a component id used once",
                            f"{cid!r}, already defined at line {self.component_marks[cid].line}")
+                self.dropped.setdefault(cid, set()).add(kind)
                 continue
             if body is None:
                 body = LMap()
                 body.mark, body.key_marks, body.value_marks, body.duplicate_keys = value_mark, {}, {}, []
             body = as_map(self.p, body, value_mark, path)
             if body is None:
+                self.dropped.setdefault(cid, set()).add(kind)
                 continue
             f = Fields(self.p, body, path, COMMON_KEYS + KIND_KEYS[kind])
             prior = f.get("prior", PROB, default=self.priors[kind])
@@ -215,44 +255,30 @@ class _Builder:
             self.component_marks[cid] = key_mark
 
     def _params(self, kind: Kind, f: Fields) -> dict[str, Any]:
+        if kind in (Kind.SERVICE, Kind.BROKER):
+            env = f.get("env", ENV, default={})
+            run = f.argv("run")
+            cwd = f.get("cwd", TEXT)
+            self._check_program(f, "run", run, env, cwd)
+            common = {"run": run, "backend": self._backend(f, run), "unit": f.get("unit", TEXT),
+                      "cwd": cwd, "env": MappingProxyType(env)}
         if kind is Kind.SERVICE:
-            run = f.get("run", ARGV)
-            backend_default = Backend.PROCESS.value if run else (
-                Backend.SYSTEMD.value if f.has("unit") else Backend.OBSERVE.value)
-            backend = f.get("backend", choice([b.value for b in Backend]), default=backend_default)
-            if backend == Backend.PROCESS.value and run is None and not f.has("run"):
-                self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
-                           "for backend process", MISSING)
-            if backend == Backend.SYSTEMD.value and not f.has("unit"):
-                self.p.add(f.m.mark, f.sub("unit"), "a systemd unit name for backend systemd", MISSING)
-            return {"run": run, "backend": backend, "cwd": f.get("cwd", TEXT),
-                    "env": MappingProxyType(f.get("env", ENV, default={})),
-                    "unit": f.get("unit", TEXT), "pid_file": f.get("pid_file", TEXT),
+            return {**common, "pid_file": f.get("pid_file", TEXT),
                     "match": f.get("match", TEXT), "ready_event": f.get("ready_event", TEXT),
                     "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep")}
         if kind is Kind.BROKER:
-            run = f.get("run", ARGV)
-            backend = f.get("backend", choice([b.value for b in Backend]),
-                            default=Backend.PROCESS.value if run else Backend.OBSERVE.value)
-            if backend == Backend.PROCESS.value and run is None and not f.has("run"):
-                self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
-                           "for backend process", MISSING)
             return {"host": f.get("host", TEXT, default="127.0.0.1"),
-                    "port": f.get("port", integer(1, 65535, "a port"), default=1883),
-                    "run": run,
-                    "backend": backend,
-                    "unit": f.get("unit", TEXT), "cwd": f.get("cwd", TEXT),
-                    "env": MappingProxyType(f.get("env", ENV, default={}))}
+                    "port": f.get("port", PORT, default=1883), **common}
         if kind is Kind.BUS:
             options = f.mapping("options")
             return {"interface": f.get("interface", TEXT, required=True),
-                    "channel": f.get("channel", Check("a channel name or number",
+                    "channel": f.get("channel", Check("a channel name or a number 0..1000000",
                                                       _channel), required=True),
-                    "bitrate": f.get("bitrate", integer(1, 8_000_000, "a bitrate in bit/s"),
+                    "bitrate": f.get("bitrate", BITRATE,
                                      default=500_000),
                     "fd": f.get("fd", FLAG, default=False),
-                    "restart_ms": f.get("restart_ms", integer(0, None, "a time in ms")),
-                    "options": MappingProxyType(dict(options or {}))}
+                    "restart_ms": f.get("restart_ms", integer(0, None, "a time in ms", cap=DAY_MS)),
+                    "options": MappingProxyType(self._options(options, f.sub("options")))}
         if kind is Kind.CAN_NODE:
             return {"bus": self._ref_later(f, "bus")}
         # CANopen node
@@ -260,7 +286,7 @@ class _Builder:
         heartbeat_ms = f.get("heartbeat_ms", integer(0, 65535, "a heartbeat period in ms"),
                              default=0)
         eds = f.get("eds", TEXT)
-        if eds is not None and not (self.base_dir / eds).is_file():
+        if eds is not None and not os.path.isfile(self.base_dir / eds):  # False on any OSError
             self.p.add(f.mark("eds"), f.sub("eds"), f"an EDS file (relative to {self.base_dir})", eds)
         return {"node_id": node_id, "bus": self._ref_later(f, "bus"),
                 "eds": str(self.base_dir / eds) if eds else None,
@@ -269,6 +295,50 @@ class _Builder:
                 "sdo": tuple(self._sdo_list(f)),
                 "emulate": f.get("emulate", FLAG, default=False),
                 "boot_timeout_ms": f.get("boot_timeout_ms", POS_MS, default=2000.0)}
+
+    def _options(self, options: LMap | None, path: str) -> dict[str, Any]:
+        out = {}
+        for key, value, key_mark, value_mark in _items(options or LMap()):
+            if not isinstance(key, str) or not key:
+                self.p.add(key_mark, path, "python-can keyword arguments (names)", key)
+            elif not _scalar_option(value):
+                self.p.add(value_mark, f"{path}.{key}", "a string, a finite number, true or false",
+                           value)
+            else:
+                out[key] = value
+        return out
+
+    def _backend(self, f: Fields, run: tuple[str, ...] | None) -> str:
+        """A service's or a broker's: ``process`` if it has ``run``,
+        ``systemd`` if it has ``unit``, else ``observe``."""
+        default = Backend.PROCESS.value if run else (
+            Backend.SYSTEMD.value if f.has("unit") else Backend.OBSERVE.value)
+        backend = f.get("backend", choice([b.value for b in Backend]), default=default)
+        if backend == Backend.PROCESS.value and run is None and not f.has("run"):
+            self.p.add(f.m.mark, f.sub("run"), "a command as a list of strings (argv, no shell) "
+                       "for backend process", MISSING)
+        if backend == Backend.SYSTEMD.value and not f.has("unit"):
+            self.p.add(f.m.mark, f.sub("unit"), "a systemd unit name for backend systemd", MISSING)
+        return backend
+
+    def _check_program(self, f: Fields, key: str, argv: tuple[str, ...] | None,
+                       env: dict[str, str], cwd: str | None = None) -> None:
+        """Warns of a program the agent will not find when it runs the
+        command: neither absolute (or relative to the service's ``cwd``) nor
+        on PATH (the service's own, if its env sets one, else candiag's)."""
+        if not argv:
+            return
+        program = argv[0]
+        if "/" in program:
+            path = os.path.join(cwd or "", program)  # an absolute program stays itself
+            found = (os.path.isabs(program) or cwd is not None) and os.path.isfile(path) \
+                and os.access(path, os.X_OK)
+        else:
+            found = shutil.which(program, path=env.get("PATH", os.environ.get("PATH", os.defpath))) \
+                is not None
+        if not found:
+            mark = list_marks(f.raw(key), f.mark(key))[0]
+            self.p.warn(mark, f"{f.sub(key)}[0]", "an executable program, absolute or on PATH", program)
 
     def _ref_later(self, f: Fields, key: str) -> str | None:
         value = f.get(key, TEXT, required=True)
@@ -293,11 +363,12 @@ class _Builder:
             index = sf.get("index", integer(0x1000, 0xFFFF, "an object index"), required=True)
             sub = sf.get("subindex", integer(0, 255, "a subindex"), default=0)
             value = sf.raw("value")
-            if value is MISSING or isinstance(value, (dict, list, bool)) or value is None:
-                self.p.add(sf.mark("value") if value is not MISSING else item.mark, f"{path}.value",
-                           "an integer, number or string", value)
-                continue
             size = sf.get("size", choice_int((1, 2, 4, 8)))
+            if not _sdo_value(value, size or 8):
+                self.p.add(sf.mark("value") if value is not MISSING else item.mark, f"{path}.value",
+                           f"an integer that fits in {size or 8} bytes, a finite number or a string",
+                           value)
+                continue
             if index is not None:
                 writes.append(SdoWrite(index, sub, value, size))
         return writes
@@ -324,17 +395,38 @@ class _Builder:
                 hb, ConnectionType.FRAME, cid, (), False, (), via=bus,
                 cob_id=canopen_ids.hb_cob_id(node_id))
             self.connection_marks[hb] = self.component_marks[cid]
+            self.implicit.add(hb)
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)
+        if self.dropped.get(ref, set()) & set(kinds):
+            return comp is not None and comp.kind in kinds  # its definition's problem is reported
         if comp is None:
-            names = [c for c, v in self.components.items() if v.kind in kinds]
-            self.p.add(mark, path, f"one of the known {_plural(kinds)} ({known(names)})", ref)
+            self.p.add(mark, path, f"one of the known {_plural(kinds)} ({self._known(kinds)})", ref)
             return False
         if comp.kind not in kinds:
             self.p.add_text(mark, path, what, f"{comp.kind.value} {ref!r}")
             return False
         return True
+
+    def _known(self, kinds: tuple) -> str:
+        """The known components of these kinds or connections of these
+        types, listed once per model: asked only once the components (the
+        connections) are all read."""
+        if kinds not in self._known_lists:
+            if isinstance(kinds[0], ConnectionType):
+                names = [c for c, conn in self.connections.items() if conn.type in kinds]
+            else:
+                names = [c for c, comp in self.components.items() if comp.kind in kinds]
+            self._known_lists[kinds] = known(names)
+        return self._known_lists[kinds]
+
+    def _expect_component(self, ref: str, mark: Mark, path: str) -> bool:
+        if ref in self.components:
+            return True
+        if ref not in self.dropped:  # else its definition's problem is reported
+            self.p.add(mark, path, f"one of the known components ({self._known(tuple(Kind))})", ref)
+        return False
 
     def _connections(self, mapping: LMap) -> dict[str, tuple[Any, Mark, str]]:
         pending: dict[str, tuple[Any, Mark, str]] = {}
@@ -351,6 +443,7 @@ class _Builder:
                 continue
             body = as_map(self.p, body, value_mark, path)
             if body is None:
+                self.dropped_connections.add(cid)
                 continue
             f = Fields(self.p, body, path, ("type", "from", "to", "via", "bus", "topic", "cob_id",
                                             "mask", "extended", "inputs", "strong", "description"))
@@ -358,17 +451,13 @@ class _Builder:
             producer = f.get("from", TEXT, required=True)
             consumers = f.get("to", NAMES, default=())
             ok = ctype_raw is not None and producer is not None
-            if producer is not None and producer not in self.components:
-                self.p.add(f.mark("from"), f.sub("from"),
-                           f"one of the known components ({known(self.components)})", producer)
-                ok = False
+            if producer is not None:
+                ok = self._expect_component(producer, f.mark("from"), f.sub("from")) and ok
             to_marks = list_marks(f.raw("to"), f.mark("to")) or [f.mark("to")] * len(consumers)
             for consumer, mark in zip(consumers, to_marks):
-                if consumer not in self.components:
-                    self.p.add(mark, f.sub("to"),
-                               f"one of the known components ({known(self.components)})", consumer)
-                    ok = False
+                ok = self._expect_component(consumer, mark, f.sub("to")) and ok
             if not ok:
+                self.dropped_connections.add(cid)
                 continue
             ctype = ConnectionType(ctype_raw)
             strong = f.get("strong", FLAG, default=ctype.strong_by_default)
@@ -461,7 +550,7 @@ class _Builder:
                     continue
                 marks = list_marks(raw, mark) or [mark] * len(names)
                 for name, item_mark in zip(names, marks):
-                    if name not in own:
+                    if name not in own and name not in self.dropped_connections:
                         self.p.add(item_mark, path, f"a connection that {conn.producer} consumes "
                                    f"({known(own)})", name)
                 inputs = tuple(n for n in names if n in own)
@@ -471,31 +560,6 @@ class _Builder:
             else:
                 inputs = tuple(own)
             self.connections[cid] = _replace_inputs(conn, inputs)
-
-    def _check_cob_ids(self) -> None:
-        by_bus: dict[str, dict[str, int]] = {}
-        for comp in self.components.values():
-            if comp.kind is Kind.CANOPEN_NODE and comp.params["node_id"] is not None:
-                by_bus.setdefault(comp.params["bus"], {})[comp.id] = comp.params["node_id"]
-        for conn in self.connections.values():
-            if conn.cob_id is None or conn.extended or conn.id.endswith(".heartbeat"):
-                continue
-            owner = canopen_ids.owner(conn.cob_id, by_bus.get(conn.via, {}))
-            mark = self.connection_marks[conn.id]
-            path = f"connections.{conn.id}.cob_id"
-            if conn.cob_id == canopen_ids.NMT and self.components[conn.producer].kind is Kind.CANOPEN_NODE:
-                self.p.add_text(mark, path, "NMT commands (0x000) from a master, not a node",
-                                f"0x000 from {conn.producer}")
-            if owner is None:
-                continue
-            node, obj, transmitted = owner
-            node_id = by_bus[conn.via][node]
-            if transmitted and conn.producer != node:
-                self.p.add_text(mark, path, f"a frame produced by {node} (0x{conn.cob_id:03X} is the "
-                                f"{obj.upper()} of node_id {node_id})", f"one from {conn.producer}")
-            elif not transmitted and conn.producer == node:
-                self.p.add_text(mark, path, f"a COB-ID that {node} transmits (0x{conn.cob_id:03X} is "
-                                f"its own {obj.upper()})", f"0x{conn.cob_id:03X} from {node}")
 
     def _check_strong_cycles(self) -> None:
         deps: dict[str, set[str]] = {}
@@ -626,10 +690,11 @@ class _Builder:
 
     def _expect_connection(self, ref: str, mark: Mark, path: str, types: tuple) -> bool:
         conn = self.connections.get(ref)
-        names = [c for c, v in self.connections.items() if v.type in types]
+        if conn is None and ref in self.dropped_connections:
+            return False  # its definition's problem is reported
         what = " or ".join(t.value for t in types)
         if conn is None:
-            self.p.add(mark, path, f"one of the known {what} connections ({known(names)})", ref)
+            self.p.add(mark, path, f"one of the known {what} connections ({self._known(types)})", ref)
             return False
         if conn.type not in types:
             self.p.add_text(mark, path, f"a connection of type {what}", f"{conn.type.value} {ref!r}")
@@ -640,7 +705,24 @@ class _Builder:
 def _channel(value: Any) -> str | int:
     if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
         raise ValueError
-    return value
+    if isinstance(value, int) and not 0 <= value <= MANY:
+        raise ValueError
+    return TEXT.convert(value) if isinstance(value, str) else value
+
+
+def _sdo_value(value: Any, size: int) -> bool:
+    if isinstance(value, str):
+        return True
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return (isinstance(value, int) and not isinstance(value, bool)
+            and -(1 << (8 * size - 1)) <= value < 1 << (8 * size))
+
+
+def _scalar_option(value: Any) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return isinstance(value, (str, int))  # bool is an int
 
 
 def choice_int(values: tuple[int, ...]) -> Check:
