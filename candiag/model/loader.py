@@ -13,7 +13,7 @@ from typing import Any
 import yaml
 
 from ..errors import ModelError
-from . import canopen_ids
+from . import canopen_ids, eds as device_files
 from .fields import (
     ENV, FLAG, MATCH, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
@@ -23,7 +23,7 @@ from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_lo
 from .types import (
     CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
     Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
-    ObserverType, RateLimit, RepairSettings, SdoWrite,
+    ObserverType, PdoParameters, RateLimit, RepairSettings, SdoWrite,
 )
 
 SECTIONS = ("name", "settle_ms", "defaults", "buses", "brokers", "services",
@@ -45,6 +45,10 @@ KIND_KEYS = {
 #: The upper bounds of numbers that have no natural one: a day in ms or s,
 #: a million of a count.
 DAY_MS, DAY_S, MANY = 86_400_000, 86_400, 1_000_000
+#: A periodic frame's longest gap, in periods of its device's timer (an
+#: EDS's event timer, a DBC's GenMsgCycleTime) where the model gives none:
+#: as the heartbeat consumer time's default, three producer times.
+CYCLE_TOLERANCE = 3.0
 PROB = number(0.0, 1.0, open_lo=True, open_hi=True, what="a probability")
 POS_MS = number(0.0, open_lo=True, what="a time in ms", cap=DAY_MS)
 POS_S = number(0.0, open_lo=True, what="a time in s", cap=DAY_S)
@@ -64,8 +68,9 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
                                  {"client": TEXT, "max_gap_ms": POS_MS},
                                  {"answer_within_ms": POS_MS}),
     ObserverType.THREADS: ("service", False, (Kind.SERVICE,), {"min": _POS_INT}, {}),
-    ObserverType.PERIODIC_FRAME: ("frame", True, (ConnectionType.FRAME,), {"max_gap_ms": POS_MS},
-                                  {"min_gap_ms": POS_MS, "dlc": integer(0, 64, "a DLC")}),
+    ObserverType.PERIODIC_FRAME: ("frame", True, (ConnectionType.FRAME,), {},  # max_gap_ms: see _pdo_timing
+                                  {"max_gap_ms": POS_MS, "min_gap_ms": POS_MS,
+                                   "dlc": integer(0, 64, "a DLC")}),
     ObserverType.CONDITIONAL_FRAME: ("frame", True, (ConnectionType.FRAME,),
                                      {"after": TEXT, "within_ms": POS_MS},
                                      {"pair": choice(["none", "node", "sdo"]), "stale_ms": POS_MS}),
@@ -139,6 +144,8 @@ class _Builder:
         self.dropped: dict[str, set[Kind]] = {}
         self.dropped_connections: set[str] = set()
         self._known_lists: dict[tuple, str] = {}
+        #: frame connections whose CAN id is a PDO of a node's device file: (node, pdoN, its parameters)
+        self.pdo_of: dict[str, tuple[str, str, PdoParameters]] = {}
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -286,15 +293,34 @@ class _Builder:
         heartbeat_ms = f.get("heartbeat_ms", integer(0, 65535, "a heartbeat period in ms"),
                              default=0)
         eds = f.get("eds", TEXT)
-        if eds is not None and not os.path.isfile(self.base_dir / eds):  # False on any OSError
-            self.p.add(f.mark("eds"), f.sub("eds"), f"an EDS file (relative to {self.base_dir})", eds)
+        sdo = tuple(self._sdo_list(f))
         return {"node_id": node_id, "bus": self._ref_later(f, "bus"),
                 "eds": str(self.base_dir / eds) if eds else None,
+                "pdos": MappingProxyType(self._device_file(f, eds, node_id, sdo)),
                 "heartbeat_ms": heartbeat_ms,
                 "reset": f.get("reset", choice(["node", "communication"]), default="node"),
-                "sdo": tuple(self._sdo_list(f)),
+                "sdo": sdo,
                 "emulate": f.get("emulate", FLAG, default=False),
                 "boot_timeout_ms": f.get("boot_timeout_ms", POS_MS, default=2000.0)}
+
+    def _device_file(self, f: Fields, eds: str | None, node_id: int | None,
+                     sdo: tuple[SdoWrite, ...]) -> dict[str, PdoParameters]:
+        """The node's PDOs from its EDS or DCF (loaded here, so that
+        ``model check`` finds a broken one), the model's SDO writes to them
+        on top; a file that does not load is a problem at ``eds``."""
+        if eds is None:
+            return device_files.with_writes({}, sdo)
+        if not os.path.isfile(self.base_dir / eds):  # False on any OSError
+            self.p.add(f.mark("eds"), f.sub("eds"), f"an EDS file (relative to {self.base_dir})", eds)
+            return {}
+        try:
+            pdos = device_files.read_pdos(str(self.base_dir / eds), node_id or 1)
+        except device_files.DeviceFileProblem as exc:
+            where = f"{eds}:{exc.line}" if exc.line is not None else eds
+            self.p.add_text(f.mark("eds"), f.sub("eds"), "an EDS or DCF file that canopen imports",
+                            f"{where}: {exc.reason}")
+            return {}
+        return device_files.with_writes(pdos, sdo)
 
     def _options(self, options: LMap | None, path: str) -> dict[str, Any]:
         out = {}
@@ -466,6 +492,9 @@ class _Builder:
             if ctype is ConnectionType.FRAME:
                 extended = f.get("extended", FLAG, default=False)
                 cob_id = self._cob_id(f, producer, extended)
+                pdo = self._pdo(cid, f, producer) if cob_id is not None else None
+                if pdo is not None:
+                    cob_id, extended = pdo.cob_id, pdo.extended
                 mask = f.get("mask", integer(0, 0x1FFFFFFF, "a CAN id mask"))
             else:
                 for key in ("cob_id", "mask", "extended"):
@@ -533,6 +562,25 @@ class _Builder:
                             f"0x{raw:X}" if isinstance(raw, int) and not isinstance(raw, bool) else describe(raw))
             return None
         return raw
+
+    def _pdo(self, cid: str, f: Fields, producer: str) -> PdoParameters | None:
+        """The PDO that ``cob_id: [node.]tpdoN`` (or rpdoN) names, where the
+        node's EDS, DCF or SDO writes describe it (else the predefined
+        connection set's id stands); one not valid is a warning."""
+        raw = f.raw("cob_id")
+        if not isinstance(raw, str):
+            return None
+        node, _, obj = raw.rpartition(".")
+        node = node or producer
+        pdo = self.components[node].params["pdos"].get(obj)
+        if pdo is None:
+            return None
+        if not pdo.valid:
+            self.p.warn(f.mark("cob_id"), f.sub("cob_id"),
+                        f"a valid PDO (bit 31 of 0x{device_files.PDO_RECORDS[obj]:04X} sub 1 is set "
+                        f"in the EDS of {node}, and no sdo write of the model clears it)", raw)
+        self.pdo_of[cid] = (node, obj, pdo)
+        return pdo
 
     def _resolve_inputs(self, pending: dict[str, tuple[Any, Mark, str]]) -> None:
         consumed: dict[str, list[str]] = {}
@@ -651,6 +699,7 @@ class _Builder:
                     return None
                 extra = (client,)
             if otype is ObserverType.PERIODIC_FRAME:
+                self._pdo_timing(f, target, params)
                 lo, hi = params.get("min_gap_ms"), params.get("max_gap_ms")
                 if lo is not None and hi is not None and lo >= hi:
                     self.p.add(f.mark("min_gap_ms"), f.sub("min_gap_ms"),
@@ -661,6 +710,26 @@ class _Builder:
         if otype is ObserverType.HEARTBEAT:
             return self._heartbeat(oid, f, target, params)
         return Observer(oid, otype, component=target, params=MappingProxyType(params))
+
+    def _pdo_timing(self, f: Fields, frame: str, params: dict[str, Any]) -> None:
+        """A periodic frame observer's ``max_gap_ms`` (required) and
+        ``min_gap_ms`` where the model gives none: from the event timer and
+        the inhibit time of an event-driven TPDO in the node's device file."""
+        if f.has("max_gap_ms"):
+            return
+        node, obj, pdo = self.pdo_of.get(frame, (None, None, None))
+        if pdo is None:
+            self.p.add(f.m.mark, f.sub("max_gap_ms"), POS_MS.expected, MISSING)
+            return
+        if not pdo.event_driven or not pdo.event_ms:
+            self.p.add_text(f.m.mark, f.sub("max_gap_ms"), POS_MS.expected,
+                            f"nothing, and {obj} of {node} has no event timer to derive it from "
+                            f"(transmission type {pdo.transmission_type}, event timer "
+                            f"{pdo.event_ms or 0} ms)")
+            return
+        params["max_gap_ms"] = CYCLE_TOLERANCE * pdo.event_ms
+        if not f.has("min_gap_ms") and pdo.inhibit_ms:
+            params["min_gap_ms"] = pdo.inhibit_ms / 2
 
     def _heartbeat(self, oid: str, f: Fields, node: str, params: dict[str, Any]) -> Observer | None:
         producer_ms = self.components[node].params["heartbeat_ms"]
@@ -678,7 +747,7 @@ class _Builder:
             return None
         consumer_ms = params.get("consumer_ms")
         if consumer_ms is None:
-            consumer_ms = 3.0 * producer_ms
+            consumer_ms = CYCLE_TOLERANCE * producer_ms
         elif consumer_ms <= producer_ms:
             self.p.add(f.mark("consumer_ms"), f.sub("consumer_ms"),
                        f"a consumer time above the producer time ({producer_ms} ms of {node})",

@@ -170,6 +170,27 @@ class SdoWrite:
 
 
 @dataclass(frozen=True)
+class PdoParameters:
+    """A PDO's communication parameters (CiA 301: 0x1400+n-1 for an RPDO,
+    0x1800+n-1 for a TPDO), as the node's EDS or DCF gives them, with the
+    model's own SDO writes to them on top. ``valid`` is bit 31 of the COB-ID
+    entry clear; ``inhibit_ms`` (sub 3, 100 us units) and ``event_ms``
+    (sub 5) are a TPDO's, None where the file has no such entry."""
+
+    cob_id: int
+    extended: bool
+    valid: bool
+    transmission_type: int | None = None
+    inhibit_ms: float | None = None
+    event_ms: int | None = None
+
+    @property
+    def event_driven(self) -> bool:
+        """Sent on an event or its timer (types 254, 255), not on SYNC."""
+        return self.transmission_type in (254, 255)
+
+
+@dataclass(frozen=True)
 class Component:
     """A thing that can be abnormal. Kind-specific settings live in
     ``params`` (read-only), e.g. ``run``/``backend`` for a service,
