@@ -13,14 +13,15 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator
 
 from .diagnosis import Kernel
-from .model.types import Model, ObserverState, ObserverType
+from .model.types import SIGNAL_OBSERVERS, Model, ObserverState, ObserverType
 from .monitor import Monitor
 from .observers import build_observer
 from .observers.frames import routers_for
 
 #: observer types fed from frames
 BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
-                       ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE})
+                       ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE,
+                       *SIGNAL_OBSERVERS})
 TICK_S = 0.01
 
 

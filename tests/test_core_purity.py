@@ -1,7 +1,7 @@
 """The core imports only the standard library and candiag itself (PyYAML
-only in the loader, which reads files, and canopen's EDS importer only in
-model/eds.py, which reads the device files a model names): no bus, process
-or network code."""
+only in the loader, which reads files; canopen's EDS importer only in
+model/eds.py and cantools only in model/dbc.py, which read the device files
+a model names): no bus, process or network code."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ CORE = [*sorted((ROOT / "diagnosis").glob("*.py")), *sorted((ROOT / "repair").gl
         *sorted((ROOT / "observers").glob("*.py")), *sorted((ROOT / "model").glob("*.py")),
         ROOT / "simulate.py", ROOT / "scenarios.py", ROOT / "errors.py", ROOT / "monitor.py",
         ROOT / "report.py", ROOT / "agent" / "core.py"]
-ALLOWED_THIRD_PARTY = {"located.py": {"yaml"}, "loader.py": {"yaml"}, "eds.py": {"canopen"}}
+ALLOWED_THIRD_PARTY = {"located.py": {"yaml"}, "loader.py": {"yaml"}, "eds.py": {"canopen"},
+                       "dbc.py": {"cantools"}}
 
 
 def imported_roots(path: Path) -> set[str]:

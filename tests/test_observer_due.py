@@ -16,12 +16,15 @@ from pathlib import Path
 import pytest
 
 from candiag.model.loader import load_model
-from candiag.observers import (Alive, BusState, Calls, Conditional, Emcy, Heartbeat, Periodic,
-                               ProcessSample, build_observers)
+from candiag.observers import (Alive, BusState, Calls, Conditional, Emcy, Heartbeat,
+                               MessageCounter, Periodic, ProcessSample, SignalChange, SignalRange,
+                               build_observers)
 from candiag.observers.busstate import decode_error_frame
 from candiag.observers.process import Progress, Threads
 
 ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
+#: abs.dbc with an observer of each signal type
+DBC = Path(__file__).resolve().parent / "models" / "dbc.yaml"
 
 HEARTBEAT_CODES = (0x05, 0x05, 0x05, 0x05, 0x7F, 0x04, 0x00)
 ERROR_IDS = (0x004, 0x040, 0x100, 0x008, 0x080)
@@ -68,6 +71,19 @@ def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
                 logic.error_frame(now, decode_error_frame(can_id, data))
             elif r < 0.65:
                 logic.interface_down(now, rng.random() < 0.5)
+        elif isinstance(logic, (SignalRange, SignalChange)):
+            if r < 0.4:  # a value that often stays, sometimes leaves the range; a short frame
+                raw = rng.choice((0, 640, 640, 640, 3200, 5000))
+                logic.feed(now, _signal_bytes(logic.layout, raw) if rng.random() < 0.97 else b"")
+            elif r > 0.99:  # a repair's reset: what latched is judged afresh
+                logic.reset(now)
+        elif isinstance(logic, MessageCounter):
+            if r < 0.4:  # mostly in step, now and then a lost or repeated frame
+                last = logic.previous or 1
+                step = 1 if rng.random() < 0.93 else rng.choice((0, 2))
+                logic.feed(now, _signal_bytes(logic.layout, _counted(logic, last, step)))
+            elif r > 0.99:
+                logic.reset(now)
         elif isinstance(logic, (Alive, Threads, Progress)) or hasattr(logic, "sampled_at"):
             if step % 4 == 0:  # the agent samples at a quarter of the tick rate
                 if r < 0.05:
@@ -82,8 +98,20 @@ def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
                 logic.feed(now, sample)
 
 
-def _run(seed: int, reference: bool, steps: int = 1500) -> tuple[list, int]:
-    model = load_model(ROBOT)
+def _signal_bytes(layout, raw: int) -> bytes:
+    """Eight bytes holding ``raw`` where the (little-endian) layout puts it."""
+    assert layout["little_endian"]
+    return (raw << layout["start"]).to_bytes(8, "little")
+
+
+def _counted(logic: MessageCounter, last: int, step: int) -> int:
+    for _ in range(step):
+        last = logic._next(last) if logic._next(last) is not None else last
+    return last
+
+
+def _run(seed: int, reference: bool, steps: int = 1500, path: Path = ROBOT) -> tuple[list, int]:
+    model = load_model(path)
     logics = list(build_observers(model).values())
     for logic in logics:
         logic.reset(0.0)
@@ -112,6 +140,15 @@ def test_due_skipping_gives_the_transitions_of_full_evaluation(seed: int) -> Non
     expected, _ = _run(seed, reference=True)
     got, _ = _run(seed, reference=False)
     assert len(expected) > 20  # the input really makes the observers change
+    assert got == expected
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_observers(seed: int) -> None:
+    expected, _ = _run(seed, reference=True, path=DBC)
+    got, _ = _run(seed, reference=False, path=DBC)
+    signal_ids = {"wheel_range", "yaw_stuck", "brake_count", "sw_pages"}
+    assert len([t for t in expected if t.observer in signal_ids]) > 8  # they really change
     assert got == expected
 
 

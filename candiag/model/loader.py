@@ -13,7 +13,7 @@ from typing import Any
 import yaml
 
 from ..errors import ModelError
-from . import canopen_ids, eds as device_files
+from . import canopen_ids, dbc, eds as device_files
 from .fields import (
     ENV, FLAG, MATCH, MISSING, NAMES, TEXT, Check, Fields, Problems, as_map,
     choice, describe, integer, known, list_marks, number,
@@ -21,7 +21,7 @@ from .fields import (
 from .frames import check_cob_ids
 from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_located
 from .types import (
-    CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
+    CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, SIGNAL_OBSERVERS, DEFAULT_PRIORS, Backend, Component,
     Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
     ObserverType, PdoParameters, RateLimit, RepairSettings, SdoWrite,
 )
@@ -39,7 +39,7 @@ KIND_KEYS = {
     Kind.CANOPEN_NODE: ("node_id", "bus", "eds", "heartbeat_ms", "reset", "sdo", "emulate",
                         "boot_timeout_ms"),
     Kind.CAN_NODE: ("bus",),
-    Kind.BUS: ("interface", "channel", "bitrate", "fd", "restart_ms", "options"),
+    Kind.BUS: ("interface", "channel", "bitrate", "fd", "restart_ms", "options", "dbc"),
     Kind.BROKER: ("host", "port", "run", "backend", "unit", "cwd", "env"),
 }
 #: The upper bounds of numbers that have no natural one: a day in ms or s,
@@ -83,6 +83,12 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
     ObserverType.ALIVE: ("service", False, (Kind.SERVICE, Kind.BROKER), {}, {}),
     ObserverType.PROGRESS: ("service", False, (Kind.SERVICE,), {"within_ms": POS_MS}, {}),
     ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB", cap=MANY)}, {}),
+    # a DBC message's signal (see _signal)
+    ObserverType.SIGNAL_RANGE: ("frame", True, (ConnectionType.FRAME,), {"signal": TEXT},
+                                {"min": number(), "max": number()}),
+    ObserverType.SIGNAL_CHANGE: ("frame", True, (ConnectionType.FRAME,),
+                                 {"signal": TEXT, "within_ms": POS_MS}, {}),
+    ObserverType.MESSAGE_COUNTER: ("frame", True, (ConnectionType.FRAME,), {}, {"signal": TEXT}),
 }
 
 
@@ -146,6 +152,10 @@ class _Builder:
         self._known_lists: dict[tuple, str] = {}
         #: frame connections whose CAN id is a PDO of a node's device file: (node, pdoN, its parameters)
         self.pdo_of: dict[str, tuple[str, str, PdoParameters]] = {}
+        #: a bus's DBC files to read once every component is: (bus, path, [(file, mark)])
+        self._pending_dbc: list[tuple[str, str, list[tuple[str, Mark]]]] = []
+        #: frame connections made of a DBC message: (file, message)
+        self.dbc_of: dict[str, tuple[str, dbc.DbcMessage]] = {}
 
     # -- top level --------------------------------------------------------
     def build(self, document: Any, mark: Mark) -> Model:
@@ -161,6 +171,7 @@ class _Builder:
         for section in root:  # in the file's order: the first definition of an id stands
             if section in KIND_SECTION:
                 self._components(top, section, KIND_SECTION[section])
+        self._dbc_frames()
         self._implicit_connections()
         raw_connections = top.mapping("connections")
         pending_inputs = self._connections(raw_connections) if raw_connections else {}
@@ -171,6 +182,7 @@ class _Builder:
         observers = top.mapping("observers")
         if observers is not None:
             self._observers(observers)
+        self._dbc_observers()
         if self.p:
             raise ModelError(self.p.lines())
         return Model(
@@ -285,7 +297,8 @@ class _Builder:
                                      default=500_000),
                     "fd": f.get("fd", FLAG, default=False),
                     "restart_ms": f.get("restart_ms", integer(0, None, "a time in ms", cap=DAY_MS)),
-                    "options": MappingProxyType(self._options(options, f.sub("options")))}
+                    "options": MappingProxyType(self._options(options, f.sub("options"))),
+                    "dbc": self._dbc_later(f)}
         if kind is Kind.CAN_NODE:
             return {"bus": self._ref_later(f, "bus")}
         # CANopen node
@@ -698,6 +711,8 @@ class _Builder:
                                f"a consumer of {target} ({known(conn.consumers)})", client)
                     return None
                 extra = (client,)
+            if otype in SIGNAL_OBSERVERS and not self._signal(otype, f, target, params):
+                return None
             if otype is ObserverType.PERIODIC_FRAME:
                 self._pdo_timing(f, target, params)
                 lo, hi = params.get("min_gap_ms"), params.get("max_gap_ms")
@@ -730,6 +745,123 @@ class _Builder:
         params["max_gap_ms"] = CYCLE_TOLERANCE * pdo.event_ms
         if not f.has("min_gap_ms") and pdo.inhibit_ms:
             params["min_gap_ms"] = pdo.inhibit_ms / 2
+
+    # -- DBC files ----------------------------------------------------------
+    def _dbc_later(self, f: Fields) -> tuple[str, ...]:
+        """A bus's ``dbc`` files, read once every component is known."""
+        names = f.get("dbc", NAMES, default=())
+        if names:
+            marks = list_marks(f.raw("dbc"), f.mark("dbc")) or [f.mark("dbc")]
+            self._pending_dbc.append((f.path.split(".", 1)[1], f.sub("dbc"), list(zip(names, marks))))
+        return tuple(str(self.base_dir / name) for name in names)
+
+    def _dbc_frames(self) -> None:
+        """Each message of a bus's DBC files becomes a frame connection
+        ``BUS.MESSAGE`` from its (first) sender, a CAN node of that bus
+        unless the model defines it; its receivers the model has consume
+        it. A message without a sender is left out, with a warning."""
+        read: list[tuple[str, str, Mark, list[dbc.DbcMessage]]] = []
+        for bus, path, files in self._pending_dbc:
+            for name, mark in files:
+                try:
+                    read.append((bus, name, mark, dbc.read_dbc(str(self.base_dir / name))))
+                except dbc.DbcProblem as exc:
+                    self.p.add_text(mark, path, "a DBC file that cantools reads", f"{name}: {exc}")
+        for bus, name, mark, messages in read:
+            for msg in messages:
+                if msg.senders and msg.senders[0] not in self.components \
+                        and msg.senders[0] not in self.dropped:
+                    self.components[msg.senders[0]] = Component(
+                        msg.senders[0], Kind.CAN_NODE, self.priors[Kind.CAN_NODE],
+                        DEFAULT_FAULT_MODES[Kind.CAN_NODE], self.repair_default,
+                        MappingProxyType({"bus": bus, "description": f"a sender in {name}"}))
+                    self.component_marks[msg.senders[0]] = mark
+        for bus, name, mark, messages in read:
+            unsent = [msg.name for msg in messages if not msg.senders]
+            if unsent:
+                self.p.warn(mark, f"buses.{bus}.dbc", f"messages with a sender in {name} "
+                            "(those without one are not in the model)", ", ".join(unsent))
+            for msg in messages:
+                sender = msg.senders[0] if msg.senders else None
+                if sender is None or not self._expect_kind(
+                        sender, mark, f"buses.{bus}.dbc", (Kind.CAN_NODE, Kind.CANOPEN_NODE,
+                                                           Kind.SERVICE), "a sender that is a node or a service"):
+                    continue
+                cid = f"{bus}.{msg.name}"
+                if cid in self.connections:
+                    self.p.add_text(mark, f"buses.{bus}.dbc", "a message name used once on a bus",
+                                    f"{msg.name!r} in {name}, already at line {self.connection_marks[cid].line}")
+                    continue
+                consumers = tuple(r for r in msg.receivers if r in self.components and r != sender)
+                self.connections[cid] = Connection(
+                    cid, ConnectionType.FRAME, sender, consumers, False, (), via=bus,
+                    cob_id=msg.frame_id, extended=msg.extended)
+                self.connection_marks[cid] = mark
+                self.dbc_of[cid] = (name, msg)
+
+    def _dbc_observers(self) -> None:
+        """A periodic frame observer ``BUS.MESSAGE.cycle`` for each DBC
+        message with a ``GenMsgCycleTime``, where the model has none of its
+        own on that frame: at most CYCLE_TOLERANCE cycles apart, with the
+        message's length as its DLC."""
+        watched = {o.connection for o in self.observers.values()
+                   if o.type is ObserverType.PERIODIC_FRAME}
+        for cid, (name, msg) in self.dbc_of.items():
+            oid = f"{cid}.cycle"
+            if msg.cycle_ms and cid not in watched and oid not in self.observers:
+                self.observers[oid] = Observer(oid, ObserverType.PERIODIC_FRAME, connection=cid,
+                                               params=MappingProxyType({
+                    "max_gap_ms": CYCLE_TOLERANCE * msg.cycle_ms, "dlc": msg.length,
+                    "description": f"GenMsgCycleTime {msg.cycle_ms} ms in {name}"}))
+
+    def _signal(self, otype: ObserverType, f: Fields, frame: str, params: dict[str, Any]) -> bool:
+        """A signal observer's signal, from the DBC message of its frame:
+        its layout (and its multiplexer's, where it is multiplexed) for the
+        observer to decode it, a range's bounds (the DBC's by default), a
+        counter's modulo. False where the signal cannot be watched."""
+        _, msg = self.dbc_of.get(frame, (None, None))
+        if msg is None:
+            self.p.add(f.mark("frame"), f.sub("frame"), "a frame of a bus's DBC file", frame)
+            return False
+        name = params.get("signal")
+        if name is None:
+            if otype is not ObserverType.MESSAGE_COUNTER:
+                return False  # its absence is reported
+            sig = msg.multiplexer
+            if sig is None:
+                self.p.add(f.m.mark, f.sub("signal"), f"a signal ({msg.name} has no multiplexer to count "
+                           "with)", MISSING)
+                return False
+        else:
+            sig = msg.signal(name)
+            if sig is None:
+                self.p.add(f.mark("signal"), f.sub("signal"),
+                           f"a signal of {msg.name} ({known(s.name for s in msg.signals)})", name)
+                return False
+        if sig.is_float:
+            self.p.add(f.mark("signal"), f.sub("signal"), "an integer signal, not a float", sig.name)
+            return False
+        params["signal"] = sig.name
+        params["layout"] = sig.layout()  # plain values: `model show --json` shows them
+        if sig.multiplexer_ids is not None and msg.multiplexer is not None:
+            params["multiplexer"] = {**msg.multiplexer.layout(), "ids": list(sig.multiplexer_ids)}
+        if otype is ObserverType.MESSAGE_COUNTER and sig.is_multiplexer:
+            # a multiplexer steps through the values its signals are sent for
+            params["sequence"] = sorted({i for s in msg.signals for i in s.multiplexer_ids or ()})
+        elif otype is ObserverType.MESSAGE_COUNTER:
+            params["modulo"] = 1 << sig.length  # raw values, 0 after the largest
+        if otype is ObserverType.SIGNAL_RANGE:
+            for key, dbc_value in (("min", sig.minimum), ("max", sig.maximum)):
+                if params.get(key) is None:
+                    params[key] = dbc_value
+                if params[key] is None:
+                    self.p.add(f.m.mark, f.sub(key), f"a number ({sig.name} has no {key}imum in the DBC)",
+                               MISSING)
+                    return False
+            if params["min"] > params["max"]:
+                self.p.add(f.mark("max"), f.sub("max"), f"a number >= min ({params['min']:g})", params["max"])
+                return False
+        return True
 
     def _heartbeat(self, oid: str, f: Fields, node: str, params: dict[str, Any]) -> Observer | None:
         producer_ms = self.components[node].params["heartbeat_ms"]

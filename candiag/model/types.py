@@ -66,6 +66,9 @@ class ObserverType(str, enum.Enum):
     ALIVE = "alive"
     PROGRESS = "progress"
     MEMORY = "memory"
+    SIGNAL_RANGE = "signal_range"
+    SIGNAL_CHANGE = "signal_change"
+    MESSAGE_COUNTER = "message_counter"
 
 
 #: Observers that watch a connection (their violation is not ok(y)).
@@ -77,8 +80,15 @@ CONNECTION_OBSERVERS = frozenset(
         ObserverType.PERIODIC_FRAME,
         ObserverType.CONDITIONAL_FRAME,
         ObserverType.HEARTBEAT,
+        ObserverType.SIGNAL_RANGE,
+        ObserverType.SIGNAL_CHANGE,
+        ObserverType.MESSAGE_COUNTER,
     }
 )
+
+#: Observers of a DBC message's decoded signal (observers/signals.py).
+SIGNAL_OBSERVERS = frozenset(
+    {ObserverType.SIGNAL_RANGE, ObserverType.SIGNAL_CHANGE, ObserverType.MESSAGE_COUNTER})
 
 
 class ObserverState(str, enum.Enum):

@@ -9,11 +9,13 @@ from .base import Notice, ObserverLogic, Transition
 from .busstate import BusState, ErrorFrame, decode_error_frame
 from .canopen import Emcy, Heartbeat, decode_emcy
 from .process import Alive, Memory, ProcessSample, Progress, Threads
+from .signals import MessageCounter, SignalChange, SignalRange
 from .timing import Calls, Conditional, Periodic
 
 __all__ = [
     "Alive", "BusState", "Calls", "Conditional", "Emcy", "ErrorFrame", "Heartbeat", "Memory",
-    "Notice", "ObserverLogic", "Periodic", "ProcessSample", "Progress", "Threads", "Transition",
+    "MessageCounter", "Notice", "ObserverLogic", "Periodic", "ProcessSample", "Progress",
+    "SignalChange", "SignalRange", "Threads", "Transition",
     "build_observer", "build_observers", "decode_emcy", "decode_error_frame",
 ]
 
@@ -31,6 +33,9 @@ _LOGIC: dict[ObserverType, Callable[[Observer], ObserverLogic]] = {
     ObserverType.THREADS: Threads,
     ObserverType.PROGRESS: Progress,
     ObserverType.MEMORY: Memory,
+    ObserverType.SIGNAL_RANGE: SignalRange,
+    ObserverType.SIGNAL_CHANGE: SignalChange,
+    ObserverType.MESSAGE_COUNTER: MessageCounter,
 }
 
 

@@ -15,10 +15,11 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from ..model import canopen_ids
-from ..model.types import Kind, Model, ObserverType
+from ..model.types import SIGNAL_OBSERVERS, Kind, Model, ObserverType
 from .base import ObserverLogic
 from .busstate import BusState, decode_error_frame
 from .canopen import Emcy, Heartbeat
+from .signals import SignalObserver
 from .timing import Conditional, Periodic
 
 Handler = Callable[[float, Any], None]
@@ -106,6 +107,10 @@ class FrameRouter:
                 assert isinstance(logic, Periodic)
                 self._add(conn.cob_id, conn.mask, conn.extended,
                           lambda now, msg, f=logic.feed: f(now, msg.dlc))
+            elif spec.type in SIGNAL_OBSERVERS:  # decodes its signal: only its frames reach it
+                assert isinstance(logic, SignalObserver)
+                self._add(conn.cob_id, conn.mask, conn.extended,
+                          lambda now, msg, f=logic.feed: f(now, msg.data))
             elif spec.type is ObserverType.HEARTBEAT:
                 assert isinstance(logic, Heartbeat)
                 self._add(conn.cob_id, None, False, lambda now, msg, f=logic.feed: f(now, msg.data))
