@@ -114,6 +114,18 @@ def test_dbc_frames_pass_the_can_id_rules(tmp_path):
         "got 0x070, already can0.MM5_10_TX1 (line 1)"]
 
 
+def test_a_sender_the_model_has_on_another_bus_is_refused(tmp_path):
+    path = write_model(tmp_path, """\
+        buses:
+          can0: {interface: virtual, channel: c, dbc: abs.dbc}
+          can1: {interface: virtual, channel: d}
+        can_nodes: {DRS_MM5_10: {bus: can1}}
+        """, "abs.dbc")
+    assert model_problems(path) == [
+        f"m.yaml:2:47: buses.can0.dbc: expected senders on bus can0, got DRS_MM5_10 of {name} in "
+        "abs.dbc, on bus can1" for name in ("MM5_10_TX1", "MM5_10_TX2", "MM5_10_TX3")]
+
+
 def test_a_broken_or_missing_dbc_is_an_error_at_the_model_line(tmp_path):
     text = (DATA / "abs.dbc").read_bytes().replace(b"BO_ 835 BREMSE_33", b"BO_ x BREMSE_33")
     (tmp_path / "bad.dbc").write_bytes(text)

@@ -787,6 +787,11 @@ class _Builder:
                         sender, mark, f"buses.{bus}.dbc", (Kind.CAN_NODE, Kind.CANOPEN_NODE,
                                                            Kind.SERVICE), "a sender that is a node or a service"):
                     continue
+                elsewhere = self.components[sender].params.get("bus")
+                if elsewhere not in (None, bus):
+                    self.p.add_text(mark, f"buses.{bus}.dbc", f"senders on bus {bus}",
+                                    f"{sender} of {msg.name} in {name}, on bus {elsewhere}")
+                    continue
                 cid = f"{bus}.{msg.name}"
                 if cid in self.connections:
                     self.p.add_text(mark, f"buses.{bus}.dbc", "a message name used once on a bus",
