@@ -10,6 +10,12 @@
    + observers on the other end: frames lost and CPU of the receiving side
    (thread CPU time of the reader, in % of one core).
 
+3. DBC: the router's cost per frame (ns) on a bus that names abs.dbc, with
+   a signal observer of each type: frames of an id nobody watches (never
+   decoded: the same cost as on a bus without the DBC, measured beside it),
+   frames of a message only its cycle observer watches, and frames whose
+   signal an observer decodes.
+
 Usage: python benchmarks/frames.py [--frames N] [--live-s S] [--json]
 """
 
@@ -90,6 +96,42 @@ def bench_replay(n: int) -> dict:
     violated = [e for e in timeline if e.event == "violated"]
     return {"frames": n, "observers": len(engine.monitor.logics), "cpu_s": round(cpu, 3),
             "frames_per_s": round(n / wall), "violations": len(violated)}
+
+
+ABS_DBC = Path(__file__).resolve().parents[1] / "tests" / "data" / "abs.dbc"
+DBC_OBSERVERS = """\
+  range: {type: signal_range, frame: can0.BREMSE_33, signal: whlspeed_FL}
+  stuck: {type: signal_change, frame: can0.BREMSE_33, signal: whlspeed_FR, within_ms: 500}
+  count: {type: message_counter, frame: can0.BREMSE_53, signal: Bremse_53_cnt}
+"""
+
+
+def bench_dbc(n: int) -> dict:
+    """ns per routed frame: an unwatched id without and with the DBC, a
+    message watched by its cycle observer only, one whose signals two
+    observers decode."""
+    bus = f"buses: {{can0: {{interface: virtual, channel: bench, dbc: {ABS_DBC}}}}}\n"
+    plain = parse_model("buses: {can0: {interface: virtual, channel: bench}}\n", "plain")
+    with_dbc = parse_model(bus + "observers:\n" + DBC_OBSERVERS, "abs")
+
+    def per_frame(model, msg: can.Message) -> float:
+        monitor = Monitor(model)
+        monitor.reset(0.0)
+        router = routers_for(model, monitor.logics)["can0"]
+        t0 = time.perf_counter()
+        for i in range(n):
+            router.route(i * 1e-4, msg)
+        return round((time.perf_counter() - t0) / n * 1e9)
+
+    unwatched = can.Message(arbitration_id=0x7F0, data=b"\x00" * 8, is_extended_id=False)
+    cycle_only = can.Message(arbitration_id=0x140, data=b"\x00" * 8, is_extended_id=False)
+    decoded = can.Message(arbitration_id=0x343, data=b"\x10\x27\x00\x00\x00\x00\x00\x00",
+                          is_extended_id=False)
+    return {"frames": n, "observers": len(with_dbc.observers),
+            "unwatched_ns_without_dbc": per_frame(plain, unwatched),
+            "unwatched_ns_with_dbc": per_frame(with_dbc, unwatched),
+            "cycle_observer_only_ns": per_frame(with_dbc, cycle_only),
+            "two_signals_decoded_ns": per_frame(with_dbc, decoded)}
 
 
 def bench_bare(n: int) -> dict:
@@ -189,7 +231,9 @@ def main() -> int:
     bare = bench_bare(min(args.frames, 300_000))
     live = bench_live(args.live_s)
     batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
+    dbc = bench_dbc(min(args.frames, 200_000))
     result = {"replay": replay, "bare_python_can": bare, "live": live, "live_batched": batched,
+              "dbc": dbc,
               "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
     if args.json:
         print(json.dumps(result))
@@ -208,6 +252,10 @@ def main() -> int:
               f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
               f"{run['reader_cpu_percent']} %, observer ticks (100 Hz) {run['ticker_cpu_percent']} %; "
               f"whole process incl. the sender: {run['process_cpu_percent_incl_sender']} %")
+    print(f"DBC (abs.dbc, {dbc['observers']} observers), router ns per frame: unwatched id "
+          f"{dbc['unwatched_ns_without_dbc']} without the DBC, {dbc['unwatched_ns_with_dbc']} with it; "
+          f"a message its cycle observer alone watches {dbc['cycle_observer_only_ns']}; "
+          f"one with two signals decoded {dbc['two_signals_decoded_ns']}")
     return 0
 
 
