@@ -21,7 +21,7 @@ from .observers.frames import routers_for
 #: observer types fed from frames
 BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
                        ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE,
-                       *SIGNAL_OBSERVERS})
+                       ObserverType.NODE_GUARD, *SIGNAL_OBSERVERS})
 TICK_S = 0.01
 
 

@@ -41,7 +41,7 @@ X:29:50: observers.o3.consumer_ms: expected a consumer time above the producer t
 X:30:32: observers.o4.service: expected a service, got canopen_node 'drive'
 X:30:44: observers.o4.min: expected an integer >= 1, got 0
 X:31:47: observers.o5.client: expected a consumer of x1 (B), got 'A'
-X:32:14: observers.o6.type: expected one of periodic_event, conditional_event, periodic_call, threads, periodic_frame, conditional_frame, heartbeat, emcy, bus_state, alive, progress, memory, signal_range, signal_change, message_counter, got 'bogus'
+X:32:14: observers.o6.type: expected one of periodic_event, conditional_event, periodic_call, threads, periodic_frame, conditional_frame, heartbeat, emcy, bus_state, alive, progress, memory, signal_range, signal_change, message_counter, node_guard, got 'bogus'
 X:33:33: observers.o7.extra_key: expected one of the keys type, description, service, got 'extra_key'
 X:34:69: observers.o8.min_gap_ms: expected a time below max_gap_ms (10), got 20"""
 

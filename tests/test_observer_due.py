@@ -17,14 +17,14 @@ import pytest
 
 from candiag.model.loader import load_model
 from candiag.observers import (Alive, BusState, Calls, Conditional, Emcy, Heartbeat,
-                               MessageCounter, Periodic, ProcessSample, SignalChange, SignalRange,
+                               MessageCounter, NodeGuard, Periodic, ProcessSample, SignalChange, SignalRange,
                                build_observers)
 from candiag.observers.busstate import decode_error_frame
 from candiag.observers.process import Progress, Threads
 
 ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
-#: abs.dbc with an observer of each signal type
-DBC = Path(__file__).resolve().parent / "models" / "dbc.yaml"
+#: abs.dbc with an observer of each signal type, and a guarded node
+DUE = Path(__file__).resolve().parent / "models" / "due.yaml"
 
 HEARTBEAT_CODES = (0x05, 0x05, 0x05, 0x05, 0x7F, 0x04, 0x00)
 ERROR_IDS = (0x004, 0x040, 0x100, 0x008, 0x080)
@@ -84,6 +84,12 @@ def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
                 logic.feed(now, _signal_bytes(logic.layout, _counted(logic, last, step)))
             elif r > 0.99:
                 logic.reset(now)
+        elif isinstance(logic, NodeGuard):
+            if r < 0.25:
+                logic.request(now)
+            elif r < 0.5:  # mostly toggling, now and then a repeat or a state off the set
+                toggle = (logic.toggle or 0) ^ (1 if rng.random() < 0.95 else 0)
+                logic.reply(now, bytes([(toggle << 7) | rng.choice((0x05, 0x05, 0x05, 0x7F, 0x04))]))
         elif isinstance(logic, (Alive, Threads, Progress)) or hasattr(logic, "sampled_at"):
             if step % 4 == 0:  # the agent samples at a quarter of the tick rate
                 if r < 0.05:
@@ -144,11 +150,12 @@ def test_due_skipping_gives_the_transitions_of_full_evaluation(seed: int) -> Non
 
 
 @pytest.mark.parametrize("seed", range(12))
-def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_observers(seed: int) -> None:
-    expected, _ = _run(seed, reference=True, path=DBC)
-    got, _ = _run(seed, reference=False, path=DBC)
-    signal_ids = {"wheel_range", "yaw_stuck", "brake_count", "sw_pages"}
-    assert len([t for t in expected if t.observer in signal_ids]) > 8  # they really change
+def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_and_guard_observers(
+        seed: int) -> None:
+    expected, _ = _run(seed, reference=True, path=DUE)
+    got, _ = _run(seed, reference=False, path=DUE)
+    for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard"):
+        assert len([t for t in expected if t.observer == oid]) > 4, oid  # they really change
     assert got == expected
 
 

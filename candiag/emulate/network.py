@@ -135,12 +135,15 @@ class EmulatedNetwork:
                 logger.warning("reader error: bus=%s error=%s", self.bus.channel_info, exc)
                 self._stopping.wait(max(self.poll_s, 0.05))
                 continue
-            if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if msg is None or msg.is_error_frame or msg.is_extended_id:
                 continue
             data = bytes(msg.data)
             for node in self.nodes.values():
                 try:
-                    node.on_frame(msg.arbitration_id, data)
+                    if msg.is_remote_frame:
+                        node.on_remote(msg.arbitration_id)  # a node guard request
+                    else:
+                        node.on_frame(msg.arbitration_id, data)
                 except Exception:
                     logger.exception("frame handling failed: node=%s cob_id=0x%03X", node.name, msg.arbitration_id)
 

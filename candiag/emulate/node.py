@@ -109,6 +109,7 @@ class EmulatedNode:
         self._last_tpdo: dict[int, bytes] = {}
         self._pending_rpdo: dict[int, bytes] = {}
         self._rx_cache: frozenset[int] | None = None
+        self._guard_toggle = 0  # the toggle bit of the next node guard reply
 
     def __repr__(self) -> str:
         return f"<EmulatedNode {self.name} node_id={self.node_id} state={self._state.value}>"
@@ -186,6 +187,19 @@ class EmulatedNode:
                 for config in self._rpdos():
                     if config.valid and config.cob_id == cob_id:
                         self._on_rpdo(config, data)
+
+    def on_remote(self, cob_id: int) -> None:
+        """A received standard remote frame: a node guard request on
+        0x700+id is answered with the NMT state and the toggle bit, which
+        alternates from reply to reply and starts at 0 after a boot
+        (CiA 301), in every state once booted."""
+        if self.faults.silent or cob_id != HEARTBEAT_BASE + self.node_id:
+            return
+        with self._lock:
+            if self._state is NMTState.BOOTUP:
+                return
+            self._send(cob_id, bytes(((self._guard_toggle << 7) | self._state.code,)))
+            self._guard_toggle ^= 1
 
     def _on_nmt(self, data: bytes) -> None:
         command = parse_command(data, self.node_id)
@@ -266,6 +280,7 @@ class EmulatedNode:
             self._sync_counts.clear()
             self._last_tpdo.clear()
             self._pending_rpdo.clear()
+            self._guard_toggle = 0
             self.timers.cancel("heartbeat")
             self.timers.cancel_prefix("tpdo")
             self._state = NMTState.BOOTUP

@@ -6,6 +6,7 @@ loader reads the files the model names, as it reads the model itself."""
 from __future__ import annotations
 
 import configparser
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from .types import PdoParameters, SdoWrite
@@ -15,6 +16,7 @@ PDO_RECORDS = {**{f"rpdo{n}": 0x1400 + n - 1 for n in range(1, 5)},
                **{f"tpdo{n}": 0x1800 + n - 1 for n in range(1, 5)}}
 COB_ID, TRANSMISSION_TYPE, INHIBIT_TIME, EVENT_TIMER = 1, 2, 3, 5
 INVALID, EXTENDED = 1 << 31, 1 << 29
+GUARD_TIME, LIFE_TIME_FACTOR = 0x100C, 0x100D
 
 
 class DeviceFileProblem(Exception):
@@ -26,9 +28,20 @@ class DeviceFileProblem(Exception):
         self.reason, self.line = reason, line
 
 
-def read_pdos(path: str, node_id: int) -> dict[str, PdoParameters]:
-    """The PDOs the file describes, by name (``tpdo1``), with ``$NODEID``
-    as ``node_id``; a DCF's ParameterValue before the DefaultValue. Raises
+@dataclass(frozen=True)
+class DeviceFile:
+    """What candiag reads of an EDS or DCF: the PDOs by name (``tpdo1``),
+    and the node guarding times (0x100C guard time in ms, 0x100D life time
+    factor), None where the file has no such entry."""
+
+    pdos: Mapping[str, PdoParameters]
+    guard_ms: int | None = None
+    life_factor: int | None = None
+
+
+def read_device_file(path: str, node_id: int) -> DeviceFile:
+    """The file's PDOs and guarding times, with ``$NODEID`` as ``node_id``;
+    a DCF's ParameterValue before the DefaultValue. Raises
     :class:`DeviceFileProblem`."""
     import canopen  # here: a model without device files loads without it
 
@@ -50,7 +63,7 @@ def read_pdos(path: str, node_id: int) -> dict[str, PdoParameters]:
                                                                INHIBIT_TIME, EVENT_TIMER)}
             if entries[COB_ID] is not None:
                 pdos[name] = _parameters(entries)
-    return pdos
+    return DeviceFile(pdos, guard_ms=_value(od, GUARD_TIME), life_factor=_value(od, LIFE_TIME_FACTOR))
 
 
 def with_writes(pdos: Mapping[str, PdoParameters],
@@ -87,9 +100,13 @@ def _parameters(entries: Mapping[int, Any]) -> PdoParameters:
 
 
 def _value(record: Any, sub: int) -> int | None:
+    """An integer entry (a record's subindex, or an object of the
+    dictionary), or None."""
     if sub not in record:
         return None
     var = record[sub]
+    if not hasattr(var, "default"):  # a record or an array, not a value
+        return None
     value = var.value if getattr(var, "value", None) is not None else var.default
     return value if isinstance(value, int) and not isinstance(value, bool) else None
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -37,7 +38,7 @@ KIND_KEYS = {
     Kind.SERVICE: ("run", "backend", "cwd", "env", "unit", "pid_file", "match", "ready_event",
                    "on_agent_exit"),
     Kind.CANOPEN_NODE: ("node_id", "bus", "eds", "heartbeat_ms", "reset", "sdo", "emulate",
-                        "boot_timeout_ms"),
+                        "boot_timeout_ms", "guarded_by", "guard_ms", "life_factor"),
     Kind.CAN_NODE: ("bus",),
     Kind.BUS: ("interface", "channel", "bitrate", "fd", "restart_ms", "options", "dbc"),
     Kind.BROKER: ("host", "port", "run", "backend", "unit", "cwd", "env"),
@@ -89,6 +90,8 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
     ObserverType.SIGNAL_CHANGE: ("frame", True, (ConnectionType.FRAME,),
                                  {"signal": TEXT, "within_ms": POS_MS}, {}),
     ObserverType.MESSAGE_COUNTER: ("frame", True, (ConnectionType.FRAME,), {}, {"signal": TEXT}),
+    ObserverType.NODE_GUARD: ("node", False, (Kind.CANOPEN_NODE,), {},
+                              {"states": NAMES, "answer_ms": POS_MS}),
 }
 
 
@@ -153,6 +156,8 @@ class _Builder:
         #: frame connections whose CAN id is a PDO of a node's device file: (node, pdoN, its parameters)
         self.pdo_of: dict[str, tuple[str, str, PdoParameters]] = {}
         #: a bus's DBC files to read once every component is: (bus, path, [(file, mark)])
+        #: nodes' guarded_by masters, checked once every component is read
+        self._pending_guards: list[tuple[str, Mark, str]] = []
         self._pending_dbc: list[tuple[str, str, list[tuple[str, Mark]]]] = []
         #: frame connections made of a DBC message: (file, message)
         self.dbc_of: dict[str, tuple[str, dbc.DbcMessage]] = {}
@@ -307,9 +312,11 @@ class _Builder:
                              default=0)
         eds = f.get("eds", TEXT)
         sdo = tuple(self._sdo_list(f))
+        device = self._device_file(f, eds, node_id, sdo)
         return {"node_id": node_id, "bus": self._ref_later(f, "bus"),
                 "eds": str(self.base_dir / eds) if eds else None,
-                "pdos": MappingProxyType(self._device_file(f, eds, node_id, sdo)),
+                "pdos": MappingProxyType(dict(device.pdos)),
+                **self._guarding(f, device),
                 "heartbeat_ms": heartbeat_ms,
                 "reset": f.get("reset", choice(["node", "communication"]), default="node"),
                 "sdo": sdo,
@@ -317,23 +324,36 @@ class _Builder:
                 "boot_timeout_ms": f.get("boot_timeout_ms", POS_MS, default=2000.0)}
 
     def _device_file(self, f: Fields, eds: str | None, node_id: int | None,
-                     sdo: tuple[SdoWrite, ...]) -> dict[str, PdoParameters]:
-        """The node's PDOs from its EDS or DCF (loaded here, so that
-        ``model check`` finds a broken one), the model's SDO writes to them
-        on top; a file that does not load is a problem at ``eds``."""
+                     sdo: tuple[SdoWrite, ...]) -> device_files.DeviceFile:
+        """The node's EDS or DCF (loaded here, so that ``model check`` finds
+        a broken one), the model's SDO writes to its PDOs on top; a file
+        that does not load is a problem at ``eds``."""
         if eds is None:
-            return device_files.with_writes({}, sdo)
+            return device_files.DeviceFile(device_files.with_writes({}, sdo))
         if not os.path.isfile(self.base_dir / eds):  # False on any OSError
             self.p.add(f.mark("eds"), f.sub("eds"), f"an EDS file (relative to {self.base_dir})", eds)
-            return {}
+            return device_files.DeviceFile({})
         try:
-            pdos = device_files.read_pdos(str(self.base_dir / eds), node_id or 1)
+            device = device_files.read_device_file(str(self.base_dir / eds), node_id or 1)
         except device_files.DeviceFileProblem as exc:
             where = f"{eds}:{exc.line}" if exc.line is not None else eds
             self.p.add_text(f.mark("eds"), f.sub("eds"), "an EDS or DCF file that canopen imports",
                             f"{where}: {exc.reason}")
-            return {}
-        return device_files.with_writes(pdos, sdo)
+            return device_files.DeviceFile({})
+        return replace(device, pdos=device_files.with_writes(device.pdos, sdo))
+
+    def _guarding(self, f: Fields, device: device_files.DeviceFile) -> dict[str, Any]:
+        """Node guarding (CiA 301): the master that guards the node, its
+        guard time and life time factor (the model's, else the device
+        file's; 0x100C and 0x100D)."""
+        master = f.get("guarded_by", TEXT)
+        if master is not None:
+            self._pending_guards.append((master, f.mark("guarded_by"), f.sub("guarded_by")))
+        return {"guarded_by": master,
+                "guard_ms": f.get("guard_ms", integer(0, 65535, "a guard time in ms"),
+                                  default=device.guard_ms),
+                "life_factor": f.get("life_factor", integer(0, 255, "a life time factor"),
+                                     default=device.life_factor)}
 
     def _options(self, options: LMap | None, path: str) -> dict[str, Any]:
         out = {}
@@ -416,6 +436,8 @@ class _Builder:
     def _implicit_connections(self) -> None:
         for ref, mark, path in self._pending_bus_refs:
             self._expect_kind(ref, mark, path, (Kind.BUS,), "a bus")
+        for ref, mark, path in self._pending_guards:
+            self._expect_kind(ref, mark, path, (Kind.SERVICE,), "a service (the NMT master)")
         node_ids: dict[tuple[str, int], str] = {}
         for cid, comp in self.components.items():
             if comp.kind is not Kind.CANOPEN_NODE:
@@ -724,6 +746,8 @@ class _Builder:
             return None
         if otype is ObserverType.HEARTBEAT:
             return self._heartbeat(oid, f, target, params)
+        if otype is ObserverType.NODE_GUARD:
+            return self._node_guard(oid, f, target, params)
         return Observer(oid, otype, component=target, params=MappingProxyType(params))
 
     def _pdo_timing(self, f: Fields, frame: str, params: dict[str, Any]) -> None:
@@ -868,16 +892,53 @@ class _Builder:
                 return False
         return True
 
-    def _heartbeat(self, oid: str, f: Fields, node: str, params: dict[str, Any]) -> Observer | None:
-        producer_ms = self.components[node].params["heartbeat_ms"]
-        states_raw = params.get("states") or (NMTState.OPERATIONAL.value,)
+    def _states(self, f: Fields, params: dict[str, Any]) -> list[NMTState]:
+        """An observer's ``states`` (default: operational)."""
         states = []
-        for state in states_raw:
+        for state in params.get("states") or (NMTState.OPERATIONAL.value,):
             try:
                 states.append(NMTState(state))
             except ValueError:
                 self.p.add(f.mark("states"), f.sub("states"),
                            "NMT states among " + ", ".join(s.value for s in NMTState), state)
+        return states
+
+    def _node_guard(self, oid: str, f: Fields, node: str, params: dict[str, Any]) -> Observer | None:
+        """Node guarding (CiA 301) of a node without heartbeat: the master
+        named by the node's ``guarded_by`` sends a remote frame on 0x700+id
+        every guard time, the node answers with its NMT state and a toggle
+        bit. The observation needs the master too (``extra``)."""
+        p = self.components[node].params
+        states = self._states(f, params)
+        path = f"nodes.{node}"
+        if p["guarded_by"] is None:
+            self.p.add(self.component_marks[node], f"{path}.guarded_by",
+                       f"the service that guards the node (observer {oid} watches it)", MISSING)
+            return None
+        if not p["guard_ms"]:
+            self.p.add(self.component_marks[node], f"{path}.guard_ms",
+                       f"a guard time in ms > 0, from the model or the EDS's 0x100C (observer {oid} "
+                       "watches it)", p["guard_ms"] if p["guard_ms"] is not None else MISSING)
+            return None
+        if p["heartbeat_ms"]:
+            self.p.add(self.component_marks[node], f"{path}.heartbeat_ms",
+                       f"no heartbeat on a guarded node (CiA 301: one or the other; observer {oid})",
+                       p["heartbeat_ms"])
+            return None
+        guard_ms = p["guard_ms"]
+        life_ms = guard_ms * (p["life_factor"] or CYCLE_TOLERANCE)
+        answer_ms = params.get("answer_ms") or guard_ms
+        if answer_ms > life_ms:
+            self.p.add(f.mark("answer_ms"), f.sub("answer_ms"),
+                       f"a time up to the node life time ({life_ms:g} ms)", answer_ms)
+        params = {**params, "states": tuple(states), "guard_ms": guard_ms, "life_ms": life_ms,
+                  "answer_ms": answer_ms}
+        return Observer(oid, ObserverType.NODE_GUARD, connection=f"{node}.heartbeat",
+                        extra=(p["guarded_by"],), params=MappingProxyType(params))
+
+    def _heartbeat(self, oid: str, f: Fields, node: str, params: dict[str, Any]) -> Observer | None:
+        producer_ms = self.components[node].params["heartbeat_ms"]
+        states = self._states(f, params)
         if not producer_ms:
             self.p.add(self.component_marks[node], f"nodes.{node}.heartbeat_ms",
                        f"a heartbeat period in ms > 0 (observer {oid} consumes it)", producer_ms)
@@ -941,8 +1002,6 @@ def choice_int(values: tuple[int, ...]) -> Check:
 
 
 def _replace_inputs(conn: Connection, inputs: tuple[str, ...]) -> Connection:
-    from dataclasses import replace
-
     return replace(conn, inputs=inputs)
 
 

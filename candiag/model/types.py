@@ -69,6 +69,7 @@ class ObserverType(str, enum.Enum):
     SIGNAL_RANGE = "signal_range"
     SIGNAL_CHANGE = "signal_change"
     MESSAGE_COUNTER = "message_counter"
+    NODE_GUARD = "node_guard"
 
 
 #: Observers that watch a connection (their violation is not ok(y)).
@@ -83,6 +84,7 @@ CONNECTION_OBSERVERS = frozenset(
         ObserverType.SIGNAL_RANGE,
         ObserverType.SIGNAL_CHANGE,
         ObserverType.MESSAGE_COUNTER,
+        ObserverType.NODE_GUARD,
     }
 )
 
@@ -261,7 +263,7 @@ class Observer:
     @property
     def window_ms(self) -> float:
         """The longest time this observer needs to notice a fault."""
-        for key in ("max_gap_ms", "within_ms", "consumer_ms", "silent_ms"):
+        for key in ("max_gap_ms", "within_ms", "consumer_ms", "silent_ms", "life_ms"):
             value = self.params.get(key)
             if isinstance(value, (int, float)):
                 return float(value)

@@ -158,3 +158,87 @@ class Emcy(ObserverLogic):
         if self.active is not None:
             return VIOLATED, self.active.text, self.active_since
         return OK, "no emergency", now
+
+
+class NodeGuard(ObserverLogic):
+    """Node guarding (CiA 301), watched from the side: the master's guard
+    requests (remote frames on 0x700+id) and the node's replies (one byte:
+    the toggle bit 7, which alternates from reply to reply, and the NMT
+    state). Violated while a request has gone unanswered for ``answer_ms``,
+    while the master has sent no request for the node life time (guard
+    time x life time factor: the node itself then sees a life guarding
+    error), or while the last reply repeated the toggle bit (a reply was
+    lost, or the node reset) or gave an NMT state outside ``states``. A
+    boot-up message is no reply: the toggle starts afresh after it."""
+
+    makes_notices = True
+
+    def __init__(self, spec: Observer) -> None:
+        super().__init__(spec)
+        p = spec.params
+        self.answer = float(p["answer_ms"]) / 1e3
+        self.life = float(p["life_ms"]) / 1e3
+        self.expected = frozenset(NMTState(s) for s in p["states"])
+        self._reset(0.0)
+
+    def _reset(self, now: float) -> None:
+        self.requested: float | None = None  # the last request
+        self.pending: float | None = None  # the first request not answered yet
+        self.replied: float | None = None
+        self.toggle: int | None = None
+        self.toggle_error = False
+        self.nmt: NMTState | None = None
+        self.requests = 0
+        self.replies = 0
+        self.malformed = 0
+
+    def request(self, now: float) -> None:
+        self.requests += 1
+        self.requested = now
+        if self.pending is None:
+            self.pending = now
+        self.due = 0.0  # guard traffic is slow: look at every frame of it
+
+    def reply(self, now: float, data: bytes) -> None:
+        if len(data) < 1:
+            self.malformed += 1
+            return
+        try:
+            state = NMTState.from_code(data[0] & 0x7F)
+        except ValueError:
+            self.malformed += 1
+            return
+        if state is NMTState.BOOTUP:  # not a reply: the node (re)started, its toggle with it
+            self.toggle = None
+            self.notices.append(Notice(self.id, now, "boot-up of a guarded node"))
+            return
+        toggle = data[0] >> 7
+        self.toggle_error = self.toggle is not None and toggle == self.toggle
+        if self.toggle_error:
+            self.notices.append(Notice(self.id, now, f"guard reply toggle bit {toggle} repeated: "
+                                                     "a reply lost or the node reset"))
+        self.replies += 1
+        self.toggle, self.nmt, self.replied, self.pending = toggle, state, now, None
+        self.due = 0.0
+
+    def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        late = self.pending + self.answer if self.pending is not None else INF
+        silent = (self.requested if self.requested is not None else self.started) + self.life
+        passed = sorted(t for t in (late, silent) if now > t)
+        if passed:  # the earlier of the two is when it went wrong
+            self.due = INF  # only a request or a reply ends it
+            if passed[0] == late:
+                return VIOLATED, f"no reply to the guard request of {ms(now - late + self.answer)} " \
+                                 f"ago (answer within {ms(self.answer)})", late
+            return VIOLATED, f"no guard request for {ms(now - silent + self.life)} (node life " \
+                             f"time {ms(self.life)})", silent
+        self.due = min(late, silent)
+        if self.replied is None:
+            return UNKNOWN, "waiting for a guard reply", now
+        assert self.nmt is not None
+        if self.toggle_error:
+            return VIOLATED, f"guard reply toggle bit {self.toggle} repeated", self.replied
+        if self.nmt not in self.expected:
+            wanted = ", ".join(sorted(s.value for s in self.expected))
+            return VIOLATED, f"NMT state {self.nmt.value}, expected {wanted}", self.replied
+        return OK, f"{self.nmt.value}, replied {ms(now - self.replied)} ago", self.replied

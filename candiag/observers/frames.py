@@ -18,7 +18,7 @@ from ..model import canopen_ids
 from ..model.types import SIGNAL_OBSERVERS, Kind, Model, ObserverType
 from .base import ObserverLogic
 from .busstate import BusState, decode_error_frame
-from .canopen import Emcy, Heartbeat
+from .canopen import Emcy, Heartbeat, NodeGuard
 from .signals import SignalObserver
 from .timing import Conditional, Periodic
 
@@ -70,6 +70,8 @@ class FrameRouter:
         self._exact: dict[tuple[int, bool], list[Handler]] = {}
         self._masked: list[tuple[int, int, bool, Handler]] = []
         self._cache: dict[tuple[int, bool], list[Handler]] = {}
+        #: remote frames (RTR) that an observer wants: node guard requests
+        self._remote: dict[tuple[int, bool], list[Handler]] = {}
         self.bus_observers: list[BusState] = []
         self._build(logics)
         self.watched_ids = sorted({key for key in self._exact} | {(i, e) for i, _, e, _ in self._masked})
@@ -111,6 +113,11 @@ class FrameRouter:
                 assert isinstance(logic, SignalObserver)
                 self._add(conn.cob_id, conn.mask, conn.extended,
                           lambda now, msg, f=logic.feed: f(now, msg.data))
+            elif spec.type is ObserverType.NODE_GUARD:
+                assert isinstance(logic, NodeGuard)
+                self._add(conn.cob_id, None, False, lambda now, msg, f=logic.reply: f(now, msg.data))
+                self._remote.setdefault((conn.cob_id, False), []).append(
+                    lambda now, msg, f=logic.request: f(now))
             elif spec.type is ObserverType.HEARTBEAT:
                 assert isinstance(logic, Heartbeat)
                 self._add(conn.cob_id, None, False, lambda now, msg, f=logic.feed: f(now, msg.data))
@@ -162,6 +169,8 @@ class FrameRouter:
             entry[2] = now
         if msg.is_remote_frame:
             stats.remote_frames += 1
+            for handler in self._remote.get(key, ()):
+                handler(now, msg)
             return
         if msg.is_fd:
             stats.fd_frames += 1
