@@ -8,6 +8,17 @@ from ..model.types import NMTState, Observer, ObserverState
 from .base import INF, OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
 
 
+def nmt_state(data: bytes) -> NMTState | None:
+    """The NMT state of a heartbeat or a node guard reply (byte 0 without
+    the toggle bit), or None if the frame holds none."""
+    if len(data) < 1:
+        return None
+    try:
+        return NMTState.from_code(data[0] & 0x7F)
+    except ValueError:
+        return None
+
+
 class Heartbeat(ObserverLogic):
     """Heartbeat consumer. Monitoring starts at the first heartbeat, or at
     start-up for a mandatory node; a heartbeat older than the consumer time
@@ -38,12 +49,8 @@ class Heartbeat(ObserverLogic):
         self._expect_bootup_until = until
 
     def feed(self, now: float, data: bytes) -> None:
-        if len(data) < 1:
-            self.malformed += 1
-            return
-        try:
-            state = NMTState.from_code(data[0] & 0x7F)
-        except ValueError:
+        state = nmt_state(data)
+        if state is None:
             self.malformed += 1
             return
         if state is NMTState.BOOTUP:
@@ -200,12 +207,8 @@ class NodeGuard(ObserverLogic):
         self.due = 0.0  # guard traffic is slow: look at every frame of it
 
     def reply(self, now: float, data: bytes) -> None:
-        if len(data) < 1:
-            self.malformed += 1
-            return
-        try:
-            state = NMTState.from_code(data[0] & 0x7F)
-        except ValueError:
+        state = nmt_state(data)
+        if state is None:
             self.malformed += 1
             return
         if state is NMTState.BOOTUP:  # not a reply: the node (re)started, its toggle with it
