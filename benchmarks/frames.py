@@ -107,21 +107,25 @@ DBC_OBSERVERS = """\
 
 
 def bench_dbc(n: int) -> dict:
-    """ns per routed frame: an unwatched id without and with the DBC, a
-    message watched by its cycle observer only, one whose signals two
-    observers decode."""
+    """ns per routed frame (the best of 5 runs of ``n``): an unwatched id
+    without and with the DBC, a message watched by its cycle observer only,
+    one whose signals two observers decode."""
     bus = f"buses: {{can0: {{interface: virtual, channel: bench, dbc: {ABS_DBC}}}}}\n"
     plain = parse_model("buses: {can0: {interface: virtual, channel: bench}}\n", "plain")
     with_dbc = parse_model(bus + "observers:\n" + DBC_OBSERVERS, "abs")
 
-    def per_frame(model, msg: can.Message) -> float:
+    def per_frame(model, msg: can.Message, runs: int = 5) -> float:
+        """The best of ``runs`` runs (the least disturbed by other load)."""
         monitor = Monitor(model)
         monitor.reset(0.0)
         router = routers_for(model, monitor.logics)["can0"]
-        t0 = time.perf_counter()
-        for i in range(n):
-            router.route(i * 1e-4, msg)
-        return round((time.perf_counter() - t0) / n * 1e9)
+        best = float("inf")
+        for run in range(runs):
+            t0 = time.perf_counter()
+            for i in range(run * n, (run + 1) * n):
+                router.route(i * 1e-4, msg)
+            best = min(best, time.perf_counter() - t0)
+        return round(best / n * 1e9)
 
     unwatched = can.Message(arbitration_id=0x7F0, data=b"\x00" * 8, is_extended_id=False)
     cycle_only = can.Message(arbitration_id=0x140, data=b"\x00" * 8, is_extended_id=False)
@@ -231,7 +235,7 @@ def main() -> int:
     bare = bench_bare(min(args.frames, 300_000))
     live = bench_live(args.live_s)
     batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
-    dbc = bench_dbc(min(args.frames, 200_000))
+    dbc = bench_dbc(min(args.frames, 100_000))
     result = {"replay": replay, "bare_python_can": bare, "live": live, "live_batched": batched,
               "dbc": dbc,
               "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
