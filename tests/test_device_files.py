@@ -133,14 +133,28 @@ def test_a_dcf_parameter_value_stands_over_the_default(tmp_path):
     assert section in text
     (tmp_path / "io.dcf").write_text(text.replace(section, section + "ParameterValue=0x1F0\n"))
     path = write_model(tmp_path, """\
-        nodes: {io: {node_id: 9, bus: can0, eds: io.dcf}}
+        nodes: {io: {node_id: 16, bus: can0, eds: io.dcf}}
         connections:
           inputs: {type: frame, from: io, to: [CAN], cob_id: tpdo1}
           more: {type: frame, from: io, to: [CAN], cob_id: tpdo2}
         """)
     model = load_model(path)
     assert model.connections["inputs"].cob_id == 0x1F0
-    assert model.connections["more"].cob_id == 640 + 9
+    assert model.connections["more"].cob_id == 640 + 16
+
+
+def test_a_dcf_made_for_another_node_id_is_refused(tmp_path):
+    text = (DATA / "sample.eds").read_text()
+    assert "[DeviceComissioning]\nNodeID=0x10\n" in text  # canopen's sample is commissioned as node 16
+    (tmp_path / "io.dcf").write_text(text)
+    path = write_model(tmp_path, """\
+        nodes:
+          io: {node_id: 9, bus: can0, eds: io.dcf}
+          io16: {node_id: 16, bus: can0, eds: io.dcf}
+        """)
+    assert model_problems(path) == [
+        "m.yaml:4:36: nodes.io.eds: expected a DCF for node_id 9, got io.dcf, made for node_id 16 "
+        "(its DeviceComissioning NodeID)"]
 
 
 def test_a_real_eds_canopen_cannot_import_is_an_error_at_the_model_line(tmp_path):

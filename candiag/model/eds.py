@@ -37,6 +37,8 @@ class DeviceFile:
     pdos: Mapping[str, PdoParameters]
     guard_ms: int | None = None
     life_factor: int | None = None
+    #: a DCF's [DeviceComissioning] NodeID: the node it was made for
+    commissioned_node_id: int | None = None
 
 
 def read_device_file(path: str, node_id: int) -> DeviceFile:
@@ -63,7 +65,8 @@ def read_device_file(path: str, node_id: int) -> DeviceFile:
                                                                INHIBIT_TIME, EVENT_TIMER)}
             if entries[COB_ID] is not None:
                 pdos[name] = _parameters(entries)
-    return DeviceFile(pdos, guard_ms=_value(od, GUARD_TIME), life_factor=_value(od, LIFE_TIME_FACTOR))
+    return DeviceFile(pdos, guard_ms=_value(od, GUARD_TIME), life_factor=_value(od, LIFE_TIME_FACTOR),
+                      commissioned_node_id=_commissioned(path))
 
 
 def with_writes(pdos: Mapping[str, PdoParameters],
@@ -109,6 +112,20 @@ def _value(record: Any, sub: int) -> int | None:
         return None
     value = var.value if getattr(var, "value", None) is not None else var.default
     return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _commissioned(path: str) -> int | None:
+    """A DCF's NodeID (canopen reads it only where no node id is given);
+    None for an EDS or where the file has none."""
+    if not path.lower().endswith(".dcf"):
+        return None
+    parser = configparser.RawConfigParser(strict=False)
+    parser.optionxform = str  # type: ignore[assignment,method-assign]
+    try:
+        parser.read(path, encoding="utf-8")  # canopen imported it: it reads
+        return int(parser.get("DeviceComissioning", "NodeID", fallback=""), 0)
+    except (configparser.Error, ValueError, OSError):
+        return None
 
 
 def _line(exc: configparser.Error) -> int | None:

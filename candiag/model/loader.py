@@ -340,6 +340,10 @@ class _Builder:
             self.p.add_text(f.mark("eds"), f.sub("eds"), "an EDS or DCF file that canopen imports",
                             f"{where}: {exc.reason}")
             return device_files.DeviceFile({})
+        made_for = device.commissioned_node_id
+        if made_for is not None and node_id is not None and made_for != node_id:
+            self.p.add_text(f.mark("eds"), f.sub("eds"), f"a DCF for node_id {node_id}",
+                            f"{eds}, made for node_id {made_for} (its DeviceComissioning NodeID)")
         return replace(device, pdos=device_files.with_writes(device.pdos, sdo))
 
     def _guarding(self, f: Fields, device: device_files.DeviceFile) -> dict[str, Any]:
