@@ -600,7 +600,16 @@ def test_the_whole_robot_runs_and_each_service_starts_fast(robot: Robot, peer: P
 # ===================================================================================
 # the process source
 # ===================================================================================
-SLEEPER = "import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()\ntime.sleep(30)\n"
+SLEEPER = ("import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()\n"
+           "print('ready', flush=True)\ntime.sleep(30)\n")
+
+
+def _sleeper(tag: str) -> subprocess.Popen:
+    """A SLEEPER process, returned once its second thread runs (it says so):
+    on a loaded machine a fixed pause before sampling it was not enough."""
+    proc = subprocess.Popen([PYTHON3, "-c", SLEEPER, tag], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline() == "ready\n", tag
+    return proc
 
 
 def _sleeper_model(pid_file: Path) -> Any:
@@ -617,7 +626,7 @@ def _sleeper_model(pid_file: Path) -> Any:
 def test_process_source_finds_and_samples(tmp_path: Path, reader: str) -> None:
     pid_file = tmp_path / "byfile.pid"
     model = _sleeper_model(pid_file)
-    spawn = lambda tag: subprocess.Popen([PYTHON3, "-c", SLEEPER, tag])  # noqa: E731
+    spawn = _sleeper
     known, byfile, bycmd = spawn("known"), spawn("byfile"), spawn("bycmd")
     procs = [known, byfile, bycmd]
     try:
@@ -841,7 +850,7 @@ def test_process_source_asks_the_supervisor_only_when_its_process_is_gone(tmp_pa
     """A systemd supervisor answers pid() with a systemctl call: asking it at
     every sample (10 Hz, every service) would cost more than the agent."""
     model = _sleeper_model(tmp_path / "unused.pid")
-    first = subprocess.Popen([PYTHON3, "-c", SLEEPER, "known"])
+    first = _sleeper("known")
     second: subprocess.Popen | None = None
     current = {"known": first.pid}
     asked: list[str] = []
@@ -858,7 +867,7 @@ def test_process_source_asks_the_supervisor_only_when_its_process_is_gone(tmp_pa
         assert asked.count("known") == 1  # once, to find it
         first.kill()
         first.wait()
-        second = subprocess.Popen([PYTHON3, "-c", SLEEPER, "known"])
+        second = _sleeper("known")
         current["known"] = second.pid  # restarted by the supervisor
         time.sleep(0.2)
         again = source.sample(103.0)["known"]
@@ -885,8 +894,8 @@ def test_process_source_reads_alive_only_services_in_full_once_a_second(tmp_path
         "observers:\n"
         "  lives_alive: {type: alive, service: lives}\n"
         "  counted_threads: {type: threads, service: counted, min: 2}\n", "procs")
-    lives = subprocess.Popen([PYTHON3, "-c", SLEEPER, "lives"])
-    counted = subprocess.Popen([PYTHON3, "-c", SLEEPER, "counted"])
+    lives = _sleeper("lives")
+    counted = _sleeper("counted")
     try:
         time.sleep(0.3)
         source = ProcessSource(model, {"lives": lives.pid, "counted": counted.pid}.get,

@@ -322,18 +322,24 @@ while True:                                   # ... then hangs
     time.sleep(3600)
 """
 BURST, INTERVAL_S, SIGINT_WAIT_S = 2, 300, 3.0
+#: The first agent's stop waits this long for Flaky to take SIGINT: the test asks
+#: the agent's status and kills it inside that wait, however slow the machine
+#: (a loaded one took over 3 s to start `candiag status`); the second agent's
+#: model, the same components, waits SIGINT_WAIT_S.
+FIRST_SIGINT_WAIT_S = 60.0
 
 
-def flaky_model(tmp_path: Path) -> Path:
+def flaky_model(tmp_path: Path, sigint_wait_s: float = SIGINT_WAIT_S,
+                name: str = "flaky.yaml") -> Path:
     script = tmp_path / "flaky.py"
     script.write_text(FLAKY_PY)
-    model = tmp_path / "flaky.yaml"
+    model = tmp_path / name
     model.write_text(f"""\
 name: flaky
 settle_ms: 200
 defaults:
   repair:
-    stop_delays_s: [{SIGINT_WAIT_S}, 1]
+    stop_delays_s: [{sigint_wait_s}, 1]
     start_timeout_s: 5
     rate_limit: {{burst: {BURST}, interval_s: {INTERVAL_S}}}
 services:
@@ -366,23 +372,22 @@ def _kill_flaky(script: Path) -> None:
 
 
 def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_path):
-    model = flaky_model(tmp_path)
     log, sock = tmp_path / "events.jsonl", tmp_path / "agent.sock"
-    argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log", str(log),
-            "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
 
-    def agent(*extra: str) -> subprocess.Popen:
+    def agent(model: Path, *extra: str) -> subprocess.Popen:
+        argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log",
+                str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
         return subprocess.Popen([*argv, *extra], cwd=tmp_path, stdout=subprocess.DEVNULL,
                                 stderr=open(tmp_path / "agent.err", "a"))
 
-    first = agent()
+    first = agent(flaky_model(tmp_path, FIRST_SIGINT_WAIT_S, "flaky-first.yaml"))
     try:
         def planned() -> bool:
             return any(e["event"] == "plan" for e in _events(log)) or first.poll() is not None
 
         assert wait_until(planned, 20), "no repair planned within 20 s"
         assert first.poll() is None, (tmp_path / "agent.err").read_text()
-        # the stop waits SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
+        # the stop waits FIRST_SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
         proc = candiag("status", "--json", "--socket", str(sock))
         assert proc.returncode == 1, proc.stderr
         assert json.loads(proc.stdout)["agent"]["phase"] == "repairing"
@@ -391,7 +396,7 @@ def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_pa
         first.wait(timeout=10)
         size_at_kill = log.stat().st_size
 
-        second = agent("--stop-on-exit")
+        second = agent(flaky_model(tmp_path), "--stop-on-exit")
         try:
             def gave_up() -> bool:
                 return any(e["event"] == "gave up" for e in _events(log)) or \
