@@ -9,6 +9,7 @@ from typing import Hashable
 
 from ..model.types import Observer, ObserverState
 from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .gaps import GapStats
 
 #: weight of the newest gap in the babbling detector's moving average
 _EWMA = 0.3
@@ -43,26 +44,21 @@ class Periodic(ObserverLogic):
 
     def _reset(self, now: float) -> None:
         self.last: float | None = None
+        self._gap_from: float | None = None  # None after a clock jump: no gap across it
         self.count = 0
-        self.gap_min = float("inf")
-        self.gap_max = 0.0
-        self.gap_sum = 0.0
+        self.gap_stats = GapStats()
         self.ewma: float | None = None
         self.bad_dlc: int | None = None
         self.bad_dlc_count = 0
 
     def feed(self, now: float, dlc: int | None = None) -> None:
-        last = self.last
-        if last is not None:
-            gap = now - last
-            if gap < self.gap_min:
-                self.gap_min = gap
-            if gap > self.gap_max:
-                self.gap_max = gap
-            self.gap_sum += gap
+        since = self._gap_from
+        if since is not None:
+            gap = now - since
+            self.gap_stats.add(gap)
             if self.min_gap is not None:
                 self.ewma = gap if self.ewma is None else self.ewma + _EWMA * (gap - self.ewma)
-        self.last = now
+        self.last = self._gap_from = now
         self.count += 1
         if self.dlc is not None and dlc is not None:
             if dlc != self.dlc:
@@ -96,12 +92,18 @@ class Periodic(ObserverLogic):
             return VIOLATED, f"DLC {self.bad_dlc}, expected {self.dlc}", last
         return OK, f"last {ms(now - last)} ago", last
 
+    def resync(self) -> None:
+        """The clock jumped (a replayed log's timestamp went backwards or
+        was unreadable): the next input is seen, but no gap is measured
+        across the jump, neither for the statistics nor for babbling."""
+        self._gap_from = None
+
+    @property
+    def gap_min(self) -> float:
+        return self.gap_stats.low
+
     def gaps(self) -> dict:
-        n = self.count - 1
-        return {"count": self.count,
-                "gap_min_ms": round(self.gap_min * 1e3, 3) if n > 0 else None,
-                "gap_mean_ms": round(self.gap_sum / n * 1e3, 3) if n > 0 else None,
-                "gap_max_ms": round(self.gap_max * 1e3, 3) if n > 0 else None}
+        return {"count": self.count, **self.gap_stats.to_json()}
 
 
 class Conditional(ObserverLogic):
