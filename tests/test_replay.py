@@ -63,7 +63,9 @@ def test_silent_drive_in_a_candump_log(tmp_path, robot, capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert code == 1
     assert {"t", "event"} <= set(lines[0])
-    assert lines[-1]["event"] == "diagnosis" and lines[-1]["components"] == ["drive"]
+    diagnoses = [line for line in lines if line["event"] == "diagnosis"]
+    assert diagnoses[-1]["components"] == ["drive"]
+    assert lines[-1]["event"] == "summary"  # the last line since the summary came
 
 
 def test_every_python_can_log_format_replays_the_same(tmp_path, robot):
@@ -86,21 +88,20 @@ def test_a_healthy_log_diagnoses_nothing(tmp_path, robot, capsys):
     assert "diagnosis" not in out and "frames over" in out
 
 
-def test_a_corrupt_log_says_where_and_keeps_what_was_read(tmp_path, robot, capsys):
+def test_a_corrupt_line_is_skipped_counted_and_the_rest_judged(tmp_path, robot, capsys):
     log = tmp_path / "broken.log"
-    write_log(log, robot_bus(drive_until=1.0, seconds=3.0))
+    write_log(log, robot_bus(sonar_until=2.5, seconds=4.0))
     lines = log.read_text().splitlines()
     log.write_text("\n".join(lines[:500] + ["(1002.5) can0 XYZ#zz"] + lines[500:]) + "\n")
     code = main(["replay", ROBOT, str(log)])
     captured = capsys.readouterr()
-    assert "broken.log: broken after message " in captured.err
-    assert "invalid literal for int() with base 16: 'XYZ'" in captured.err
-    assert "what was read before still counts" in captured.err
-    assert "AB(drive)" in captured.out  # the fault at 1.0 s was before the break
+    assert "skipped 1 unreadable line(s) of 591: line 501: expected a CAN id of 3 or 8 hex digits, got 'XYZ'" in captured.out
+    assert "AB(sonar)" in captured.out  # the fault at 2.5 s was after the bad line
     assert code == 1
     empty = tmp_path / "garbage.log"
     empty.write_text("not a log at all\n")
     assert main(["replay", ROBOT, str(empty)]) == 2
+    assert "no frame was read" in capsys.readouterr().out
 
 
 def test_the_engine_keeps_time_monotonic_and_settles(robot):
