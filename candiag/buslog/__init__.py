@@ -67,6 +67,20 @@ def _format_of(path: str, fmt: str | None) -> tuple[str, bool]:
     return FORMATS[suffix], compressed
 
 
+def _open_regular(path: str) -> BinaryIO:
+    """``path`` opened for reading if it is a regular file (opened without
+    blocking and then looked at: a FIFO swapped in meanwhile blocks nothing)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read: {exc.strerror}") from exc
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise LogError(f"{path}: not a regular file (a FIFO, a device or a directory is not read; "
+                       "'-' reads standard input)")
+    return os.fdopen(fd, "rb")
+
+
 class BusLog:
     """One recorded log: iterate it once for its frames (``can.Message`` or
     :class:`Frame`, in file order). Afterwards: ``lines`` (or records)
@@ -76,33 +90,20 @@ class BusLog:
 
     def __init__(self, path: str, fmt: str | None = None) -> None:
         self.path = path
-        self.format, compressed = _format_of("-" if path == "-" else path, fmt or ("log" if path == "-" else None))
+        raw: BinaryIO = sys.stdin.buffer if path == "-" else _open_regular(path)
+        try:
+            self.format, compressed = _format_of(path, fmt or ("log" if path == "-" else None))
+        except LogError:
+            if path != "-":
+                raw.close()
+            raise
         self.lines = 0
         self.skipped = 0
         self.bad: list[BadLine] = []
         self.end: float | None = None
         self.end_from: str | None = None
         self.error: str | None = None
-        self._raw: BinaryIO = self._open(compressed)
-
-    def _open(self, compressed: bool) -> BinaryIO:
-        if self.path == "-":
-            raw: BinaryIO = sys.stdin.buffer
-        else:
-            try:
-                mode = os.stat(self.path).st_mode
-            except OSError as exc:
-                raise LogError(f"{self.path}: cannot read: {exc.strerror}") from exc
-            if not stat.S_ISREG(mode):
-                raise LogError(f"{self.path}: not a regular file (a FIFO, a device or a directory "
-                               "is not read; '-' reads standard input)")
-            try:
-                raw = open(self.path, "rb")  # noqa: SIM115 - closed when the iteration ends
-            except OSError as exc:
-                raise LogError(f"{self.path}: cannot read: {exc.strerror}") from exc
-        if compressed:
-            raw = gzip.GzipFile(fileobj=raw, mode="rb")  # type: ignore[assignment]
-        return raw
+        self._raw = gzip.GzipFile(fileobj=raw, mode="rb") if compressed else raw  # type: ignore[assignment]
 
     # -- what was read -----------------------------------------------------
     def bad_line(self, line: int, text: str, reason: str) -> None:
