@@ -403,3 +403,15 @@ def test_memory_stays_flat_on_huge_lines_headers_and_long_logs(tmp_path):
     assert "136000 frames over 799.983 s" in out
     assert rss_long - rss_short < 8, (rss_short, rss_long)
     assert max(rss_gz, rss_blf) - rss_short < 16, (rss_short, rss_gz, rss_blf)
+
+
+def test_ever_new_ids_do_not_grow_the_statistics(tmp_path, capsys):
+    from candiag.observers.frames import MAX_IDS
+
+    path = tmp_path / "ids.log"
+    with open(path, "w") as f:
+        for i in range(MAX_IDS + 1000):
+            f.write(f"({T0 + i * 1e-4:.6f}) can0 {0x100000 + i:08X}#00\n")
+    code, out = run(capsys, path)
+    bus = summary(out)["bus"]
+    assert len(bus["ids"]) == MAX_IDS and bus["frames"] == MAX_IDS + 1000

@@ -23,6 +23,9 @@ from .timing import Conditional, Periodic
 
 Handler = Callable[[float, Any], None]
 
+#: CAN ids counted one by one at most (a bus or a log with ever new 29-bit
+#: ids must not grow memory); frames of further ids count in ``other_ids``
+MAX_IDS = 4096
 #: bit-stuffing estimate: half of the worst case (one stuff bit per 4 bits
 #: of the stuffed fields), see FrameStats.bits
 STUFF_FACTOR = 0.5
@@ -45,6 +48,7 @@ class FrameStats:
         self.remote_frames = 0
         self.fd_frames = 0
         self.unwatched = 0
+        self.other_ids = 0  # frames of ids past MAX_IDS
 
     @staticmethod
     def bits_of(dlc: int, extended: bool) -> float:
@@ -151,7 +155,10 @@ class FrameRouter:
         key = (msg.arbitration_id, extended)
         entry = stats.per_id.get(msg.arbitration_id)
         if entry is None:
-            stats.per_id[msg.arbitration_id] = [1, now, now]
+            if len(stats.per_id) < MAX_IDS:
+                stats.per_id[msg.arbitration_id] = [1, now, now]
+            else:
+                stats.other_ids += 1
         else:
             entry[0] += 1
             entry[2] = now
