@@ -154,6 +154,7 @@ class BusLog:
         import can
 
         reader: Any
+        count = 0
         if self.format == "asc":
             from .asc import LineASCReader
 
@@ -173,13 +174,14 @@ class BusLog:
             if self.path == "-":
                 raise LogError(f"a .{self.format} log cannot be read from standard input")
             self._raw.close()
-            count = 0
             self._position = lambda: count
             reader = can.LogReader(self.path)
-        for msg in reader:
-            if self.format in ("db", "mf4"):
+        if self.format in ("asc", "blf"):
+            yield from reader  # they mark error frames themselves
+        else:
+            for msg in reader:
                 count += 1
-            yield as_error_frame(msg)
+                yield as_error_frame(msg)
         self.lines = self._position()
         end = getattr(reader, "end", None)
         if end is not None:

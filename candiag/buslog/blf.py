@@ -13,7 +13,6 @@ from can.io.blf import (
     LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION, OBJ_HEADER_BASE_STRUCT, ZLIB_DEFLATE, BLFReader,
 )
 
-from .frame import as_error_frame
 
 #: python-can's writer makes containers of 128 KiB; Vector's are as small
 MAX_OBJECT = 16 << 20
@@ -83,7 +82,8 @@ class BoundedBLFReader(BLFReader):
                 data = container
             else:
                 continue  # python-can skips an unknown compression too
-            for msg in self._parse_container(data):
-                yield as_error_frame(msg)
+            # python-can keeps 29 bits of a frame's id: no CAN_ERR_FLAG to look
+            # for; its error frames (CAN_ERROR_EXT) keep the classes as their id
+            yield from self._parse_container(data)
             if len(self._tail) > MAX_OBJECT:
                 raise BLFError(f"an object spanning more than {MAX_OBJECT} bytes at byte {offset}")

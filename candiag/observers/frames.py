@@ -63,6 +63,10 @@ class FrameStats:
         return 100.0 * self.bits / (bitrate * seconds) if seconds > 0 else 0.0
 
 
+#: FrameStats.bits_of by [extended][dlc] (a lookup on the hot path, not a call)
+_BITS = tuple(tuple(FrameStats.bits_of(dlc, ext) for dlc in range(65)) for ext in (False, True))
+
+
 class FrameRouter:
     """Routes one bus's frames to the observers of ``logics``."""
 
@@ -147,7 +151,10 @@ class FrameRouter:
             return
         stats.frames += 1
         extended = msg.is_extended_id
-        stats.bits += FrameStats.bits_of(msg.dlc, extended)
+        try:
+            stats.bits += _BITS[extended][msg.dlc]
+        except IndexError:  # a DLC over 64 from a broken log
+            stats.bits += FrameStats.bits_of(msg.dlc, extended)
         for bus in self.bus_observers:
             bus.last_frame = now
             if bus.bus_off_at is not None:

@@ -1,7 +1,8 @@
 """Gap statistics of a periodic stream (pure), in constant memory.
 
-min, max, mean and the standard deviation are exact (Welford's streaming
-update); p50 and p99 come from a histogram of log-spaced bins,
+min, max, mean and the standard deviation are exact (sums of the gaps
+shifted by the first one, which keeps the variance exact where gaps are
+alike); p50 and p99 come from a histogram of log-spaced bins,
 :data:`BINS_PER_E` bins per factor e, so a quantile is within about 1 % of
 the exact one whatever the number of gaps. Gaps are clamped to
 [:data:`LOWEST_S`, :data:`HIGHEST_S`]: the histogram never has more than
@@ -10,49 +11,59 @@ about 2,300 bins, and a periodic stream fills a few dozen.
 
 from __future__ import annotations
 
-from math import ceil, exp, floor, log, sqrt
+from math import ceil, exp, log, sqrt
 
 #: bins per factor e: a bin is 2 % wide, its middle within 1 % of any gap in it
 BINS_PER_E = 50
 LOWEST_S = 1e-9
 HIGHEST_S = 1e10
-_LOW_BIN = floor(log(LOWEST_S) * BINS_PER_E)
-_HIGH_BIN = floor(log(HIGHEST_S) * BINS_PER_E)
+#: bin numbers start at 0 for LOWEST_S (so int() is floor())
+_OFFSET = -log(LOWEST_S) * BINS_PER_E
+_TOP = int(log(HIGHEST_S) * BINS_PER_E + _OFFSET)
 
 
 class GapStats:
     """Streaming statistics of the gaps fed to :meth:`add` (seconds)."""
 
-    __slots__ = ("n", "mean", "m2", "low", "high", "bins")
+    __slots__ = ("n", "shift", "s1", "s2", "low", "high", "bins")
 
     def __init__(self) -> None:
         self.n = 0
-        self.mean = 0.0
-        self.m2 = 0.0
+        self.shift = 0.0  # the first gap
+        self.s1 = 0.0     # sum of (gap - shift)
+        self.s2 = 0.0     # sum of (gap - shift)²
         self.low = float("inf")
         self.high = 0.0
         self.bins: dict[int, int] = {}
 
     def add(self, gap: float) -> None:
-        n = self.n + 1
-        self.n = n
-        delta = gap - self.mean
-        self.mean += delta / n
-        self.m2 += delta * (gap - self.mean)
+        """On every periodic frame: kept to a few operations."""
+        if not self.n:
+            self.shift = gap
+        self.n += 1
+        d = gap - self.shift
+        self.s1 += d
+        self.s2 += d * d
         if gap < self.low:
             self.low = gap
         if gap > self.high:
             self.high = gap
-        b = floor(log(gap) * BINS_PER_E) if gap > LOWEST_S else _LOW_BIN
-        if b > _HIGH_BIN:
-            b = _HIGH_BIN
+        b = int(log(gap) * BINS_PER_E + _OFFSET) if gap > LOWEST_S else 0
+        if b > _TOP:
+            b = _TOP
         bins = self.bins
         bins[b] = bins.get(b, 0) + 1
 
     @property
+    def mean(self) -> float:
+        return self.shift + self.s1 / self.n if self.n else 0.0
+
+    @property
     def std(self) -> float:
         """The population standard deviation."""
-        return sqrt(self.m2 / self.n) if self.n else 0.0
+        if not self.n:
+            return 0.0
+        return sqrt(max(0.0, self.s2 - self.s1 * self.s1 / self.n) / self.n)
 
     def quantile(self, q: float) -> float | None:
         """The gap below which a share ``q`` of the gaps lie (the middle of
@@ -67,7 +78,7 @@ class GapStats:
         for b in sorted(self.bins):
             seen += self.bins[b]
             if seen >= rank:
-                return min(max(exp((b + 0.5) / BINS_PER_E), self.low), self.high)
+                return min(max(exp((b + 0.5 - _OFFSET) / BINS_PER_E), self.low), self.high)
         return self.high  # not reached: the counts add up to n
 
     def to_json(self) -> dict:
