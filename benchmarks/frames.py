@@ -5,12 +5,17 @@
    more periodic frame observers, driven exactly as `candiag replay` drives
    them (ReplayEngine.feed). Side by side: a bare python-can receive loop on
    a virtual bus (the Python limit of getting frames at all), and the ratio.
-2. Live: a sender thread on a python-can virtual bus at a full 1 Mbit/s
+2. Replay of a log file: 400,000 of those frames written with python-can's
+   writers (candump .log, BLF), `candiag replay`'s path (reading with
+   candiag.buslog, the engine, the summary) side by side with a bare
+   `can.LogReader` loop over the same file, alternately, the best of three
+   each; the ratio (goal <= 2 for the .log).
+3. Live: a sender thread on a python-can virtual bus at a full 1 Mbit/s
    classic CAN load (about 8,500 frames/s) for a few seconds, our FrameSource
    + observers on the other end: frames lost and CPU of the receiving side
    (thread CPU time of the reader, in % of one core).
 
-Usage: python benchmarks/frames.py [--frames N] [--live-s S] [--json]
+Usage: python benchmarks/frames.py [--frames N] [--log-frames N] [--live-s S] [--json]
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -30,7 +36,8 @@ from candiag.bus.source import FrameSource  # noqa: E402
 from candiag.model import parse_model  # noqa: E402
 from candiag.monitor import Monitor  # noqa: E402
 from candiag.observers.frames import routers_for  # noqa: E402
-from candiag.replay import ReplayEngine  # noqa: E402
+from candiag.replay import ReplayEngine, read_log  # noqa: E402
+from candiag.replay import replay as replay_frames  # noqa: E402
 
 ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
 EXTRA = 200
@@ -90,6 +97,33 @@ def bench_replay(n: int) -> dict:
     violated = [e for e in timeline if e.event == "violated"]
     return {"frames": n, "observers": len(engine.monitor.logics), "cpu_s": round(cpu, 3),
             "frames_per_s": round(n / wall), "violations": len(violated)}
+
+
+def bench_replay_log(n: int, suffix: str, runs: int = 3) -> dict:
+    """candiag replay's path against a bare python-can LogReader loop on
+    the same file (written by python-can), the best of ``runs`` each."""
+    model = big_model()
+    frames = recorded(n)
+    for msg in frames:
+        msg.timestamp += 1.7e9  # a wall-clock time, as a logger writes (BLF's header needs one)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / f"bench{suffix}")
+        with can.Logger(path) as logger:
+            for msg in frames:
+                logger.on_message_received(msg)
+        del frames
+        bare, ours = [], []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            count = sum(1 for _ in can.LogReader(path))
+            bare.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            _, engine, error = replay_frames(model, read_log(path))
+            engine.summary()
+            ours.append(time.perf_counter() - t0)
+            assert error is None and engine.frames == count == n, (error, engine.frames, count)
+    return {"format": suffix, "frames": n, "bare_s": round(min(bare), 3), "replay_s": round(min(ours), 3),
+            "ratio": round(min(ours) / min(bare), 2)}
 
 
 def bench_bare(n: int) -> dict:
@@ -182,14 +216,17 @@ def _thread_cpu(tid: int | None) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1_000_000)
+    parser.add_argument("--log-frames", type=int, default=400_000)
     parser.add_argument("--live-s", type=float, default=5.0)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     replay = bench_replay(args.frames)
     bare = bench_bare(min(args.frames, 300_000))
+    logs = [bench_replay_log(args.log_frames, suffix) for suffix in (".log", ".blf")]
     live = bench_live(args.live_s)
     batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
-    result = {"replay": replay, "bare_python_can": bare, "live": live, "live_batched": batched,
+    result = {"replay": replay, "bare_python_can": bare, "replay_logs": logs,
+              "live": live, "live_batched": batched,
               "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
     if args.json:
         print(json.dumps(result))
@@ -199,6 +236,10 @@ def main() -> int:
           f"[{'pass' if replay['frames_per_s'] >= 200_000 else 'FAIL'}]")
     print(f"bare python-can virtual send+recv loop: {bare['frames_per_s']:,} frames/s; "
           f"engine/bare = {result['ratio_engine_to_bare']}")
+    for log in logs:
+        goal = "  (goal <= 2)  [" + ("pass" if log["ratio"] <= 2 else "FAIL") + "]" if log["format"] == ".log" else ""
+        print(f"replay of a {log['format']} file of {log['frames']:,} frames: {log['replay_s']} s, a bare "
+              f"can.LogReader loop {log['bare_s']} s: replay/bare = {log['ratio']}{goal}")
     for run, how in ((live, "a wake-up per frame"), (batched, "batches, 100 ms apart at most (the agent's)")):
         print(f"live at {run['rate_fps']:,} frames/s on a virtual bus, {how}: sent {run['sent']}, "
               f"received {run['received']}, lost {run['lost']} (goal 0)  "
