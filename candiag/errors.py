@@ -6,6 +6,7 @@
      +-- ModelError         a model file is broken (every problem at once)
      +-- ObservationError   observations name unknown observers or states
      +-- AdapterError       a bus, process or broker failed at the edge
+          +-- LogError      a recorded bus log cannot be read (candiag.buslog)
 """
 
 from __future__ import annotations
