@@ -133,7 +133,8 @@ class ReplayEngine:
 
     @property
     def t0(self) -> float | None:
-        """The log's time of its first frame (None before one with a time)."""
+        """The log's time at t = 0 (its first frame's; moved by a clock reset; None
+        before a frame with a time)."""
         return self.base
 
     def feed(self, msg: Any) -> None:
@@ -142,12 +143,7 @@ class ReplayEngine:
             now = msg.timestamp - base
             last = self.now
             if last <= now <= last + JUMP_S:  # false for NaN too
-                if now >= self.next_tick:
-                    self._advance(now)
-                self.now = self.last_frame = now
-                self.frames += 1
-                if self.router is not None:
-                    self.router.route(now, msg)
+                self._route(now, msg)
                 return
         self._irregular(msg)
 

@@ -131,18 +131,13 @@ def dead_after_2s():
 def test_a_blf_header_and_an_asc_last_line_give_the_end_after_a_dead_bus(tmp_path, capsys):
     """The bus dies at 2 s, the recording goes on to 7 s: the BLF header's
     stop time, the .asc's last event line."""
-    blf = tmp_path / "dead.blf"
-    writer = can.BLFWriter(str(blf))
-    for msg in dead_after_2s():
-        writer.on_message_received(msg)
-    writer.log_event("end of measurement", T0 + 7.0)
-    writer.stop()
-    asc = tmp_path / "dead.asc"
-    writer = can.ASCWriter(str(asc))
-    for msg in dead_after_2s():
-        writer.on_message_received(msg)
-    writer.log_event("Stop of measurement", T0 + 7.0)
-    writer.stop()
+    blf, asc = tmp_path / "dead.blf", tmp_path / "dead.asc"
+    for path, writer_type in ((blf, can.BLFWriter), (asc, can.ASCWriter)):
+        writer = writer_type(str(path))
+        for msg in dead_after_2s():
+            writer.on_message_received(msg)
+        writer.log_event("Stop of measurement", T0 + 7.0)
+        writer.stop()
     for path, source in ((blf, "the BLF header"), (asc, "the last line of the .asc")):
         code, lines = run(capsys, path)
         assert code == 1, path
