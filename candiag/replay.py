@@ -140,7 +140,10 @@ class ReplayEngine:
     def feed(self, msg: Any) -> None:
         base = self.base
         if base is not None and self._held is None:
-            now = msg.timestamp - base
+            try:
+                now = msg.timestamp - base
+            except TypeError:  # no number at all: the slow path says so
+                now = math.nan
             last = self.now
             if last <= now <= last + JUMP_S:  # false for NaN too
                 self._route(now, msg)

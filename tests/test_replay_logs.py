@@ -226,15 +226,28 @@ def test_bad_asc_lines_are_skipped_and_counted(tmp_path, capsys):
     assert s["bad_lines"][2]["reason"] == "not an ASC line"
 
 
-def test_a_broken_csv_stops_there_says_where_and_exits_2(tmp_path, capsys):
-    path = tmp_path / "bad.csv"
-    write_log(path, robot_bus(t0=T0, seconds=2.0))
-    lines = path.read_text().splitlines()
-    path.write_text("\n".join(lines[:200] + ["1,2,3"] + lines[200:]) + "\n")
-    code, out = run(capsys, path)
-    assert "bad.csv: broken at line 201: ValueError" in run.err
+def test_bad_csv_lines_are_skipped_and_a_broken_trc_stops_there_and_says_where(tmp_path, capsys):
+    csv = tmp_path / "bad.csv"
+    write_log(csv, robot_bus(t0=T0, seconds=4.0, drive_until=2.5))
+    lines = csv.read_text().splitlines()
+    csv.write_text("\n".join(lines[:200] + ["1,2,3", "x" * 10_000] + lines[200:]) + "\n")
+    code, out = run(capsys, csv)
+    assert code == 1 and diagnoses(out)[-1] == ["drive"]  # the fault after the bad lines
+    s = summary(out)
+    assert s["skipped_lines"] == 2 and s["read_error"] is None
+    assert [(b["line"], b["reason"][:40]) for b in s["bad_lines"]] == \
+        [(201, "ValueError: not enough values to unpack "), (202, "ValueError: longer than 4096 characters")]
+    assert s["bus"]["frames"] == len(lines) - 1  # all but the header
+
+    trc = tmp_path / "bad.trc"
+    write_log(trc, robot_bus(t0=T0, seconds=2.0))
+    lines = trc.read_text().splitlines()
+    bad = "     99       1.000 DT  1     0XYZ Rx -  8    00 00 00 00 00 00 00 00"
+    trc.write_text("\n".join(lines[:200] + [bad] + lines[200:]) + "\n")
+    code, out = run(capsys, trc)
+    assert "bad.trc: broken at line 201: " in run.err
     assert code == 2 and diagnoses(out) == []  # healthy up to there, but not all was read
-    assert summary(out)["read_error"].startswith(f"{path}: broken at line 201")
+    assert summary(out)["read_error"].startswith(f"{trc}: broken at line 201")
 
 
 # -- timestamps -------------------------------------------------------------------------
@@ -410,3 +423,17 @@ def test_ever_new_ids_do_not_grow_the_statistics(tmp_path, capsys):
     code, out = run(capsys, path)
     bus = summary(out)["bus"]
     assert len(bus["ids"]) == MAX_IDS and bus["frames"] == MAX_IDS + 1000
+
+
+def test_the_engine_takes_a_frame_without_a_number_for_a_time(robot):
+    from candiag.replay import ReplayEngine
+
+    engine = ReplayEngine(robot)
+    frames = robot_bus(t0=T0, seconds=1.0)
+    frames[10].timestamp = None
+    frames[0].timestamp = "garbage"
+    for msg in frames:
+        engine.feed(msg)
+    engine.finish()
+    assert engine.frames == len(frames) and engine.timestamps.counts["not_a_time"] == 2
+    assert [i["frame"] for i in engine.timestamps.first] == [1, 11]

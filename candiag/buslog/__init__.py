@@ -6,10 +6,12 @@ python-can reads, opened safely and read to the end whatever is in them.
 - Text formats are read in bounded lines (:mod:`.lines`), binary objects
   with bounded sizes (:mod:`.blf`): memory stays flat in the log's length.
 - candump ``.log`` and ``.asc`` are read line by line by readers of our
-  own (:mod:`.candump`; :mod:`.asc` over python-can's line parsing): a
+  own (:mod:`.candump`; :mod:`.asc` over python-can's line parsing), a
+  ``.csv`` by python-can's reader, a new one after a line it fails on: a
   line that cannot be read is counted and skipped, the first
   :data:`MAX_REPORTED` kept with their numbers, the rest is read on. Other
-  formats stop at their first broken record (:attr:`BusLog.error`).
+  formats (BLF, TRC, ...) stop at their first broken record
+  (:attr:`BusLog.error`).
 - An id with SocketCAN's CAN_ERR_FLAG is an error frame in every format,
   its class bits and data kept.
 - Where the format records the recording's end (BLF's header, the last
@@ -150,6 +152,20 @@ class BusLog:
             if frame is not None:
                 yield frame
 
+    def _csv(self, lines: TextLines) -> Iterator[Any]:
+        """python-can's CSV reader, a new one after each line it fails on
+        (its lines are independent; the header it skips is an empty line)."""
+        import can
+
+        while True:
+            try:
+                for msg in can.CSVReader(lines):
+                    yield as_error_frame(msg)
+                return
+            except (ValueError, TypeError) as exc:  # binascii.Error is a ValueError
+                self.bad_line(lines.line, lines.text, f"{type(exc).__name__}: {exc}")
+                lines.resume()
+
     def _python_can(self) -> Iterator[Any]:
         import can
 
@@ -169,7 +185,7 @@ class BusLog:
         elif self.format in ("csv", "trc"):
             lines = TextLines(self._raw)
             self._position = lambda: lines.line
-            reader = (can.CSVReader if self.format == "csv" else can.TRCReader)(lines)
+            reader = can.TRCReader(lines) if self.format == "trc" else None
         else:  # db, mf4: python-can opens them itself (by path; not from standard input)
             if self.path == "-":
                 raise LogError(f"a .{self.format} log cannot be read from standard input")
@@ -178,6 +194,8 @@ class BusLog:
             reader = can.LogReader(self.path)
         if self.format in ("asc", "blf"):
             yield from reader  # they mark error frames themselves
+        elif self.format == "csv":
+            yield from self._csv(lines)
         else:
             for msg in reader:
                 count += 1

@@ -62,15 +62,27 @@ class TextLines:
         self._raw = raw
         self._lines = numbered_lines(raw)
         self.line = 0
+        self.text = ""  # the last line handed out
+        self._header = False
 
     def __iter__(self) -> "TextLines":
         return self
 
     def __next__(self) -> str:
+        if self._header:
+            self._header = False
+            return "\n"
         self.line, text = next(self._lines)
         if text is OVERLONG:
-            raise ValueError(f"line {self.line} is longer than {MAX_LINE} characters")
+            self.text = ""
+            raise ValueError(f"longer than {MAX_LINE} characters")
+        self.text = text
         return text + "\n"
+
+    def resume(self) -> None:
+        """A reader that skips a header line goes on at the next line: it
+        gets an empty one first."""
+        self._header = True
 
     def readline(self) -> str:
         try:
