@@ -11,6 +11,6 @@ from .conftest import ROOT
 
 def test_frames_benchmark_runs():
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "frames.py"), "--frames", "3000",
-                           "--live-s", "0.3", "--json"], capture_output=True, text=True, timeout=120)
+                           "--log-frames", "3000", "--live-s", "0.3", "--json"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert '"replay"' in proc.stdout and '"live"' in proc.stdout
+    assert '"replay"' in proc.stdout and '"live"' in proc.stdout and '"replay_logs"' in proc.stdout
