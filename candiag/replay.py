@@ -316,9 +316,10 @@ def replay(model: Model, messages: Iterable[Any], settle_s: float | None = None,
     log's own end where its format records it, else its last frame)."""
     engine = ReplayEngine(model, settle_s, bus)
     error = None
+    feed = engine.feed
     try:
         for msg in messages:
-            engine.feed(msg)
+            feed(msg)
     except LogError as exc:
         error = str(exc)
     error = error or getattr(messages, "error", None)
