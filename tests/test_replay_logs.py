@@ -437,3 +437,16 @@ def test_the_engine_takes_a_frame_without_a_number_for_a_time(robot):
     engine.finish()
     assert engine.frames == len(frames) and engine.timestamps.counts["not_a_time"] == 2
     assert [i["frame"] for i in engine.timestamps.first] == [1, 11]
+
+
+def test_a_flood_of_error_frames_at_one_instant_is_bounded(robot):
+    from candiag.observers.busstate import MAX_ERRORS
+    from candiag.replay import ReplayEngine
+
+    engine = ReplayEngine(robot)
+    for i in range(MAX_ERRORS + 5000):  # every time unreadable: all judged at 0
+        engine.feed(error_frame(math.nan, ERROR_PASSIVE))
+    engine.finish()
+    state = engine.monitor.logics["can0_state"]
+    assert len(state.errors) == MAX_ERRORS and state.error_frames == MAX_ERRORS + 5000
+    assert state.state.value == "violated"

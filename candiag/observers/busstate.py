@@ -74,6 +74,12 @@ def decode_error_frame(can_id: int, data: bytes) -> ErrorFrame:
     )
 
 
+#: error frames kept for the rate at most (a flood at one instant, as a log
+#: whose times are unreadable gives, must not grow memory; the rate it
+#: shows is then far over any bound anyway)
+MAX_ERRORS = 65536
+
+
 class BusState(ObserverLogic):
     """Bus-off, error-passive, error frames per second, silence."""
 
@@ -88,7 +94,7 @@ class BusState(ObserverLogic):
 
     def _reset(self, now: float) -> None:
         self.last_frame: float | None = None
-        self.errors: deque[float] = deque()
+        self.errors: deque[float] = deque(maxlen=MAX_ERRORS)
         self.by_class: dict[str, int] = {}
         self.error_frames = 0
         self.bus_off_at: float | None = None
