@@ -25,9 +25,10 @@ back never makes "gaps of 0 ms".
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from .buslog import BusLog, LogError
 from .diagnosis import Kernel
@@ -50,6 +51,10 @@ MAX_TIMESTAMP = 1e10
 #: a recorded end this much before the last frame is still the end (BLF's
 #: header keeps milliseconds)
 END_SLACK_S = 0.001
+#: with a sink, events are handed on once the replay is this far past them
+#: (an event is never dated before the tick that came before it; the rest
+#: is margin): the timeline is not kept, memory stays flat in the log's length
+FLUSH_LAG_S = 1.0
 #: timestamp problems kept with their place (all are counted)
 MAX_REPORTED = 5
 
@@ -99,9 +104,11 @@ class TimestampIssues:
 class ReplayEngine:
     """Feeds frames (python-can Message-like, with ``.timestamp``, and a
     ``.line`` where the reader knows it) in the log's order; collects the
-    timeline."""
+    timeline, or with ``sink`` hands each event to it in time order as soon
+    as no earlier one can come."""
 
-    def __init__(self, model: Model, settle_s: float | None = None, bus: str | None = None) -> None:
+    def __init__(self, model: Model, settle_s: float | None = None, bus: str | None = None,
+                 sink: Callable[[TimelineEvent], None] | None = None) -> None:
         self.model = model
         logics = {oid: build_observer(spec) for oid, spec in model.observers.items()
                   if spec.type in BUS_LEVEL}
@@ -126,6 +133,11 @@ class ReplayEngine:
         self.end_from: str | None = None
         self.timestamps = TimestampIssues()
         self.timeline: list[TimelineEvent] = []
+        self.faults = 0  # diagnoses with something violated
+        self._sink = sink
+        self._pending: list[tuple[float, int, TimelineEvent]] = []  # a heap, with a sink
+        self._emitted = 0
+        self._last_tick = 0.0
         self._diagnosed: tuple[str, ...] = ()
         self._held: tuple[Any, float] | None = None  # a frame after a forward jump
         self._back: tuple[float, int] | None = None  # (time, frame number) of the last step back
@@ -228,19 +240,34 @@ class ReplayEngine:
         self._tick(now)
         self.next_tick = now + TICK_S
 
+    def _emit(self, event: TimelineEvent) -> TimelineEvent:
+        if self._sink is None:
+            self.timeline.append(event)
+        else:
+            heapq.heappush(self._pending, (event.t, self._emitted, event))
+        self._emitted += 1
+        return event
+
+    def _flush(self, before: float) -> None:
+        pending, sink = self._pending, self._sink
+        while pending and pending[0][0] < before:
+            sink(heapq.heappop(pending)[2])  # type: ignore[misc]
+
     def _tick(self, now: float) -> None:
+        if self._pending:
+            self._flush(self._last_tick - FLUSH_LAG_S)
+        self._last_tick = now
         changes = self.monitor.tick(now)
         for change in changes:
-            self.timeline.append(TimelineEvent(change.at, change.state.value, change.observer,
-                                               detail=change.detail))
+            self._emit(TimelineEvent(change.at, change.state.value, change.observer, detail=change.detail))
         for notice in self.monitor.notices():
-            self.timeline.append(TimelineEvent(notice.at, "notice", notice.observer, detail=notice.what))
+            self._emit(TimelineEvent(notice.at, "notice", notice.observer, detail=notice.what))
         if self.monitor.stable(now):
             violated = tuple(self.monitor.violated())
             if violated != self._diagnosed:
                 self._diagnose(self.monitor.last_change + self.monitor.settle_s, violated)
 
-    def _diagnose(self, at: float, violated: tuple[str, ...]) -> None:
+    def _diagnose(self, at: float, violated: tuple[str, ...]) -> TimelineEvent:
         self._diagnosed = violated
         states = {oid: logic.state for oid, logic in self.monitor.logics.items()
                   if logic.state is not ObserverState.UNKNOWN}
@@ -251,13 +278,16 @@ class ReplayEngine:
             extra["unexplained"] = list(result.unexplained)
         detail = "all services work properly" if not result.fault else \
             f"{result.count} minimal diagnos{'is' if result.count == 1 else 'es'}"
-        self.timeline.append(TimelineEvent(at, "diagnosis", components=top, detail=detail, extra=extra))
+        if violated:
+            self.faults += 1
+        return self._emit(TimelineEvent(at, "diagnosis", components=top, detail=detail, extra=extra))
 
     def finish(self, end: float | None = None, end_from: str | None = None) -> list[TimelineEvent]:
         """Tick up to the end of the recording, ``end`` (seconds on the
         timeline's clock, from ``end_from``) where it is known, else the
         last frame, diagnose what is still unsettled, and return the
-        timeline in time order."""
+        timeline in time order (with a sink: hand the rest to it, return
+        nothing)."""
         self._release()
         if self.base is None and not self.frames:
             self.judged_to = 0.0
@@ -269,8 +299,10 @@ class ReplayEngine:
         self._advance(judged_to)
         violated = tuple(self.monitor.violated())
         if violated != self._diagnosed:  # the log ended before the settle time passed
-            self._diagnose(judged_to, violated)
-            self.timeline[-1].extra["settled"] = False
+            self._diagnose(judged_to, violated).extra["settled"] = False
+        if self._sink is not None:
+            self._flush(math.inf)
+            return []
         return sorted(self.timeline, key=lambda e: e.t)
 
     def waiting(self) -> list[str]:
@@ -307,14 +339,17 @@ def read_log(path: str, fmt: str | None = None) -> BusLog:
 
 
 def replay(model: Model, messages: Iterable[Any], settle_s: float | None = None,
-           bus: str | None = None, end: float | None = None
+           bus: str | None = None, end: float | None = None,
+           sink: Callable[[TimelineEvent], None] | None = None,
            ) -> tuple[list[TimelineEvent], ReplayEngine, str | None]:
     """The timeline of ``messages`` (a :class:`BusLog`, or any frames),
     the engine (its :meth:`~ReplayEngine.summary`), and the error that
     stopped the reading (None if it read to the end). ``end``: seconds on
     the timeline's clock up to which the recording went on (else the
-    log's own end where its format records it, else its last frame)."""
-    engine = ReplayEngine(model, settle_s, bus)
+    log's own end where its format records it, else its last frame).
+    With ``sink`` the events go to it as they are found (the error last)
+    and the timeline returned is empty."""
+    engine = ReplayEngine(model, settle_s, bus, sink)
     error = None
     feed = engine.feed
     try:
@@ -331,5 +366,9 @@ def replay(model: Model, messages: Iterable[Any], settle_s: float | None = None,
             end, end_from = log_end - engine.base, getattr(messages, "end_from", None)
     timeline = engine.finish(end, end_from)
     if error is not None:
-        timeline.append(TimelineEvent(engine.now, "error", detail=error))
+        event = TimelineEvent(engine.now, "error", detail=error)
+        if sink is None:
+            timeline.append(event)
+        else:
+            sink(event)
     return timeline, engine, error

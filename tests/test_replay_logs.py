@@ -450,3 +450,37 @@ def test_a_flood_of_error_frames_at_one_instant_is_bounded(robot):
     state = engine.monitor.logics["can0_state"]
     assert len(state.errors) == MAX_ERRORS and state.error_frames == MAX_ERRORS + 5000
     assert state.state.value == "violated"
+
+
+def test_events_go_out_as_found_in_the_order_of_the_timeline(tmp_path, robot):
+    """A sink gets what the timeline holds, in the same order, on a log
+    with a fault, a recovery, jumps and a flood of EMCYs."""
+    from candiag.replay import replay
+
+    frames = [m for m in robot_bus(t0=T0, seconds=6.0)
+              if not (m.arbitration_id in (0x182, 0x702) and T0 + 1.0 <= m.timestamp < T0 + 2.5)]
+    frames += [can.Message(timestamp=T0 + 3.0 + i * 0.005, arbitration_id=0x082, is_extended_id=False,
+                           data=bytes([0x10 if i % 2 else 0, 0x10, 1, 0, 0, 0, 0, 0])) for i in range(200)]
+    frames.sort(key=lambda m: m.timestamp)
+    frames[500].timestamp -= 3.0
+    frames[700].timestamp = math.nan
+    kept, _, _ = replay(robot, frames, end=9.0)
+    got = []
+    assert replay(robot, frames, end=9.0, sink=got.append)[0] == []
+    assert [e.to_json() for e in got] == [e.to_json() for e in kept]
+    assert len(got) > 200 and {"notice", "diagnosis", "violated", "ok"} <= {e.event for e in got}
+
+
+def test_memory_stays_flat_in_the_number_of_events(tmp_path):
+    """An EMCY every 5 ms, raised and reset: a notice and two changes each."""
+    logs = {}
+    for n in (10_000, 100_000):
+        path = logs[n] = tmp_path / f"emcy{n}.log"
+        with open(path, "w") as f:
+            for i in range(n):
+                code = "0010" if i % 2 else "0000"
+                f.write(f"({T0 + i * 0.005:.6f}) can0 082#{code}010000000000\n")
+    code, out_small, _, rss_small = replay_rss(logs[10_000], "--json")
+    code, out_big, _, rss_big = replay_rss(logs[100_000], "--json")
+    assert out_big.count('"event": "notice"') == 50_000
+    assert rss_big - rss_small < 8, (rss_small, rss_big)

@@ -53,19 +53,20 @@ def _do_replay(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     settle = args.settle_ms / 1e3 if args.settle_ms is not None else None
-    timeline, engine, error = replay(model, log, settle, args.bus, args.end)
+
+    def show(event: TimelineEvent) -> None:  # as found: the timeline is not kept
+        print(json.dumps(event.to_json()) if args.json else _line(event))
+
+    _, engine, error = replay(model, log, settle, args.bus, args.end, sink=show)
     if error is not None:
         print(f"error: {error} (what was read before still counts)", file=sys.stderr)
     summary = {**engine.summary(), "lines": log.lines, "skipped_lines": log.skipped,
                "bad_lines": [b.to_json() for b in log.bad], "read_error": error}
-    for event in timeline:
-        print(json.dumps(event.to_json()) if args.json else _line(event))
     if args.json:
         print(json.dumps(TimelineEvent(summary["judged_to_s"], "summary", extra=summary).to_json()))
     else:
         _print_summary(engine, summary)
-    faulty = any(e.event == "diagnosis" and (e.components or e.extra.get("violated")) for e in timeline)
-    if faulty:
+    if engine.faults:
         return 1
     unreadable = log.unreadable or engine.timestamps.counts["not_a_time"] or engine.frames == 0
     return 2 if unreadable else 0
