@@ -13,6 +13,11 @@ order, followed by an ``event log recovered`` record. Only whole lines
 reach the file: a write that stopped short is cut back off. Log lines:
 ``event log failed: path=... error=... pending=N`` (ERROR, once per
 failure) and ``event log recovered: path=... written=N dropped=M``.
+
+A path that another user could swap (a link at it, a directory on the way
+writable by others without the sticky bit: :func:`candiag.paths.check_path`)
+is refused at once with a :class:`CandiagError`; the file is only ever
+opened with ``O_NOFOLLOW``.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Iterator
 
+from ..paths import check_path, make_dirs, open_append
+
 logger = logging.getLogger(__name__)
 
 #: records kept in memory at most while the log cannot be written
@@ -36,7 +43,7 @@ class EventLog:
     def __init__(self, path: str | Path, *, fsync: bool = True,
                  wall: Any = time.time, clock: Any = time.monotonic,
                  ring_size: int = RING_SIZE, retry_s: float = 1.0) -> None:
-        self.path = Path(path)
+        self.path = check_path(path, "event log")
         self._fsync = fsync
         self._wall, self._clock = wall, clock
         self._lock = threading.Lock()
@@ -58,8 +65,8 @@ class EventLog:
             self._failed(exc)
 
     def _open(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
+        make_dirs(self.path.parent)
+        fd = open_append(self.path, read=True)
         try:
             size = os.fstat(fd).st_size
             # end a line torn by a kill, so the next record stays whole (with

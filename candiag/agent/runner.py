@@ -21,6 +21,7 @@ from ..model.types import Kind, Model, ObserverType
 from ..monitor import Monitor
 from ..observers import Heartbeat
 from ..observers.frames import routers_for
+from ..paths import check_path
 from ..report import build_report
 from ..waker import Waker
 from .control import ControlServer
@@ -63,6 +64,7 @@ class Agent:
             else channel_coalesce_s
         self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
         self.lock = threading.Lock()
+        check_path(log_dir, "log directory", directory=True)  # root appends to what is in it
         self.log = EventLog(event_log)
         self.on_event = on_event
         self.ready_checks = dict(ready_checks or {})

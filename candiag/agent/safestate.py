@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from ..paths import make_dirs, open_append
+
 logger = logging.getLogger(__name__)
 
 Emit = Callable[[str, dict], None]
@@ -83,9 +85,8 @@ class SafeState:
             raise ValueError("empty command")
         out: int | object = subprocess.DEVNULL
         try:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            out = os.open(self.log_dir / f"{component}.safe-state.log",
-                          os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
+            make_dirs(self.log_dir)
+            out = open_append(self.log_dir / f"{component}.safe-state.log")
         except OSError as exc:  # a full disk must not keep the robot from its safe state
             logger.warning("safe state output not logged: component=%s error=%s", component, exc)
         try:

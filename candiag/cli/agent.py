@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -12,6 +13,8 @@ from pathlib import Path
 from ..agent.control import default_socket_path, query
 from ..errors import CandiagError
 from ..model import load_model
+from ..model.trust import check_model_trust
+from ..paths import state_dir
 from ..report import render_report
 
 
@@ -23,11 +26,15 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                     "diagnoses and the repair plan is executed. Stops cleanly on SIGINT/SIGTERM.")
     run.add_argument("model", help="model file (YAML)")
     run.add_argument("--dry-run", action="store_true", help="diagnose and plan, change nothing")
-    run.add_argument("--event-log", default="candiag-events.jsonl",
-                     help="append-only JSON-lines event log (default: ./candiag-events.jsonl)")
+    run.add_argument("--event-log", default=str(state_dir() / "events.jsonl"),
+                     help="append-only JSON-lines event log (default: %(default)s)")
     run.add_argument("--socket", default=None,
                      help=f"control socket for 'candiag status' (default: {default_socket_path()})")
-    run.add_argument("--log-dir", default="candiag-logs", help="per-service output logs")
+    run.add_argument("--log-dir", default=str(state_dir() / "logs"),
+                     help="per-service output logs (default: %(default)s)")
+    run.add_argument("--trust-model", action="store_true",
+                     help="run a model (or EDS file) that other users can change: for "
+                          "development only (its commands run as this user)")
     run.add_argument("--settle-ms", type=float, help="settle time (default: from the observers)")
     run.add_argument("--launch", action="store_true",
                      help="start the model's process services that are not running")
@@ -67,7 +74,10 @@ def _set_option(parser: argparse.ArgumentParser) -> None:
 def _model(args: argparse.Namespace):
     from ..model.overrides import apply_overrides
 
-    return apply_overrides(load_model(args.model), args.set)
+    model = load_model(args.model)
+    if not getattr(args, "trust_model", True):  # (check runs none of its commands)
+        check_model_trust(args.model, model)
+    return apply_overrides(model, args.set)
 
 
 def _do_run(args: argparse.Namespace) -> int:
@@ -82,22 +92,57 @@ def _do_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _status_socket(args: argparse.Namespace) -> Path:
+    """--socket, else $CANDIAG_SOCKET or the default, else a running
+    demo's control socket when nothing is at the default."""
+    if args.socket:
+        return Path(args.socket)
+    path = default_socket_path()
+    if "CANDIAG_SOCKET" not in os.environ and not path.exists():
+        from ..demo.run import demo_socket_path
+
+        if demo_socket_path().exists():
+            return demo_socket_path()
+    return path
+
+
+def _status(path: Path) -> dict:
+    """The agent's report, checked for what the exit status and the text
+    rest on: a malformed one is an error, never a traceback."""
+    report = query(path, {"cmd": "status"})
+    if "error" in report:
+        raise CandiagError(f"the agent answered: {report['error']}")
+    if not isinstance(report.get("healthy"), bool):
+        raise CandiagError(f"the agent on {path} sent a malformed report: 'healthy' is "
+                           f"{report.get('healthy')!r}, not true or false")
+    return report
+
+
+def _render(report: dict, path: Path) -> str:
+    try:
+        return render_report(report)
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as exc:
+        raise CandiagError(f"the agent on {path} sent a malformed report: "
+                           f"{type(exc).__name__} {exc}") from exc
+
+
 def _do_status(args: argparse.Namespace) -> int:
-    path = args.socket or default_socket_path()
+    path = _status_socket(args)
     if args.watch is not None:
         try:
             while True:
-                report = query(path, {"cmd": "status"})
-                sys.stdout.write("\x1b[H\x1b[2J" + render_report(report) + "\n")
+                report = _status(path)
+                sys.stdout.write("\x1b[H\x1b[2J" + _render(report, path) + "\n")
                 sys.stdout.flush()
                 time.sleep(max(0.1, args.watch))
         except KeyboardInterrupt:
             return 0
-    report = query(path, {"cmd": "status"})
-    if "error" in report:
-        raise CandiagError(f"the agent answered: {report['error']}")
-    _print(report, args.json)
-    return 0 if report.get("healthy") else 1
+    report = _status(path)
+    if args.json:
+        _print(report, True)
+    else:
+        print(_render(report, path))
+    return 0 if report["healthy"] else 1
 
 
 def _do_check(args: argparse.Namespace) -> int:

@@ -23,13 +23,13 @@ def _do_inject(args: argparse.Namespace) -> int:
     import sys
 
     from ..demo.robot import FAULTS_BY_NAME
-    from ..demo.run import DEMO_SOCKET
+    from ..demo.run import demo_socket_path
 
     if args.fault not in FAULTS_BY_NAME:
         print(f"error: unknown fault {args.fault}; known faults: {', '.join(FAULTS_BY_NAME)}",
               file=sys.stderr)
         return 2
-    answer = query(args.socket or DEMO_SOCKET, {"cmd": "inject", "fault": args.fault})
+    answer = query(args.socket or demo_socket_path(), {"cmd": "inject", "fault": args.fault})
     if "error" in answer:
         print(f"error: {answer['error']}", file=sys.stderr)
         return 2

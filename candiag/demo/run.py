@@ -14,10 +14,18 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ..agent.control import ControlServer
+from ..paths import private_runtime_dir
 from .environment import BusChoice
 from .robot import FAULTS, FAULTS_BY_NAME, DemoRobot, wait_for
 
-DEMO_SOCKET = Path(tempfile.gettempdir()) / "candiag-demo.sock"
+
+
+def demo_socket_path() -> Path:
+    """The demo's control socket (inject, status), in this user's private
+    directory (0700): ``TMPDIR/candiag-UID/demo.sock``."""
+    return private_runtime_dir() / "demo.sock"
+
+
 START_TIMEOUT_S = 30.0
 RECOVER_TIMEOUT_S = 30.0
 
@@ -106,7 +114,7 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
     _log_to_file(workdir / "candiag.log")
     timeline = Timeline(show)
     robot = DemoRobot(bus, workdir, timeline.on_event, settle_s=settle_s)
-    server = ControlServer(DEMO_SOCKET, lambda req: _control(robot, req))
+    server = ControlServer(demo_socket_path(), lambda req: _control(robot, req))
     rows: list[dict] = []
     try:
         server.start()  # first: a second demo must fail before it starts a robot
@@ -142,8 +150,8 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
             _table(rows, out)
         if keep_running:
             if show:
-                print(f"\nthe robot keeps running: candiag inject FAULT, candiag status --socket "
-                      f"{workdir / 'agent.sock'}; Ctrl-C ends", file=show)
+                print("\nthe robot keeps running: candiag inject FAULT, candiag status; "
+                      "Ctrl-C ends", file=show)
             threading.Event().wait()
         return 0 if all(r["correct"] for r in rows) else 1
     except KeyboardInterrupt:
@@ -177,7 +185,9 @@ def _control(robot: DemoRobot, request: dict) -> dict:
         return {"injected": request.get("fault")}
     if request.get("cmd") == "faults":
         return {"faults": [f.name for f in FAULTS]}
-    return {"error": "known commands: inject, faults, ping"}
+    if request.get("cmd") == "status":
+        return robot.agent.report()
+    return {"error": "known commands: inject, faults, status, ping"}
 
 
 def _table(rows: list[dict], out: TextIO) -> None:

@@ -31,7 +31,7 @@ KIND_SECTION = {
 COMMON_KEYS = ("prior", "fault_mode", "repair", "description")
 KIND_KEYS = {
     Kind.SERVICE: ("run", "backend", "cwd", "env", "unit", "pid_file", "match", "ready_event",
-                   "on_agent_exit"),
+                   "on_agent_exit", "user"),
     Kind.CANOPEN_NODE: ("node_id", "bus", "eds", "heartbeat_ms", "reset", "sdo", "emulate",
                         "boot_timeout_ms"),
     Kind.CAN_NODE: ("bus",),
@@ -229,7 +229,8 @@ class _Builder:
                     "env": MappingProxyType(f.get("env", ENV, default={})),
                     "unit": f.get("unit", TEXT), "pid_file": f.get("pid_file", TEXT),
                     "match": f.get("match", TEXT), "ready_event": f.get("ready_event", TEXT),
-                    "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep")}
+                    "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep"),
+                    "user": f.get("user", TEXT)}
         if kind is Kind.BROKER:
             run = f.get("run", ARGV)
             backend = f.get("backend", choice([b.value for b in Backend]),

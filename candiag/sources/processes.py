@@ -71,8 +71,8 @@ import psutil
 
 from ..model.types import Component, Kind, Model, ObserverType
 from ..observers.process import ProcessSample
-from ..supervisor.observe import find_process
-from ..supervisor.os_effects import ProcInfo
+from ..supervisor.observe import find_process, owner_uids
+from ..supervisor.os_effects import ProcInfo, all_processes, user_id
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +132,7 @@ class ProcessSource:
                 if o.type in PROCESS_OBSERVERS and o.component is not None]
         self.components: dict[str, Component] = {
             cid: model.components[cid] for cid in dict.fromkeys(ids)}
+        self._uids = {cid: owner_uids(comp, user_id) for cid, comp in self.components.items()}
         self.pid_of = pid_of
         self.rescan_s = rescan_s
         #: services read in full at every sample: an observer judges more than life
@@ -144,7 +145,7 @@ class ProcessSource:
         self._pidfds: dict[int, str] = {}  # pidfd -> service
         self._pidpoll = select.poll()
         self.rss_every = max(1, rss_every)
-        self._processes = processes or _all_processes
+        self._processes = processes or all_processes
         self._tracked: dict[str, _Tracked] = {}
         self._scanned: dict[str, int] = {}  # found by a scan: service -> pid
         self._last_scan: float | None = None
@@ -224,7 +225,8 @@ class ProcessSource:
             run = params.get("run")
             info = find_process(procs, argv=tuple(run) if run else None,  # type: ignore[arg-type]
                                 match=str(match) if match else None,
-                                name=sid if not match and not run else None)
+                                name=sid if not match and not run else None,
+                                uids=self._uids[sid])
             if info is not None:
                 hits[sid] = info.pid
                 self._scanned[sid] = info.pid
@@ -374,12 +376,3 @@ def _read_pid(path: str) -> int | None:
     return pid if pid > 0 else None
 
 
-def _all_processes() -> Iterable[ProcInfo]:
-    """Every live process but this one, as the supervisor's search sees it."""
-    own = psutil.Process().pid
-    for proc in psutil.process_iter(["pid", "ppid", "name", "cmdline", "status"]):
-        info = proc.info
-        if info["pid"] == own or info["status"] == psutil.STATUS_ZOMBIE:
-            continue
-        yield ProcInfo(info["pid"], info["ppid"] or 0, info["name"] or "",
-                       tuple(info["cmdline"] or ()))

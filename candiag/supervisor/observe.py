@@ -8,16 +8,23 @@ planner lists such services under ``cannot_restart``).
 
 ``match`` rule: a process matches if its name equals ``match`` or
 ``match`` is a substring of its command line joined by spaces.
+
+Only a process of the agent's own user, or of the service's ``user`` in the
+model, is ever taken for a service (:func:`owner_uids`): another user's
+process with the same command line is passed over (``not adopted:`` in
+the log, once per process).
 """
 
 from __future__ import annotations
 
 import logging
 import posixpath
-from typing import Iterable, Sequence
+from typing import Callable, Collection, Iterable, Sequence
 
 from ..model.types import Component
-from . import NotRestartableError, ReadyCheck, ServiceState, StartResult, StopResult
+from . import (
+    NotRestartableError, ReadyCheck, ServiceState, StartResult, StopResult, SupervisorError,
+)
 from .os_effects import Effects, ProcInfo
 
 logger = logging.getLogger(__name__)
@@ -36,13 +43,54 @@ def _text_matches(info: ProcInfo, match: str) -> bool:
     return info.name == match or match in " ".join(info.cmdline)
 
 
+def owner_uids(component: Component, user_id: Callable[[str | None], int]) -> frozenset[int]:
+    """Whose processes may be taken for ``component``: the agent's user and
+    the model's ``user`` (a name or a numeric uid), by ``user_id``
+    (:meth:`Effects.user_id`). Raises :class:`SupervisorError` for a user
+    this system does not know."""
+    uids = {user_id(None)}
+    user = component.params.get("user")
+    if user is not None:
+        text = str(user)
+        try:
+            uids.add(user_id(text))
+        except KeyError:
+            raise SupervisorError(f"unknown user: service={component.id} user={text}") from None
+    return frozenset(uids)
+
+
+#: (pid, uid) of processes passed over and logged (bounded)
+_NOT_ADOPTED: set[tuple[int, int | None]] = set()
+
+
 def find_process(processes: Iterable[ProcInfo], *, argv: Sequence[str] | None = None,
-                 match: str | None = None, name: str | None = None) -> ProcInfo | None:
+                 match: str | None = None, name: str | None = None,
+                 uids: Collection[int] | None = None) -> ProcInfo | None:
     """The process that is the service: by ``match`` if given, else by
-    ``argv``, else by ``name`` (exact process name). Of several, the one
-    whose parent does not match too (the service, not its children),
-    then the lowest pid."""
+    ``argv``, else by ``name`` (exact process name), and, with ``uids``,
+    run by one of them. Of several, the one whose parent does not match
+    too (the service, not its children), then the lowest pid."""
     found = []
+    for info in _hits(processes, argv, match, name):
+        if uids is not None and info.uid not in uids:
+            if (info.pid, info.uid) not in _NOT_ADOPTED:
+                if len(_NOT_ADOPTED) > 1024:
+                    _NOT_ADOPTED.clear()
+                _NOT_ADOPTED.add((info.pid, info.uid))
+                logger.warning("not adopted: pid=%d uid=%s cmdline=%s expected_uids=%s", info.pid,
+                               info.uid, " ".join(info.cmdline)[:200],
+                               ",".join(map(str, sorted(uids))))
+            continue
+        found.append(info)
+    if not found:
+        return None
+    pids = {info.pid for info in found}
+    roots = [info for info in found if info.ppid not in pids] or found
+    return min(roots, key=lambda info: info.pid)
+
+
+def _hits(processes: Iterable[ProcInfo], argv: Sequence[str] | None, match: str | None,
+          name: str | None) -> Iterable[ProcInfo]:
     for info in processes:
         if match is not None:
             hit = _text_matches(info, match)
@@ -53,12 +101,7 @@ def find_process(processes: Iterable[ProcInfo], *, argv: Sequence[str] | None = 
         else:
             hit = False
         if hit:
-            found.append(info)
-    if not found:
-        return None
-    pids = {info.pid for info in found}
-    roots = [info for info in found if info.ppid not in pids] or found
-    return min(roots, key=lambda info: info.pid)
+            yield info
 
 
 class ObservedService:
@@ -72,6 +115,7 @@ class ObservedService:
         self.match = component.params.get("match")
         run = component.params.get("run")
         self.argv: tuple[str, ...] | None = tuple(run) if run else None  # type: ignore[arg-type]
+        self.uids = owner_uids(component, effects.user_id)
         self._last: int | None = None
         self._seen = False
 
@@ -85,7 +129,8 @@ class ObservedService:
         pid = self._from_pid_file()
         if pid is None and (self.match is not None or self.argv or self.pid_file is None):
             info = find_process(self.effects.processes(), argv=self.argv, match=self.match,
-                                name=self.id if self.match is None and not self.argv else None)
+                                name=self.id if self.match is None and not self.argv else None,
+                                uids=self.uids)
             pid = info.pid if info is not None else None
         if pid != self._last:
             if pid is not None:

@@ -18,13 +18,16 @@ from __future__ import annotations
 
 import datetime
 import os
+import pwd
 import signal
 import subprocess
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Protocol, Sequence
+from typing import Iterator, Mapping, Protocol, Sequence
 
 import psutil
+
+from ..paths import make_dirs, open_append
 
 __all__ = [
     "Effects", "FakeBehaviour", "OsEffects", "ProcInfo", "RecordingEffects", "RunResult",
@@ -48,6 +51,28 @@ class ProcInfo:
     ppid: int
     name: str
     cmdline: tuple[str, ...]
+    uid: int | None = None  # its real user id (None: not known, never adopted)
+
+
+def user_id(name: str | None = None) -> int:
+    """The agent's (effective) user id, or that of the user ``name`` (a
+    name or a number); KeyError for a user this system does not know."""
+    if name is None:
+        return os.geteuid()
+    return int(name) if name.isdigit() else pwd.getpwnam(name).pw_uid
+
+
+def all_processes() -> Iterator[ProcInfo]:
+    """Every live process but this one, as a search by name or command
+    line sees it (with its real user id)."""
+    me = os.getpid()
+    for proc in psutil.process_iter(["pid", "ppid", "name", "cmdline", "status", "uids"]):
+        info = proc.info
+        if info["pid"] == me or info["status"] == psutil.STATUS_ZOMBIE:
+            continue
+        uids = info["uids"]
+        yield ProcInfo(info["pid"], info["ppid"] or 0, info["name"] or "",
+                       tuple(info["cmdline"] or ()), uids.real if uids is not None else None)
 
 
 class Effects(Protocol):
@@ -91,6 +116,9 @@ class Effects(Protocol):
     def processes(self) -> list[ProcInfo]:
         """Every live process but the agent itself."""
 
+    def user_id(self, name: str | None = None) -> int:
+        """The agent's user id, or the user ``name``'s (KeyError: no such user)."""
+
     def run(self, argv: Sequence[str], timeout_s: float) -> RunResult:
         """Run a short command to completion (raises OSError, TimeoutError)."""
 
@@ -133,9 +161,9 @@ class OsEffects:
         full_env.update(env)
         directory = os.path.dirname(log_path)
         if directory:
-            os.makedirs(directory, exist_ok=True)
+            make_dirs(directory)
         stamp = datetime.datetime.now().astimezone().isoformat(timespec="milliseconds")
-        with open(log_path, "ab") as log:
+        with os.fdopen(open_append(log_path), "ab") as log:  # never through a planted link
             log.write(f"--- {stamp} {banner}\n".encode())
             log.flush()
             proc = subprocess.Popen(
@@ -217,15 +245,10 @@ class OsEffects:
         return ended
 
     def processes(self) -> list[ProcInfo]:
-        me = os.getpid()
-        found = []
-        for proc in psutil.process_iter(["pid", "ppid", "name", "cmdline", "status"]):
-            info = proc.info
-            if info["pid"] == me or info["status"] == psutil.STATUS_ZOMBIE:
-                continue
-            found.append(ProcInfo(info["pid"], info["ppid"] or 0, info["name"] or "",
-                                  tuple(info["cmdline"] or ())))
-        return found
+        return list(all_processes())
+
+    def user_id(self, name: str | None = None) -> int:
+        return user_id(name)
 
     # -- commands and files -------------------------------------------------
     def run(self, argv: Sequence[str], timeout_s: float) -> RunResult:
@@ -300,6 +323,8 @@ class RecordingEffects:
         self.timed_calls: list[tuple[float, tuple]] = []
         self.files: dict[str, str] = {}
         self.logs: dict[str, list[str]] = {}
+        #: user name -> uid, for a model's ``user``
+        self.users: dict[str, int] = {"root": 0, "nobody": 65534}
         self._next_pid = first_pid
         self._behaviours: list[FakeBehaviour] = []
         self._procs: dict[int, _FakeProcess] = {}
@@ -311,11 +336,12 @@ class RecordingEffects:
         self._behaviours.extend(behaviours)
 
     def add_process(self, cmdline: Sequence[str], *, name: str | None = None, pid: int | None = None,
-                    behaviour: FakeBehaviour | None = None) -> int:
-        """A live process that candiag did not start (found by name/cmdline)."""
+                    behaviour: FakeBehaviour | None = None, uid: int | None = None) -> int:
+        """A live process that candiag did not start (found by name/cmdline),
+        run by ``uid`` (default: the agent's user)."""
         pid = pid if pid is not None else self._new_pid()
         info = ProcInfo(pid, 1, name if name is not None else os.path.basename(cmdline[0]),
-                        tuple(cmdline))
+                        tuple(cmdline), os.geteuid() if uid is None else uid)
         self._procs[pid] = _FakeProcess(pid, pid, info, behaviour or FakeBehaviour(), spawned=False)
         return pid
 
@@ -356,7 +382,7 @@ class RecordingEffects:
         self._record("spawn", tuple(argv), cwd, dict(env), log_path)
         behaviour = self._behaviours.pop(0) if self._behaviours else FakeBehaviour()
         pid = self._new_pid()
-        info = ProcInfo(pid, os.getpid(), os.path.basename(argv[0]), tuple(argv))
+        info = ProcInfo(pid, os.getpid(), os.path.basename(argv[0]), tuple(argv), os.geteuid())
         proc = _FakeProcess(pid, pid, info, behaviour, spawned=True)
         if behaviour.exits_after is not None:
             proc.ends_at, proc.code = self.time + behaviour.exits_after, behaviour.exit_code
@@ -413,6 +439,11 @@ class RecordingEffects:
 
     def processes(self) -> list[ProcInfo]:
         return [p.info for p in self._procs.values() if self._live(p)]
+
+    def user_id(self, name: str | None = None) -> int:
+        if name is None:
+            return os.geteuid()
+        return int(name) if name.isdigit() else self.users[name]
 
     def run(self, argv: Sequence[str], timeout_s: float) -> RunResult:
         self._record("run", tuple(argv))

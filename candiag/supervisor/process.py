@@ -21,7 +21,7 @@ from . import (
     Lifecycle, ReadyCheck, ServiceState, StartError, StartResult, StopError, StopResult,
     SupervisorError,
 )
-from .observe import find_process
+from .observe import find_process, owner_uids
 from .os_effects import Effects
 
 logger = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ class ProcessService:
         self.cwd = component.params.get("cwd")
         self.env: dict[str, str] = dict(component.params.get("env") or {})  # type: ignore[call-overload]
         self.match = component.params.get("match")
+        self.uids = owner_uids(component, effects.user_id)
         self.stop_delays_s = tuple(component.repair.stop_delays_s)
         self.start_timeout_s = component.repair.start_timeout_s
         self.log_path = str(Path(log_dir) / f"{component.id}.log")
@@ -83,7 +84,8 @@ class ProcessService:
             self._pid = None
         if self._pid is None and self._life.state not in (ServiceState.STARTING,
                                                           ServiceState.STOPPING):
-            info = find_process(self.effects.processes(), argv=self.argv, match=self.match)
+            info = find_process(self.effects.processes(), argv=self.argv, match=self.match,
+                                uids=self.uids)
             if info is not None:
                 self._pid, self._pgid, self._owned = info.pid, self.effects.pgid_of(info.pid), False
                 self._life.to(ServiceState.RUNNING)
