@@ -185,10 +185,10 @@ class ControlServer:
 
     def _drop(self, selector: selectors.BaseSelector, clients: dict, client: _Client,
               counted: bool = True) -> None:
-        selector.unregister(client.conn)
-        client.conn.close()
-        del clients[client.conn]
         self.dropped += counted
+        selector.unregister(client.conn)
+        del clients[client.conn]
+        client.conn.close()
 
 
 def _read_line(conn: socket.socket, limit: int = REQUEST_LIMIT) -> str:

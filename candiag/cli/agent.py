@@ -47,7 +47,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "status", help="health report of a running agent",
         description="Ask a running agent. Exit 0 all healthy (every observer ok), 1 faults "
                     "present or observers still unknown, 2 error (no agent, bad arguments).")
-    status.add_argument("--socket", default=None, help="the agent's control socket")
+    status.add_argument("--socket", default=None,
+                        help=f"the agent's control socket (default: {default_socket_path()}, or "
+                             f"a running demo's where no agent's is there)")
     status.add_argument("--json", action="store_true", help="print the report object")
     status.add_argument("--watch", nargs="?", type=float, const=1.0, metavar="S",
                         help="refresh in place every S seconds (default 1)")

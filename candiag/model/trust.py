@@ -15,7 +15,7 @@ import os
 import stat
 from pathlib import Path
 
-from ..errors import ModelError
+from ..errors import CandiagError
 from ..paths import trusted_uids, unsafe_reason
 from .types import Kind, Model
 
@@ -38,19 +38,15 @@ def untrusted_file(path: str | Path) -> str | None:
 
 
 def check_model_trust(path: str | Path, model: Model | None = None) -> None:
-    """Raise :class:`ModelError`, a line per file, if another user than
+    """Raise :class:`CandiagError`, a line per file, if another user than
     the agent's or root could change the model file ``path`` or an EDS
     file of ``model``."""
     files = [Path(path)]
     if model is not None:
         files += [Path(str(c.params["eds"])) for c in model.components.values()
                   if c.kind is Kind.CANOPEN_NODE and c.params.get("eds")]
-    problems = []
-    for file in files:
-        reason = untrusted_file(file)
-        if reason is not None:
-            problems.append(f"{file}: expected a file only uid {os.geteuid()} or root can "
-                            f"change (its commands run as uid {os.geteuid()}), got: {reason}; "
-                            f"fix it (chmod go-w, chown) or pass --trust-model for development")
+    problems = [reason for reason in map(untrusted_file, files) if reason is not None]
     if problems:
-        raise ModelError(problems)
+        raise CandiagError(
+            f"refusing the model {path}: its commands would run as uid {os.geteuid()}, but "
+            + "; ".join(problems) + " (chmod go-w or chown it; --trust-model for development)")
