@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -49,10 +50,10 @@ SERVICES = ["CAN", "Laser", "Vision", "Motion", "Sonar", "WorldModel", "GoalLoca
             "BehaviorEngine", "Planner"]
 
 
-def candiag(*args: str, timeout: float = CLI_TIMEOUT_S,
-            prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+def candiag(*args: str, timeout: float = CLI_TIMEOUT_S, prefix: tuple[str, ...] = (),
+            env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*prefix, sys.executable, "-m", "candiag", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
@@ -80,7 +81,7 @@ class RunningDemo:
         with open(self.out_path, "w") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out,
                                          stderr=subprocess.STDOUT, text=True)
-        self.control_socket = self.tmpdir / "candiag-demo.sock"
+        self.control_socket = self.tmpdir / f"candiag-{os.geteuid()}" / "demo.sock"
         self.agent_socket: Path | None = None
         self.workdir: Path | None = None
         self.port: int | None = None
@@ -239,6 +240,26 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert repair["recovered_at"] is not None
     new_pid = next(s["pid"] for s in report["services"] if s["id"] == "WorldModel")
     assert new_pid != old_pid
+
+
+@needs_netns
+def test_status_and_inject_find_the_demo_without_options(demo, tmp_path):
+    """The demo's control socket is in a private directory (0700) under its
+    TMPDIR; with no agent's socket at the default, status asks the demo."""
+    assert stat.S_IMODE(os.stat(demo.control_socket.parent).st_mode) == 0o700
+    env = {k: v for k, v in os.environ.items() if k != "CANDIAG_SOCKET"}
+    env.update(TMPDIR=str(demo.tmpdir), XDG_RUNTIME_DIR=str(tmp_path))  # no agent's socket there
+    proc = candiag("status", "--json", env=env)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert json.loads(proc.stdout)["model"] == "robot"
+    proc = candiag("inject", "preop-sonar", env=env)
+    assert (proc.returncode, proc.stdout) == (0, "injected: preop-sonar\n"), proc.stderr
+    # the fault reached the robot: the agent repaired the sonar (and the
+    # next tests want the robot whole again)
+    repaired = status_until(demo, 0, timeout_s=30, poll_s=0.2, also=lambda r: (
+        (r["agent"]["last_repair"] or {}).get("components") == ["sonar"]
+        and all(o["state"] == "ok" for o in r["observers"])))
+    assert repaired is not None, "no repair of the sonar within 30 s"
 
 
 def test_status_without_an_agent_exits_2_with_a_clear_error():

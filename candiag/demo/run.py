@@ -150,8 +150,9 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
             _table(rows, out)
         if keep_running:
             if show:
-                print("\nthe robot keeps running: candiag inject FAULT, candiag status; "
-                      "Ctrl-C ends", file=show)
+                print(f"\nthe robot keeps running: candiag inject FAULT, candiag status (the "
+                      f"demo's), candiag status --socket {workdir / 'agent.sock'}; Ctrl-C ends",
+                      file=show)
             threading.Event().wait()
         return 0 if all(r["correct"] for r in rows) else 1
     except KeyboardInterrupt:
