@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -49,10 +50,10 @@ SERVICES = ["CAN", "Laser", "Vision", "Motion", "Sonar", "WorldModel", "GoalLoca
             "BehaviorEngine", "Planner"]
 
 
-def candiag(*args: str, timeout: float = CLI_TIMEOUT_S,
-            prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+def candiag(*args: str, timeout: float = CLI_TIMEOUT_S, prefix: tuple[str, ...] = (),
+            env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*prefix, sys.executable, "-m", "candiag", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
@@ -80,7 +81,7 @@ class RunningDemo:
         with open(self.out_path, "w") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out,
                                          stderr=subprocess.STDOUT, text=True)
-        self.control_socket = self.tmpdir / "candiag-demo.sock"
+        self.control_socket = self.tmpdir / f"candiag-{os.geteuid()}" / "demo.sock"
         self.agent_socket: Path | None = None
         self.workdir: Path | None = None
         self.port: int | None = None
@@ -148,11 +149,18 @@ def status(demo: RunningDemo, *args: str) -> tuple[int, dict]:
 
 def status_until(demo: RunningDemo, code: int, *, timeout_s: float, poll_s: float,
                  also=lambda report: True) -> dict | None:
-    """The first report whose ``status`` exits ``code`` (and that passes
-    ``also``), or None after ``timeout_s``."""
+    """The first report for which ``candiag status`` exits ``code`` (and
+    that passes ``also``), or None after ``timeout_s``. Asked over the control
+    socket in this process, as ``status`` asks it: a new ``candiag status``
+    takes 0.3 s to start on a quiet machine and over a second on a loaded one,
+    longer than a repaired fault lasts. (The command's own exit statuses are
+    checked by the other tests here.)"""
+    from candiag.agent.control import query
+
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        got, report = status(demo)
+        report = query(demo.agent_socket, {"cmd": "status"})
+        got = 0 if report.get("healthy") else 1  # _do_status's exit status
         if got == code and also(report):
             return report
         time.sleep(poll_s)
@@ -222,7 +230,7 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert (proc.returncode, proc.stdout.strip()) == (0, "injected: kill-worldmodel"), proc.stderr
 
     # the agent diagnoses after its settle time (~1 s) and repairs: poll quickly
-    broken = status_until(demo, 1, timeout_s=10, poll_s=0.0)
+    broken = status_until(demo, 1, timeout_s=10, poll_s=0.02)
     assert broken is not None, "no status showed the killed WorldModel"
     assert broken["healthy"] is False
     assert {"worldmodel_alive", "world_state"} & set(broken["violated"]), broken["violated"]
@@ -239,6 +247,26 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert repair["recovered_at"] is not None
     new_pid = next(s["pid"] for s in report["services"] if s["id"] == "WorldModel")
     assert new_pid != old_pid
+
+
+@needs_netns
+def test_status_and_inject_find_the_demo_without_options(demo, tmp_path):
+    """The demo's control socket is in a private directory (0700) under its
+    TMPDIR; with no agent's socket at the default, status asks the demo."""
+    assert stat.S_IMODE(os.stat(demo.control_socket.parent).st_mode) == 0o700
+    env = {k: v for k, v in os.environ.items() if k != "CANDIAG_SOCKET"}
+    env.update(TMPDIR=str(demo.tmpdir), XDG_RUNTIME_DIR=str(tmp_path))  # no agent's socket there
+    proc = candiag("status", "--json", env=env)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert json.loads(proc.stdout)["model"] == "robot"
+    proc = candiag("inject", "preop-sonar", env=env)
+    assert (proc.returncode, proc.stdout) == (0, "injected: preop-sonar\n"), proc.stderr
+    # the fault reached the robot: the agent repaired the sonar (and the
+    # next tests want the robot whole again)
+    repaired = status_until(demo, 0, timeout_s=30, poll_s=0.2, also=lambda r: (
+        (r["agent"]["last_repair"] or {}).get("components") == ["sonar"]
+        and all(o["state"] == "ok" for o in r["observers"])))
+    assert repaired is not None, "no repair of the sonar within 30 s"
 
 
 def test_status_without_an_agent_exits_2_with_a_clear_error():
@@ -322,18 +350,24 @@ while True:                                   # ... then hangs
     time.sleep(3600)
 """
 BURST, INTERVAL_S, SIGINT_WAIT_S = 2, 300, 3.0
+#: The first agent's stop waits this long for Flaky to take SIGINT: the test asks
+#: the agent's status and kills it inside that wait, however slow the machine
+#: (a loaded one took over 3 s to start `candiag status`); the second agent's
+#: model, the same components, waits SIGINT_WAIT_S.
+FIRST_SIGINT_WAIT_S = 60.0
 
 
-def flaky_model(tmp_path: Path) -> Path:
+def flaky_model(tmp_path: Path, sigint_wait_s: float = SIGINT_WAIT_S,
+                name: str = "flaky.yaml") -> Path:
     script = tmp_path / "flaky.py"
     script.write_text(FLAKY_PY)
-    model = tmp_path / "flaky.yaml"
+    model = tmp_path / name
     model.write_text(f"""\
 name: flaky
 settle_ms: 200
 defaults:
   repair:
-    stop_delays_s: [{SIGINT_WAIT_S}, 1]
+    stop_delays_s: [{sigint_wait_s}, 1]
     start_timeout_s: 5
     rate_limit: {{burst: {BURST}, interval_s: {INTERVAL_S}}}
 services:
@@ -366,23 +400,22 @@ def _kill_flaky(script: Path) -> None:
 
 
 def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_path):
-    model = flaky_model(tmp_path)
     log, sock = tmp_path / "events.jsonl", tmp_path / "agent.sock"
-    argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log", str(log),
-            "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
 
-    def agent(*extra: str) -> subprocess.Popen:
+    def agent(model: Path, *extra: str) -> subprocess.Popen:
+        argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log",
+                str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
         return subprocess.Popen([*argv, *extra], cwd=tmp_path, stdout=subprocess.DEVNULL,
                                 stderr=open(tmp_path / "agent.err", "a"))
 
-    first = agent()
+    first = agent(flaky_model(tmp_path, FIRST_SIGINT_WAIT_S, "flaky-first.yaml"))
     try:
         def planned() -> bool:
             return any(e["event"] == "plan" for e in _events(log)) or first.poll() is not None
 
         assert wait_until(planned, 20), "no repair planned within 20 s"
         assert first.poll() is None, (tmp_path / "agent.err").read_text()
-        # the stop waits SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
+        # the stop waits FIRST_SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
         proc = candiag("status", "--json", "--socket", str(sock))
         assert proc.returncode == 1, proc.stderr
         assert json.loads(proc.stdout)["agent"]["phase"] == "repairing"
@@ -391,7 +424,7 @@ def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_pa
         first.wait(timeout=10)
         size_at_kill = log.stat().st_size
 
-        second = agent("--stop-on-exit")
+        second = agent(flaky_model(tmp_path), "--stop-on-exit")
         try:
             def gave_up() -> bool:
                 return any(e["event"] == "gave up" for e in _events(log)) or \

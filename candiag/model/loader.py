@@ -36,7 +36,7 @@ KIND_SECTION = {
 COMMON_KEYS = ("prior", "fault_mode", "repair", "description")
 KIND_KEYS = {
     Kind.SERVICE: ("run", "backend", "cwd", "env", "unit", "pid_file", "match", "ready_event",
-                   "on_agent_exit"),
+                   "on_agent_exit", "user"),
     Kind.CANOPEN_NODE: ("node_id", "bus", "eds", "heartbeat_ms", "reset", "sdo", "emulate",
                         "boot_timeout_ms", "guarded_by", "guard_ms", "life_factor"),
     Kind.CAN_NODE: ("bus",),
@@ -289,7 +289,8 @@ class _Builder:
         if kind is Kind.SERVICE:
             return {**common, "pid_file": f.get("pid_file", TEXT),
                     "match": f.get("match", TEXT), "ready_event": f.get("ready_event", TEXT),
-                    "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep")}
+                    "on_agent_exit": f.get("on_agent_exit", choice(["keep", "stop"]), default="keep"),
+                    "user": f.get("user", TEXT)}
         if kind is Kind.BROKER:
             return {"host": f.get("host", TEXT, default="127.0.0.1"),
                     "port": f.get("port", PORT, default=1883), **common}
