@@ -47,12 +47,23 @@ def test_deadlocked_motion_restarts_behaviorengine_and_motion_only(tmp_path):
         client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv311)
         client.connect("127.0.0.1", port)
         client.loop_start()
-        time.sleep(0.5)  # every service connected
+        acks: list[dict] = []
+        client.on_message = lambda c, u, m: acks.append(json.loads(m.payload))
+        client.subscribe("candiag/inject/Motion/ack", qos=1)
+        # Motion takes triggers once it has subscribed (on a loaded machine later
+        # than any fixed pause): "clear", which changes nothing, until acknowledged
+        deadline = time.monotonic() + 10
+        while not acks:
+            assert time.monotonic() < deadline, "Motion took no trigger within 10 s"
+            client.publish("candiag/inject/Motion", json.dumps({"fault": "clear"}), qos=1)
+            time.sleep(0.2)
         client.publish("candiag/inject/Motion", json.dumps({"fault": "deadlock"}), qos=1).wait_for_publish(2)
-        time.sleep(0.3)
-        stuck = cpu_s(before["Motion"])
-        time.sleep(0.4)
-        assert cpu_s(before["Motion"]) == stuck  # really deadlocked: no CPU progress
+        while True:  # really deadlocked: its CPU time stops (psutil's 10 ms ticks)
+            assert time.monotonic() < deadline + 10, "Motion's CPU time never stopped"
+            stuck = cpu_s(before["Motion"])
+            time.sleep(0.4)
+            if any(a.get("fault") == "deadlock" for a in acks) and cpu_s(before["Motion"]) == stuck:
+                break
 
         plan = plan_repair(model, ["Motion"])
         result = sup.execute(plan)

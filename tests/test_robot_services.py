@@ -70,6 +70,26 @@ def no_process_left() -> Iterator[None]:
     assert not left, f"processes left behind: {sorted(left)}"
 
 
+#: The services run in real time, and CI may run them on a loaded machine (one
+#: core kept busy by another process took a service 1.1 s to start): the bounds
+#: below only catch a service that does not start, answer or keep its period,
+#: with room for the scheduler; how fast they do it are figures (printed here,
+#: and benchmarks/recovery.py times restarts). Waits that let a fault engage
+#: are polls with a deadline, never a fixed pause.
+START_S = 10.0   # from a service's start to its first output
+ANSWER_S = 1.0   # a call's answer
+SLACK_S = 0.5    # a periodic output's gap beyond its period
+STOP_S = 2.0     # a clean stop
+
+
+def until(cond: Callable[[], bool], seconds: float = 10.0, what: str = "condition") -> None:
+    """Poll ``cond`` every 10 ms until it holds; fail after ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while not cond():
+        assert time.monotonic() < deadline, f"not within {seconds:g} s: {what}"
+        time.sleep(0.01)
+
+
 # -- a peer on the broker: records, serves, calls, injects --------------------------
 class Peer:
     """A raw paho client that plays the neighbours of the service under test."""
@@ -136,7 +156,7 @@ class Peer:
             return [d for t, top, d in self.records if top == topic and t >= since]
 
     def call(self, topic: str, doc: dict[str, Any] | None = None,
-             timeout_s: float = 0.5) -> tuple[dict[str, Any] | None, float]:
+             timeout_s: float = ANSWER_S) -> tuple[dict[str, Any] | None, float]:
         self._ids += 1
         corr = f"peer-{self._ids}"
         t0 = time.monotonic()
@@ -147,9 +167,21 @@ class Peer:
     def inject(self, service: str, fault: str, **args: Any) -> dict[str, Any]:
         t0 = time.monotonic()
         self.publish(f"candiag/inject/{service}", {"fault": fault, **args})
-        found = self.wait_for(f"candiag/inject/{service}/ack", 3.0, t0)
+        found = self.wait_for(f"candiag/inject/{service}/ack", START_S, t0)
         assert found is not None, f"no ack of {fault} from {service}"
         return found[1]
+
+    def ready(self, service: str, seconds: float = START_S) -> None:
+        """Until ``service`` takes its fault triggers (it has subscribed):
+        ``clear``, which changes nothing, sent until it is acknowledged. A
+        trigger sent before is lost, as MQTT loses what nobody subscribed to."""
+        deadline = time.monotonic() + seconds
+        while True:
+            t0 = time.monotonic()
+            self.publish(f"candiag/inject/{service}", {"fault": "clear"})
+            if self.wait_for(f"candiag/inject/{service}/ack", 0.2, t0) is not None:
+                return
+            assert time.monotonic() < deadline, f"{service} took no trigger within {seconds:g} s"
 
 
 class NoDelayMosquitto(MosquittoBroker):
@@ -249,6 +281,15 @@ def fake_drive() -> Callable[[dict[str, Any]], dict[str, Any] | None]:
     return serve
 
 
+def cpu_stalled(source: ProcessSource, service: str, seconds: float = 0.3) -> bool:
+    """Whether ``service``'s CPU time stood still for ``seconds``."""
+    first = source.sample(time.monotonic())[service]
+    time.sleep(seconds)
+    second = source.sample(time.monotonic())[service]
+    assert first is not None and second is not None, f"{service} not sampled"
+    return first.cpu_s == second.cpu_s
+
+
 def cpu_progress(source: ProcessSource, service: str, seconds: float,
                  every_s: float = 0.1) -> list[tuple[float, float, int]]:
     """(time, cpu_s, threads) every ``every_s`` for ``seconds``."""
@@ -270,21 +311,21 @@ def test_vision_publishes_object_measurement_every_100_ms(robot: Robot, peer: Pe
     robot.start("vision")
     first = peer.wait_for(EVENT_OBJECT_MEASUREMENT, 3.0)
     assert first is not None
-    assert first[0] - robot.started_at["vision"] < 1.0
+    assert first[0] - robot.started_at["vision"] < START_S
     t0 = first[0]
     time.sleep(1.0)
     times = peer.times(EVENT_OBJECT_MEASUREMENT, t0, t0 + 1.0)
-    assert 8 <= len(times) <= 12 and max(gaps(times)) < 0.2
+    assert 5 <= len(times) <= 15 and max(gaps(times)) < 0.1 + SLACK_S, gaps(times)
     kinds = {o["kind"] for o in first[1]["objects"]}
     assert kinds == {"ball", "goal"}
 
 
 def test_laser_serves_a_scan(robot: Robot, peer: Peer) -> None:
     robot.start("laser")
-    time.sleep(0.4)  # let it start
+    peer.ready("Laser")
     answers = [peer.call(CALL_LASER) for _ in range(5)]
     assert all(a is not None and len(a["ranges"]) == 37 for a, _ in answers)
-    assert max(latency for _, latency in answers) < 0.1
+    print(f"laser answers within {max(latency for _, latency in answers) * 1000:.1f} ms")
 
 
 def test_worldmodel_answers_each_measurement_at_once(robot: Robot, peer: Peer) -> None:
@@ -299,11 +340,13 @@ def test_worldmodel_answers_each_measurement_at_once(robot: Robot, peer: Peer) -
         t0 = time.monotonic()
         peer.publish(EVENT_OBJECT_MEASUREMENT, {
             "seq": seq, "objects": [{"kind": "ball", "x": 10 * seq, "y": 0}]})
-        found = peer.wait_for(EVENT_WORLD_STATE, 0.5, t0, lambda d, s=seq: d["measurement"] == s)
+        found = peer.wait_for(EVENT_WORLD_STATE, ANSWER_S, t0,
+                              lambda d, s=seq: d["measurement"] == s)
         assert found is not None
         latencies.append(found[0] - t0)
         time.sleep(0.02)
-    assert statistics.median(latencies) < 0.01 and max(latencies) < 0.1, latencies
+    # at once: the median a few ms on a quiet machine
+    assert statistics.median(latencies) < 0.1, latencies
     last = peer.docs(EVENT_WORLD_STATE)[-1]
     assert last["pose"] == 250 and last["objects"][0]["kind"] == "ball"
 
@@ -312,14 +355,14 @@ def test_motion_needs_can_answers_and_runs_six_threads(robot: Robot, peer: Peer,
     peer.servers[CALL_CAN_DRIVE] = fake_drive()
     proc = robot.start("motion")
     first = peer.wait_for(EVENT_MOTION_DELTA, 3.0)
-    assert first is not None and first[0] - robot.started_at["motion"] < 1.0
+    assert first is not None and first[0] - robot.started_at["motion"] < START_S
     answer, latency = peer.call(CALL_MOTION, {"velocity": 1000})
-    assert answer is not None and answer["target"] == 1000 and latency < 0.1
+    assert answer is not None and answer["target"] == 1000
     t0 = time.monotonic()
     time.sleep(1.0)
     deltas = peer.times(EVENT_MOTION_DELTA, t0)
     requests = peer.times(CALL_CAN_DRIVE + "/request", t0)
-    assert 16 <= len(deltas) <= 22 and max(gaps(deltas)) < 0.15
+    assert 10 <= len(deltas) <= 25 and max(gaps(deltas)) < 0.05 + SLACK_S, gaps(deltas)
     assert abs(len(deltas) - len(requests)) <= 1  # one MotionDelta per answer
     assert peer.docs(CALL_CAN_DRIVE + "/request")[-1]["velocity"] == 1000  # ramped up
     assert psutil.Process(proc.pid).num_threads() == 6
@@ -328,7 +371,7 @@ def test_motion_needs_can_answers_and_runs_six_threads(robot: Robot, peer: Peer,
     t1 = time.monotonic() + 0.1
     time.sleep(0.6)
     assert peer.times(EVENT_MOTION_DELTA, t1) == []
-    assert len(peer.times(CALL_CAN_DRIVE + "/request", t1)) >= 8
+    assert len(peer.times(CALL_CAN_DRIVE + "/request", t1)) >= 4  # every 50 ms
 
 
 def test_sonar_serves_ranges_only_while_fresh(robot: Robot, peer: Peer) -> None:
@@ -338,9 +381,8 @@ def test_sonar_serves_ranges_only_while_fresh(robot: Robot, peer: Peer) -> None:
     time.sleep(0.3)
     answer, latency = peer.call(CALL_RANGESENSOR)
     assert answer is not None and answer["ranges"] == [1000, 1100, 1200, 1300]
-    assert latency < 0.1
     requests = peer.times(CALL_CAN_SONAR + "/request")
-    assert max(gaps(requests)) < 0.2
+    assert max(gaps(requests)) < 0.1 + SLACK_S
     del peer.servers[CALL_CAN_SONAR]
     time.sleep(0.45)
     assert peer.call(CALL_RANGESENSOR, timeout_s=0.2)[0] is None
@@ -363,7 +405,7 @@ def test_goallocator_serves_goal_only_while_laser_is_fresh(robot: Robot, peer: P
 def test_behaviorengine_calls_its_servers_and_publishes_behavior(robot: Robot, peer: Peer) -> None:
     robot.start("behaviorengine")
     first = peer.wait_for(EVENT_BEHAVIOR, 3.0)
-    assert first is not None and first[0] - robot.started_at["behaviorengine"] < 1.0
+    assert first is not None and first[0] - robot.started_at["behaviorengine"] < START_S
     peer.servers[CALL_MOTION] = lambda r: {"target": r.get("velocity")}
     peer.servers[CALL_RANGESENSOR] = lambda _r: {"ranges": [2000] * 4}
     peer.servers[CALL_GOAL] = lambda _r: {"goal": {"bearing_deg": 90}}
@@ -374,9 +416,9 @@ def test_behaviorengine_calls_its_servers_and_publishes_behavior(robot: Robot, p
         time.sleep(0.1)
     for topic in (CALL_MOTION, CALL_RANGESENSOR, CALL_GOAL):
         times = peer.times(topic + "/request", t0)
-        assert len(times) >= 8 and max(gaps(times)) < 0.3, topic
+        assert len(times) >= 5 and max(gaps(times)) < 0.1 + SLACK_S, topic
     behaviors = peer.times(EVENT_BEHAVIOR, t0)
-    assert len(behaviors) >= 8 and max(gaps(behaviors)) < 0.3
+    assert len(behaviors) >= 5 and max(gaps(behaviors)) < 0.1 + SLACK_S
     assert peer.docs(EVENT_BEHAVIOR)[-1]["behavior"] == "approach_ball"
     assert peer.docs(CALL_MOTION + "/request")[-1]["velocity"] == 800
 
@@ -388,7 +430,7 @@ def test_planner_plans_only_while_worldstate_is_fresh(robot: Robot, peer: Peer) 
         peer.publish(EVENT_WORLD_STATE, {"seq": seq, "objects": [{"kind": "ball"}]})
         time.sleep(0.1)
     plans = peer.times(EVENT_PLAN, t0)
-    assert len(plans) >= 4 and max(gaps(plans)) < 0.4
+    assert len(plans) >= 3 and max(gaps(plans)) < 0.2 + SLACK_S
     assert peer.docs(EVENT_PLAN)[-1]["steps"] == ["approach_ball", "score"]
     time.sleep(0.45)
     t1 = time.monotonic()
@@ -404,8 +446,7 @@ def test_can_alone_answers_nothing_without_nodes_and_makes_progress(
     clock: psutil's cpu_times, in 10 ms ticks, would not move that often
     at this load; the netns test records how often they do)."""
     proc = robot.start("can")
-    time.sleep(0.4)
-    assert peer.inject("CAN", "clear")["ok"]
+    peer.ready("CAN")
     assert peer.call(CALL_CAN_DRIVE, {"velocity": 0}, 0.2)[0] is None
     assert peer.call(CALL_CAN_SONAR, None, 0.2)[0] is None
     source = ProcessSource(model, {"CAN": proc.pid}.get)
@@ -433,8 +474,7 @@ def test_a_signal_stops_a_service_cleanly(robot: Robot, peer: Peer, sig: signal.
     assert peer.wait_for(EVENT_BEHAVIOR, 3.0) is not None
     t0 = time.monotonic()
     proc.send_signal(sig)
-    assert proc.wait(2) == 0
-    assert time.monotonic() - t0 < 0.5
+    assert proc.wait(STOP_S) == 0  # about 100 ms on a quiet machine
     assert "stopped: service=BehaviorEngine" in robot.log("behaviorengine")
 
 
@@ -455,7 +495,7 @@ def test_deadlock_stops_cpu_and_keeps_threads(robot: Robot, peer: Peer, model: A
     caller.start()
     try:
         assert peer.inject("Motion", "deadlock")["ok"]
-        time.sleep(0.3)
+        until(lambda: cpu_stalled(source, "Motion"), what="Motion's CPU time stops")
         t0 = time.monotonic()
         stuck = cpu_progress(source, "Motion", 1.0, 0.1)
     finally:
@@ -471,7 +511,7 @@ def test_deadlock_stops_cpu_and_keeps_threads(robot: Robot, peer: Peer, model: A
         proc.wait(0.5)
     t1 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(2) == 1 and time.monotonic() - t1 < 0.5
+    assert proc.wait(STOP_S) == 1
     log = robot.log("motion")
     assert "stop stuck: service=Motion workers=can-io,ramp,pose,watchdog" in log
     source.close()
@@ -481,7 +521,8 @@ def test_crash_ends_the_process(robot: Robot, peer: Peer) -> None:
     killed = robot.start("vision")
     coded = robot.start("laser")
     assert peer.wait_for(EVENT_OBJECT_MEASUREMENT, 3.0) is not None
-    time.sleep(0.2)
+    peer.ready("Vision")
+    peer.ready("Laser")
     peer.publish("candiag/inject/Vision", {"fault": "crash"})
     peer.publish("candiag/inject/Laser", {"fault": "crash", "code": 3})
     assert killed.wait(2) == -signal.SIGKILL
@@ -494,13 +535,17 @@ def test_lose_and_hang_threads(robot: Robot, peer: Peer, model: Any) -> None:
     assert peer.wait_for(EVENT_MOTION_DELTA, 3.0) is not None
     source = ProcessSource(model, {"Motion": proc.pid}.get)
     assert peer.inject("Motion", "lose_threads", n=2)["ok"]
-    time.sleep(0.3)
+    until(lambda: source.sample(time.monotonic())["Motion"].threads == 4,  # type: ignore[union-attr]
+          what="two of Motion's workers exit")
     t0 = time.monotonic()
     after = cpu_progress(source, "Motion", 0.5, 0.1)
     assert {threads for _, _, threads in after} == {4}  # pose and watchdog are gone
-    assert len(peer.times(EVENT_MOTION_DELTA, t0)) >= 6  # can-io goes on
+    assert len(peer.times(EVENT_MOTION_DELTA, t0)) >= 3  # can-io goes on (every 50 ms)
+    acked = time.monotonic()
     assert peer.inject("Motion", "hang_thread")["ok"]  # can-io, worker 0
-    time.sleep(0.2)
+    # can-io hangs at its next step: a MotionDelta already on its way may come
+    until(lambda: not peer.times(EVENT_MOTION_DELTA, time.monotonic() - 0.3)
+          and time.monotonic() - acked > 0.3, what="MotionDelta stops")
     t1 = time.monotonic()
     hung = cpu_progress(source, "Motion", 0.6, 0.2)
     assert {threads for _, _, threads in hung} == {4}
@@ -523,13 +568,13 @@ def test_silent_slow_and_clear(robot: Robot, peer: Peer) -> None:
     t0 = time.monotonic() + 0.05
     time.sleep(0.5)
     assert peer.times(EVENT_MOTION_DELTA, t0) == []
-    assert len(peer.times(CALL_CAN_DRIVE + "/request", t0)) >= 7  # only that output
+    assert len(peer.times(CALL_CAN_DRIVE + "/request", t0)) >= 3  # only that output
     assert peer.inject("Motion", "clear")["ok"]
     assert peer.inject("Motion", "slow", factor=3)["ok"]
     t1 = time.monotonic() + 0.2
     time.sleep(1.1)
     slow = gaps(peer.times(EVENT_MOTION_DELTA, t1))
-    assert slow and 0.12 < statistics.median(slow) < 0.2
+    assert slow and 0.12 < statistics.median(slow) < 0.15 + SLACK_S, slow  # 3 x 50 ms
     refused = peer.inject("Motion", "silent", output="robot/event/Nothing")
     assert not refused["ok"] and "no output" in refused["error"]
     assert not peer.inject("Motion", "explode")["ok"]
@@ -781,10 +826,12 @@ def _netns_scenario() -> dict[str, Any]:
         figures["sync_gap_ms"] = {"min": round(min(sync_gaps) * 1000, 1),
                                   "mean": round(statistics.mean(sync_gaps) * 1000, 1),
                                   "max": round(max(sync_gaps) * 1000, 1)}
-        checks["sync every 20 ms"] = 5e-3 < min(sync_gaps) and max(sync_gaps) < 0.06 and \
-            0.017 < statistics.mean(sync_gaps) < 0.025
+        # kernel stamps: no burst (a gap under 5 ms), none missed, 20 ms on average
+        checks["sync every 20 ms"] = 5e-3 < min(sync_gaps) and max(sync_gaps) < 0.02 + SLACK_S \
+            and 0.017 < statistics.mean(sync_gaps) < 0.03
         deltas = peer.times(EVENT_MOTION_DELTA, t0)
-        checks["motion delta every 50 ms"] = len(deltas) >= 15 and max(gaps(deltas)) < 0.15
+        checks["motion delta every 50 ms"] = len(deltas) >= 10 and \
+            max(gaps(deltas)) < 0.05 + SLACK_S
         last = peer.docs(EVENT_MOTION_DELTA)[-1]
         checks["drive follows rpdo1"] = last["velocity"] == 1000 and last["dx"] > 0
         rpdo = frames_of(0x202, t0)
@@ -813,7 +860,7 @@ def _netns_scenario() -> dict[str, Any]:
         source = ProcessSource(model, {"CAN": can_proc.pid}.get)
         checks["can has 4 threads"] = source.sample(0.0)["CAN"].threads == 4  # type: ignore
         checks["deadlock injected"] = peer.inject("CAN", "deadlock")["ok"]
-        time.sleep(0.4)
+        until(lambda: cpu_stalled(source, "CAN"), what="CAN's CPU time stops")
         t3 = time.monotonic()
         stuck = cpu_progress(source, "CAN", 0.8, 0.1)
         checks["deadlock: cpu stalls"] = len({cpu for _, cpu, _ in stuck}) == 1

@@ -485,6 +485,16 @@ def test_find_process_prefers_the_parent_and_matches_argv():
     assert find_process(procs, name="nothing") is None
 
 
+def test_a_program_given_by_its_path_is_that_program_only():
+    """Another virtualenv's python running the same module is another
+    service (two checkouts' test robots on one machine adopted each other's)."""
+    procs = [ProcInfo(20, 1, "python", ("/srv/a/.venv/bin/python", "-m", "robot", "motion")),
+             ProcInfo(21, 1, "python", ("/srv/b/.venv/bin/python", "-m", "robot", "motion"))]
+    assert find_process(procs, argv=["/srv/b/.venv/bin/python", "-m", "robot", "motion"]).pid == 21
+    assert find_process(procs, argv=["/usr/bin/python", "-m", "robot", "motion"]) is None
+    assert find_process(procs, argv=["python", "-m", "robot", "motion"]).pid == 20  # by name: any
+
+
 # -- systemd against the fake ------------------------------------------------------------
 
 

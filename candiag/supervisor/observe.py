@@ -33,8 +33,11 @@ logger = logging.getLogger(__name__)
 def _argv_matches(cmdline: Sequence[str], argv: Sequence[str]) -> bool:
     if not cmdline or not argv:
         return False
-    if tuple(cmdline[1:]) == tuple(argv[1:]) and (
-            posixpath.basename(cmdline[0]) == posixpath.basename(argv[0])):
+    # a program given by its path is that program (another virtualenv's python
+    # running the same module is another service); by its name, any on PATH
+    program = cmdline[0] == argv[0] if posixpath.isabs(argv[0]) else \
+        posixpath.basename(cmdline[0]) == posixpath.basename(argv[0])
+    if tuple(cmdline[1:]) == tuple(argv[1:]) and program:
         return True
     return tuple(cmdline[1:]) == tuple(argv)  # a script run by its #! interpreter
 
