@@ -4,13 +4,40 @@ settle time (the paper, section 4)."""
 
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
 
 from .model.types import Model, ObserverState
 from .observers import Notice, ObserverLogic, Transition, build_observers
 
 #: how far behind ``now`` a source's horizon may hold its observers
 MAX_LAG_S = 0.2
+#: a clock gap (of the agent's loop, of a reader's horizon) beyond this is a
+#: stall: the time was not looked at, so what happened in it is unknown
+STALL_S = 0.5
+
+
+@dataclass(frozen=True)
+class Stall:
+    """``source`` (``agent``: the loop itself; else a reader) did not look
+    from ``since`` to ``until``: the observers it feeds were re-armed at
+    ``until`` and nothing from that time counts as evidence."""
+
+    source: str
+    since: float
+    until: float
+
+
+class _Source:
+    """The observers fed by one batching reader, and how far it lags."""
+
+    __slots__ = ("horizon", "logics", "ids", "name", "armed", "behind")
+
+    def __init__(self, horizon: Callable[[], float], logics: list[ObserverLogic], name: str) -> None:
+        self.horizon, self.logics, self.name = horizon, logics, name
+        self.ids = [logic.id for logic in logics]
+        self.armed = 0.0  # its observers' last reset
+        self.behind: float | None = None  # where it fell more than STALL_S behind
 
 
 class Monitor:
@@ -24,34 +51,45 @@ class Monitor:
         self._at_now: list[ObserverLogic] = list(self.logics.values())
         self._noisy = [l for l in self.logics.values() if l.makes_notices]
         self._violated = {oid for oid, l in self.logics.items() if l.state is ObserverState.VIOLATED}
-        self._by_horizon: list[tuple[Callable[[], float], list[ObserverLogic]]] = []
+        self._by_horizon: list[_Source] = []
+        #: a reader that falls more than this behind ``now`` and catches up
+        #: again stalled (None: never)
+        self.stall_s: float | None = STALL_S
+        self._stalls: list[Stall] = []
 
     def reset(self, now: float, observers: Iterable[str] | None = None) -> None:
         """Observers back to ``unknown`` (all, or the named ones)."""
         for oid in (observers if observers is not None else self.logics):
             self.logics[oid].reset(now)
+        if observers is None:
+            for source in self._by_horizon:
+                source.armed, source.behind = now, None
         self._violated = {oid for oid, l in self.logics.items() if l.state is ObserverState.VIOLATED}
         self.last_change = now
 
-    def set_horizons(self, sources: Iterable[tuple[Callable[[], float], Iterable[str]]]) -> None:
+    def set_horizons(self, sources: Iterable[tuple[Callable[[], float], Iterable[str]]],
+                     names: Sequence[str] | None = None) -> None:
         """Observers fed by a source that reads in batches are evaluated at
         that source's horizon (the time up to which it has delivered all
         it received), never later than ``now`` and never more than
         :data:`MAX_LAG_S` before it: a frame that reached the socket but
         is not routed yet must not look missing, and a reader that hangs
-        must not hold its observers still."""
+        must not hold its observers still. A reader that was more than
+        ``stall_s`` behind and catches up stalled (``names``: the readers'
+        names in its :class:`Stall`)."""
         grouped: set[str] = set()
         self._by_horizon = []
-        for horizon, oids in sources:
+        for i, (horizon, oids) in enumerate(sources):
             group = [self.logics[oid] for oid in oids if oid in self.logics]
             grouped.update(l.id for l in group)
             if group:
-                self._by_horizon.append((horizon, group))
+                self._by_horizon.append(
+                    _Source(horizon, group, names[i] if names is not None else f"source {i}"))
         self._at_now = [l for oid, l in self.logics.items() if oid not in grouped]
 
     def tick(self, now: float) -> list[Transition]:
         changes = []
-        groups = [(now, self._at_now)] + [(_held(h, now), g) for h, g in self._by_horizon]
+        groups = [(now, self._at_now)] + [(self._source_at(s, now), s.logics) for s in self._by_horizon]
         for at, logics in groups:
             for logic in logics:
                 if at >= logic.due:  # the check of ObserverLogic.tick, without the call
@@ -67,9 +105,31 @@ class Monitor:
                     self._violated.discard(c.observer)
         return changes
 
+    def _source_at(self, source: _Source, now: float) -> float:
+        """Where a reader's observers are evaluated now; a reader that was
+        more than ``stall_s`` behind and has caught up (to MAX_LAG_S) did
+        not look meanwhile: its observers are re-armed and the stall kept
+        for :meth:`stalls`."""
+        raw = source.horizon()
+        if self.stall_s is not None:
+            seen = max(raw, source.armed)
+            if source.behind is None:
+                if now - seen > self.stall_s:
+                    source.behind = seen
+            elif now - seen <= MAX_LAG_S:
+                self._stalls.append(Stall(source.name, source.behind, now))
+                self.reset(now, source.ids)
+                source.armed, source.behind = now, None
+        return _held(raw, now)
+
+    def stalls(self) -> list[Stall]:
+        """The readers' stalls found since the last call."""
+        out, self._stalls = self._stalls, []
+        return out
+
     def horizon(self, now: float) -> float:
         """The time up to which every observer has had all its input."""
-        return min([now] + [_held(h, now) for h, _ in self._by_horizon])
+        return min([now] + [_held(s.horizon(), now) for s in self._by_horizon])
 
     def notices(self) -> list[Notice]:
         out: list[Notice] = []
@@ -98,7 +158,7 @@ class Monitor:
         return all(l.state is ObserverState.OK for l in self.logics.values())
 
 
-def _held(horizon: Callable[[], float], now: float) -> float:
+def _held(horizon: float, now: float) -> float:
     """Where a source's observers are evaluated: its horizon, within
     MAX_LAG_S before ``now`` and never after it."""
-    return min(now, max(horizon(), now - MAX_LAG_S))
+    return min(now, max(horizon, now - MAX_LAG_S))

@@ -174,3 +174,48 @@ def test_recovered_fault_free_system_reports_all_services_work(robot):
     h.set_all(OK)
     h.run(0.5)
     assert h.verbs("diagnosis")[-1][1] == {"components": [], "text": "all services work properly"}
+
+
+def test_a_stall_of_the_agent_is_no_evidence_and_what_comes_after_is(robot):
+    from candiag.monitor import Stall
+
+    h = Harness(robot, settle_s=0.5)
+    h.run(1.0)
+    h.set_all(VIOLATED)  # what the stalled seconds look like: the robot silent
+    h.core.stalled(Stall("agent", 1.0, 4.0))  # the loop sees its gap before it ticks
+    assert h.verbs("stalled") == [("stalled", {"source": "agent", "at": 1.0, "ms": 3000.0})]
+    assert all(l.state is UNKNOWN for l in h.monitor.logics.values())  # re-armed
+    assert h.monitor.violated() == []
+    h.now = 4.0
+    h.set_all(OK)  # watching again: all is well
+    assert h.run(2.0) == []
+    assert h.verbs("diagnosis", "plan") == []
+    deadlock_motion(h)  # a fault after the stall is diagnosed as ever
+    (decision,) = h.run(1.0)
+    assert h.verbs("diagnosis")[-1][1]["components"] == ["Motion"]
+
+
+def test_without_the_stall_the_same_silence_is_diagnosed(robot):
+    # the twin of the test above: the same observations, not known as a stall
+    h = Harness(robot, settle_s=0.5)
+    h.run(1.0)
+    h.set_all(VIOLATED)
+    assert h.run(1.0)
+    assert h.verbs("diagnosis")
+
+
+def test_a_stall_during_verification_is_no_time_to_recover_in(robot):
+    from candiag.monitor import Stall
+
+    h = Harness(robot, settle_s=0.2, verify_s=2.0)
+    h.run(0.3)
+    deadlock_motion(h)
+    assert len(h.run(1.0)) == 1
+    h.core.repair_done(h.now, ok=True)
+    deadline = h.core._verify_deadline
+    h.core.stalled(Stall("agent", h.now, h.now + 1.5))
+    h.now += 1.5
+    assert h.core._verify_deadline == deadline + 1.5
+    h.set_all(OK)
+    h.run(0.2)
+    assert h.verbs("recovered") and not h.verbs("not recovered")

@@ -235,3 +235,45 @@ def test_arrival_times_from_stamps_of_an_adapter_whose_clock_is_off() -> None:
         t = i * 0.05
         got = drifting.arrival(t, 0.3 + 0.005 * t)
     assert got == pytest.approx(t, abs=0.011)  # not 0.35 s early
+
+
+def test_a_reader_that_fell_behind_and_caught_up_stalled(robot) -> None:
+    monitor = Monitor(robot)
+    monitor.reset(0.0)
+    sync = monitor.logics["sync"]
+    horizon = [0.0]
+    monitor.set_horizons([(lambda: horizon[0], ["sync"])], names=["can0"])
+    t = 0.0
+    while t < 1.0:  # SYNC every 20 ms, read as it comes
+        t = round(t + 0.02, 6)
+        sync.feed(t)
+        horizon[0] = t
+        monitor.tick(t)
+    assert sync.state is ObserverState.OK and monitor.stalls() == []
+    while t < 2.5:  # the reader is not scheduled: its horizon stays at 1.0
+        t = round(t + 0.1, 6)
+        monitor.tick(t)
+    assert sync.state is ObserverState.VIOLATED  # a hung reader does not hold its observers
+    assert monitor.stalls() == []  # not over yet
+    horizon[0] = t  # it runs again and delivers up to now
+    monitor.tick(t)
+    (stall,) = monitor.stalls()
+    assert stall.source == "can0" and stall.since == 1.0 and stall.until == t
+    assert sync.state is ObserverState.UNKNOWN and "sync" not in monitor.violated()
+    assert monitor.last_change == t  # the settle time runs from the re-arming
+
+
+def test_a_reader_that_keeps_up_never_stalls(robot) -> None:
+    monitor = Monitor(robot)
+    monitor.reset(0.0)
+    horizon = [0.0]
+    monitor.set_horizons([(lambda: horizon[0], ["sync"])], names=["can0"])
+    for i in range(1, 100):  # batches 100 ms apart, the agent ticking at 20 Hz
+        now = i * 0.05
+        horizon[0] = now - now % 0.1
+        monitor.tick(now)
+    monitor.reset(10.0)  # a whole reset (a repair, the agent's stall) re-arms it
+    horizon[0] = 5.0  # its horizon from before: the reset's time counts
+    monitor.tick(10.3)
+    monitor.tick(10.4)
+    assert monitor.stalls() == []

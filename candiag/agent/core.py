@@ -6,7 +6,10 @@
               --a stable violation--> diagnose again (same diagnosis: the
                 next-ranked one), or after the verify bound: WATCHING
 
-No diagnosis runs during a repair. Repairs are rate-limited per component
+No diagnosis runs during a repair. A stall (the agent's loop, or a
+reader, not looking for longer than a bound: CPU starvation, a paused VM,
+a debugger) is no evidence: :meth:`stalled` re-arms the observers and only
+what is seen after it is diagnosed. Repairs are rate-limited per component
 (like systemd's StartLimitBurst/StartLimitIntervalSec): past the limit the
 component is given up, its safe-state action is requested and a permanent
 fault is reported; it is never repaired again by this agent.
@@ -25,7 +28,7 @@ from typing import Callable
 
 from ..diagnosis import DiagnosisResult, Kernel
 from ..model.types import Model, ObserverState
-from ..monitor import Monitor
+from ..monitor import Monitor, Stall
 from ..repair import RepairPlan, plan_repair
 from ..repair.planner import restart_set
 
@@ -96,8 +99,25 @@ class AgentCore:
         self.emit("started", {"settle_ms": round(self.monitor.settle_s * 1e3, 1),
                               "verify_ms": round(self.verify_s * 1e3, 1), "dry_run": self.dry_run})
 
+    def stalled(self, stall: Stall) -> None:
+        """Nothing was looked at from ``stall.since`` to ``stall.until``:
+        report it, re-arm the observers (all, for the agent's own stall;
+        a reader's were re-armed by the monitor) and forget the violations
+        seen so far, so that a diagnosis rests only on what comes after."""
+        self.emit("stalled", {"source": stall.source, "at": round(stall.since, 6),
+                              "ms": round((stall.until - stall.since) * 1e3, 1)})
+        if stall.source == "agent":
+            self.monitor.reset(stall.until)
+        self._first_violation_at = None
+        if self.phase is Phase.VERIFYING:  # the stall was no time to recover in
+            length = stall.until - stall.since
+            self._verify_deadline += length
+            self._grace_until = max(self._grace_until + length, stall.until)
+
     def tick(self, now: float) -> Decision | None:
         changes = self.monitor.tick(now)
+        for stall in self.monitor.stalls():
+            self.stalled(stall)
         for change in changes:
             self.emit(change.state.value, {"observer": change.observer, "at": round(change.at, 6),
                                            "detail": change.detail})
@@ -112,7 +132,9 @@ class AgentCore:
         if self.phase is Phase.VERIFYING:
             return self._verify(now, violated)
         if not violated:
-            if self._diagnosed_violations:
+            # (after a stall the observers are unknown: not yet a recovery)
+            if self._diagnosed_violations and all(
+                    self.monitor.logics[o].state is ObserverState.OK for o in self._diagnosed_violations):
                 self._diagnosed_violations = ()
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
             self._first_violation_at = None

@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 from ..bus.source import FrameSource
 from ..errors import AdapterError, CandiagError
 from ..model.types import Kind, Model, ObserverType
-from ..monitor import Monitor
+from ..monitor import STALL_S, Monitor, Stall
 from ..observers import Heartbeat
 from ..observers.frames import routers_for
 from ..report import build_report
@@ -42,7 +42,7 @@ class Agent:
                  verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.1,
                  sample_s: float = 0.1,
                  frame_coalesce_s: float = 0.1, channel_coalesce_s: float | None = None,
-                 launch: bool = False, stop_on_exit: bool = False,
+                 stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
                  ready_checks: Mapping[str, Callable[[], bool]] | None = None) -> None:
@@ -61,12 +61,16 @@ class Agent:
         self.frame_coalesce_s = frame_coalesce_s
         self.channel_coalesce_s = channel_coalesce(model) if channel_coalesce_s is None \
             else channel_coalesce_s
+        #: the loop (or a reader) not looking for longer than this is a stall
+        #: (see AgentCore.stalled): what it missed is unknown, not evidence
+        self.stall_s = stall_s
         self.launch, self.stop_on_exit, self.dry_run = launch, stop_on_exit, dry_run
         self.lock = threading.Lock()
         self.log = EventLog(event_log)
         self.on_event = on_event
         self.ready_checks = dict(ready_checks or {})
         self.monitor = Monitor(model, settle_s)
+        self.monitor.stall_s = stall_s
         self.logics = self.monitor.logics
         history = repair_history(event_log, time.time(), clock())
         self.core = AgentCore(model, self.monitor, self.emit, verify_s=verify_s, dry_run=dry_run,
@@ -128,7 +132,8 @@ class Agent:
         self.monitor.set_horizons(
             [(_horizon(source), fed_by(self.model, bus))
              for bus, source in self.sources.items()]
-            + [(_horizon(tap), fed_by(self.model, cid)) for cid, tap in self.taps.items()])
+            + [(_horizon(tap), fed_by(self.model, cid)) for cid, tap in self.taps.items()],
+            names=[*self.sources, *self.taps])
 
     def start(self) -> None:
         if self.control is not None:
@@ -190,21 +195,26 @@ class Agent:
         end = None if duration_s is None else self.clock() + duration_s
         next_sample = 0.0
         next_watchdog = 0.0
+        looked = None  # when the loop last looked, plus the wait it planned then
         try:
             while not self._stop.is_set():
                 now = self.clock()
                 if end is not None and now >= end:
                     break
+                self._check_stall(looked, now)
                 if now >= next_sample - 0.002:  # (a tick as long as the period: every tick)
                     self._sample(now)
                     next_sample = now + self.sample_s
                 if self.monitor.settled_by_clock(now) and not self.monitor.stable(now) \
                         and self.monitor.violated():
-                    now = self._flush(now)
+                    flushed = self._flush(now)
+                    self._check_stall(now + self.FLUSH_WAIT_S, flushed)
+                    now = flushed
                 with self.lock:
                     decision = self.core.tick(now)
                 if decision is not None:
                     self._execute(decision)
+                    now = self.clock()  # a repair takes its time: no stall
                 for source in self.sources.values():
                     source.check()
                 if self.notify.watchdog_s and now >= next_watchdog:
@@ -227,9 +237,18 @@ class Agent:
                         wait = due + 0.0005  # a wait may end a hair early: not before it is due
                     elif due <= 0 and not self.monitor.stable(clock):
                         wait = 0.001  # due, but a reader has not delivered up to now: soon again
+                looked = now + wait  # (from the tick: a stall after it counts too)
                 self._waker.sleep(wait)
         finally:
             self.close()
+
+    def _check_stall(self, expected: float | None, now: float) -> None:
+        """The loop meant to look again by ``expected`` and looks only at
+        ``now``: beyond ``stall_s`` the agent stalled (stopped, starved,
+        paused), and the time between is unknown."""
+        if expected is not None and now - expected > self.stall_s:
+            with self.lock:
+                self.core.stalled(Stall("agent", expected, now))
 
     def _flush(self, now: float) -> float:
         """A diagnosis is due but a reader sleeps between batches: wake the

@@ -58,6 +58,7 @@ import uuid
 from typing import Any, Callable, Iterable
 
 from ..errors import AdapterError
+from ..monitor import STALL_S
 from ..waker import Waker
 from . import mqttwire as wire
 from .channel import ChannelSink, call_pair, correlation_id
@@ -376,8 +377,15 @@ class MqttTap:
             self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
             last_rx = last_tx = mono()
             coalesced = False  # just waited coalesce_s after a read: read again, no poll
+            expected = math.inf  # when this thread meant to look again at the latest
             while True:
                 t = mono()
+                if t - expected > STALL_S:
+                    # this thread was not running (the process stopped or
+                    # starved): the broker's silence meanwhile is no evidence.
+                    # It gets its answer time from now, after a PINGREQ.
+                    logger.info("stalled: broker=%s ms=%.0f", self.broker, (t - expected) * 1e3)
+                    last_rx, last_tx = t, -math.inf
                 if self._state == _UP:
                     if keepalive:
                         if t - last_rx >= answer_s:
@@ -395,6 +403,7 @@ class MqttTap:
                                 f" within {answer_s:g} s")
                     timeout_ms = (last_rx + answer_s - t) * 1e3
                 if not coalesced:
+                    expected = math.inf if timeout_ms is None else t + max(0.0, timeout_ms) / 1e3
                     ready = poller.poll(None if timeout_ms is None else max(0.0, timeout_ms))
                     if not ready:
                         continue
@@ -414,6 +423,7 @@ class MqttTap:
                     # a whole read (got < 0: the budget was used up, read on at once) taken
                     # while up: let the next messages gather in the socket for coalesce_s
                     elif got > 0 and coalesce_s and was_up:
+                        expected = mono() + coalesce_s
                         # woken early: stop(), or a flush (read at once)
                         if waker.sleep(coalesce_s) and self._stop_event.is_set():
                             return self._stopping(sock)
