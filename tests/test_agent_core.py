@@ -219,3 +219,45 @@ def test_a_stall_during_verification_is_no_time_to_recover_in(robot):
     h.set_all(OK)
     h.run(0.2)
     assert h.verbs("recovered") and not h.verbs("not recovered")
+
+
+def test_a_foreign_sync_flood_restarts_the_producer_once_then_is_a_permanent_fault(robot):
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"sync": VIOLATED})  # SYNC far faster than the CAN service sends it
+    (first,) = h.run(0.5)
+    assert first[1].plan.diagnosis == ("CAN",)
+    assert h.verbs("diagnosis")[-1][1]["ranked"][:2] == [["CAN"], ["can0.foreign"]]
+    h.core.repair_done(h.now, ok=True)
+    h.set_all(OK)
+    h.set({"sync": VIOLATED})  # the frames went on: the restart changed nothing
+    decisions = h.run(3.0)
+    assert [d for _, d in decisions if d.plan is not None] == []  # no second restart
+    assert h.verbs("persisted")[-1][1]["next"] == ["can0.foreign"]
+    (fault,) = h.verbs("permanent fault")
+    assert fault[1]["component"] == "can0.foreign" and fault[1]["reason"] == "not restartable"
+    assert fault[1]["description"] == "a transmitter the model does not name"
+    assert h.core.phase is Phase.WATCHING and "can0.foreign" in h.core.status()["given_up"]
+    # the flood goes on for minutes, the other observers flap: still no restart
+    for _ in range(4):
+        h.set({"drive_tpdo1_rate": VIOLATED})
+        h.run(h.core.verify_s)
+        h.set({"drive_tpdo1_rate": OK})
+        decisions += h.run(h.core.verify_s)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    assert len(h.verbs("plan")) == 1
+
+
+def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"worldmodel_alive": VIOLATED})  # one diagnosis only: {WorldModel}
+    (first,) = h.run(0.5)
+    assert first[1].plan.diagnosis == ("WorldModel",)
+    h.core.repair_done(h.now, ok=True)
+    h.set_all(OK)
+    h.set({"worldmodel_alive": VIOLATED})  # never seen alive after its restart
+    assert h.run(3.0) == []
+    assert h.verbs("not repaired")[-1][1] == {
+        "components": ["WorldModel"], "reason": "its repair did not change what was seen"}
+    assert len(h.verbs("plan")) == 1

@@ -341,3 +341,52 @@ def test_every_observer_type_has_its_logic():
     from candiag.observers import _LOGIC
 
     assert set(_LOGIC) == set(ObserverType)
+
+
+def test_bus_load_over_its_bound_is_a_bus_state_violation():
+    # a flood of ids nobody models: 4,500 eight-byte frames/s of 123 bits on
+    # a 500 kbit/s bus is 110.7 %; the default bound is 90 % over 1 s
+    model = parse_model(textwrap.dedent(ROUTED))
+    mon = Monitor(model)
+    router = FrameRouter(model, "can0", mon.logics)
+    bus = mon.logics["bus"]
+    mon.reset(0.0)
+
+    def frames(t0, t1, per_s):
+        n = round((t1 - t0) * per_s)
+        for i in range(n):
+            router.route(t0 + i / per_s, msg(0x123, bytes(8)))
+
+    t = 0.0
+    for step in range(20):  # 2 s at 1,000 frames/s: 24.6 %
+        frames(t, t + 0.1, 1000)
+        t = round(t + 0.1, 6)
+        mon.tick(t)
+    assert bus.state is OK and bus.load(t) == pytest.approx(24.6, abs=0.5)
+    changes = []
+    for step in range(15):  # the flood
+        frames(t, t + 0.1, 4500)
+        t = round(t + 0.1, 6)
+        changes += [c for c in mon.tick(t) if c.observer == "bus"]
+    (change,) = changes
+    assert change.state is VIOLATED and 2.5 < change.at < 3.0  # once the window is over 90 %
+    assert bus.detail == "bus load 111 % over 1000 ms (max 90 %)"
+    for step in range(15):  # back to a quiet bus
+        frames(t, t + 0.1, 100)
+        t = round(t + 0.1, 6)
+        mon.tick(t)
+    assert bus.state is OK
+
+
+def test_bus_load_bound_from_the_model():
+    model = parse_model(textwrap.dedent(ROUTED).replace(
+        "bus: {type: bus_state, bus: can0}",
+        "bus: {type: bus_state, bus: can0, max_load_percent: 20, load_window_ms: 500}"))
+    mon = Monitor(model)
+    router = FrameRouter(model, "can0", mon.logics)
+    mon.reset(0.0)
+    for i in range(600):  # 1,000 frames/s for 0.6 s: 24.6 %
+        router.route(i / 1000, msg(0x123, bytes(8)))
+    mon.tick(0.6)
+    assert mon.logics["bus"].state is VIOLATED
+    assert mon.logics["bus"].detail == "bus load 25 % over 500 ms (max 20 %)"

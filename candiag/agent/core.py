@@ -63,6 +63,15 @@ class RepairRecord:
     done: float | None = None
     ok: bool | None = None
     recovered_at: float | None = None
+    #: the top-ranked diagnosis when it was chosen (``diagnosis`` is the
+    #: one of ``rank``)
+    top: tuple[str, ...] = ()
+    #: one of the violations it was for was seen ok after it: the repair
+    #: changed what was seen
+    changed: bool = False
+    #: a fault reported, not repaired (nothing restartable): the last word
+    #: on its violations until they clear, however long they last
+    reported: bool = False
 
 
 class AgentCore:
@@ -136,6 +145,8 @@ class AgentCore:
             if self._diagnosed_violations and all(
                     self.monitor.logics[o].state is ObserverState.OK for o in self._diagnosed_violations):
                 self._diagnosed_violations = ()
+                if self.last is not None and self.last.reported:
+                    self.last.reported, self.last.done = False, now
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
             self._first_violation_at = None
             return None
@@ -147,6 +158,8 @@ class AgentCore:
         record = self.current
         assert record is not None
         states = self.monitor.states()
+        if not record.changed and any(states[o] is ObserverState.OK for o in record.violated):
+            record.changed = True
         if not violated and all(states[o] is ObserverState.OK for o in record.violated):
             record.recovered_at = now
             self.emit("recovered", {"components": list(record.diagnosis),
@@ -187,12 +200,20 @@ class AgentCore:
         if not ranked:
             return None
         rank = 0
+        top = ranked[0].components
         previous = self.current or self.last
-        if previous is not None and ranked[0].components == previous.diagnosis and \
-                now - (previous.done or now) <= self.verify_s:
-            rank = previous.rank + 1  # the same fault persisted after its repair
+        persisted = previous is not None and top == previous.top and (
+            previous.reported or now - (previous.done or now) <= self.verify_s)
+        if persisted:
+            assert previous is not None
+            # the same fault persisted after its repair: the next-ranked
+            # diagnosis; past the last, the last again only where the repair
+            # changed what was seen (a crash loop: the rate limit bounds it)
+            rank = previous.rank + 1
             if rank >= len(ranked):
-                rank = 0
+                if not previous.changed:
+                    return self._unchanged(now, previous)
+                rank = len(ranked) - 1
             self.emit("persisted", {"components": list(previous.diagnosis), "next_rank": rank,
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
@@ -200,7 +221,13 @@ class AgentCore:
         members = restart_set(self.model, chosen)
         blocked = self._rate_limit(now, chosen)
         if blocked:
+            if persisted and previous is not None:
+                previous.done = now  # still the last word on these violations
             return self._give_up(now, blocked)
+        if not plan.steps:  # nothing candiag may restart: a fault to report, not to repair
+            return self._cannot_repair(now, RepairRecord(
+                now, chosen, rank, violated, plan, fault_at=now, detect_at=now, diagnosis_at=now,
+                done=now, ok=False, top=top, reported=True))
         if self.dry_run:
             self.emit("plan", {**plan.to_json(), "dry_run": True})
             return Decision(plan=plan, dry_run=True)
@@ -209,9 +236,40 @@ class AgentCore:
         self.emit("plan", plan.to_json())
         fault_at = self._first_violation_at if self._first_violation_at is not None else now
         self.current = RepairRecord(now, chosen, rank, violated, plan, fault_at=fault_at,
-                                    detect_at=fault_at, diagnosis_at=now)
+                                    detect_at=fault_at, diagnosis_at=now, top=top)
         self.phase = Phase.REPAIRING
         return Decision(plan=plan)
+
+    def _cannot_repair(self, now: float, record: RepairRecord) -> Decision | None:
+        """The chosen diagnosis has nothing candiag may restart (an observe
+        service, a CAN node, a bus's foreign transmitter): a permanent fault,
+        with its safe state. Kept as the last repair, so that while the same
+        fault persists the innocent top-ranked one is not restarted again."""
+        if self.phase is Phase.VERIFYING:
+            self._finish_verify()
+        self.last = record
+        new = [c for c in record.diagnosis if c not in self.given_up]
+        self.given_up.update(record.diagnosis)
+        safe = []
+        for comp in new:
+            component = self.model.components[comp]
+            self.emit("permanent fault", {
+                "component": comp, "reason": "not restartable",
+                "description": component.params.get("description"), "rank": record.rank,
+                "violated": list(record.violated)})
+            if component.repair.safe_state:
+                safe.append((comp, component.repair.safe_state))
+        if not new:
+            return None
+        return Decision(safe_state=tuple(safe), dry_run=self.dry_run)
+
+    def _unchanged(self, now: float, previous: RepairRecord) -> Decision | None:
+        """Every ranked diagnosis was tried and the last repair did not
+        change what was seen: not repeated as it was."""
+        previous.done = now  # still the last word on these violations
+        self.emit("not repaired", {"components": list(previous.diagnosis),
+                                   "reason": "its repair did not change what was seen"})
+        return None
 
     def _rate_limit(self, now: float, diagnosis: tuple[str, ...]) -> list[str]:
         blocked = []

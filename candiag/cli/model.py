@@ -41,7 +41,8 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
 
 def _do_check(args: argparse.Namespace) -> int:
     model = load_model(args.model)
-    print(f"{args.model}: ok ({len(model.components)} components, "
+    named = sum(not c.implicit for c in model.components.values())  # the file's
+    print(f"{args.model}: ok ({named} components, "
           f"{len(model.connections)} connections, {len(model.observers)} observers)")
     return 0
 
@@ -58,6 +59,7 @@ def model_json(model: Model) -> dict:
             "prior": comp.prior,
             "fault_mode": comp.fault_mode.value,
             "restartable": comp.restartable,
+            "implicit": comp.implicit,
         })
     connections = [
         {"id": c.id, "type": c.type.value, "strong": c.strong, "producer": c.producer,
@@ -67,6 +69,7 @@ def model_json(model: Model) -> dict:
     observers = [
         {"id": o.id, "type": o.type.value, "producer": model.observer_producer(o),
          "connection": o.connection, "component": o.component, "extra": list(o.extra),
+         "suspects": list(o.suspects),
          "params": {k: (list(v) if isinstance(v, tuple) else v)
                     for k, v in o.params.items() if v is not None}}
         for o in model.observers.values()]
@@ -100,7 +103,10 @@ def _text(model: Model) -> str:
     for cid, comp in model.components.items():
         strong = ", ".join(model.strong_dependencies(cid)) or "-"
         weak = ", ".join(model.weak_dependencies(cid)) or "-"
-        lines.append(f"  {cid:<{width}}  {comp.kind.value:<12}  strong: {strong:<28}  weak: {weak}")
+        line = f"  {cid:<{width}}  {comp.kind.value:<12}  strong: {strong:<28}  weak: {weak}"
+        if comp.implicit:
+            line = f"{line}  (implicit: {comp.params.get('description')}, not restartable)"
+        lines.append(line)
     lines += ["", "observers:"]
     width = max((len(o) for o in model.observers), default=4)
     for oid, obs in model.observers.items():

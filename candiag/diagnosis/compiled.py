@@ -66,4 +66,8 @@ class CompiledModel:
             self.obs_conn.append(conn_index[obs.connection] if obs.connection is not None else -1)
             self.obs_comp.append(comp_index[obs.component] if obs.component is not None else -1)
             self.obs_extra.append(tuple(comp_index[x] for x in obs.extra))
+        #: per observer: components its violation also blames (Observer.suspects)
+        self.obs_suspects: list[frozenset[int]] = [
+            frozenset(comp_index[x] for x in model.observers[o].suspects) for o in self.obs_ids]
+        self.has_suspects = any(self.obs_suspects)
         self.obs_types: list[ObserverType] = [model.observers[o].type for o in self.obs_ids]

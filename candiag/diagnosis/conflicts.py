@@ -121,16 +121,22 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
     for c, observers in comp_violated.items():
         raw[frozenset((c,))] = list(observers)
     cone_of = _cone
+    suspects = cm.obs_suspects if cm.has_suspects else None
     for j, observers in plain_violated.items():
         if status[j] != VIOLATED:
             continue
         cone = cone_of(cm, j, status, ())
-        if cone is not None:
-            known = raw.get(cone)
-            if known is None:
-                raw[cone] = list(observers)
-            else:
-                known.extend(observers)
+        if cone is None:
+            continue
+        if suspects is not None and any(suspects[o] for o in observers):
+            for o in observers:  # each its own cone: the connection's and its suspects
+                raw.setdefault(cone | suspects[o], []).append(o)
+            continue
+        known = raw.get(cone)
+        if known is None:
+            raw[cone] = list(observers)
+        else:
+            known.extend(observers)
     for o in extra_violated:
         j = obs_conn[o]
         st = status[j]

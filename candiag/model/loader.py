@@ -3,6 +3,7 @@ at once with its position."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -17,9 +18,9 @@ from .fields import (
 )
 from .located import LMap, Mark, load as load_located
 from .types import (
-    CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, Backend, Component,
-    Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
-    ObserverType, RateLimit, RepairSettings, SdoWrite,
+    CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, FOREIGN_DESCRIPTION, FOREIGN_PRIOR,
+    Backend, Component, Connection, ConnectionType, FaultMode, Kind, Model, NMTState, Observer,
+    ObserverType, RateLimit, RepairSettings, SdoWrite, foreign_id,
 )
 
 SECTIONS = ("name", "settle_ms", "defaults", "buses", "brokers", "services",
@@ -63,7 +64,9 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
     ObserverType.EMCY: ("node", False, (Kind.CANOPEN_NODE,), {}, {}),
     ObserverType.BUS_STATE: ("bus", False, (Kind.BUS,), {},
                              {"max_error_rate": number(0.0, what="error frames per second"),
-                              "silent_ms": POS_MS}),
+                              "silent_ms": POS_MS,
+                              "max_load_percent": number(0.0, open_lo=True, what="a bus load in %"),
+                              "load_window_ms": POS_MS}),
     ObserverType.ALIVE: ("service", False, (Kind.SERVICE, Kind.BROKER), {}, {}),
     ObserverType.PROGRESS: ("service", False, (Kind.SERVICE,), {"within_ms": POS_MS}, {}),
     ObserverType.MEMORY: ("service", False, (Kind.SERVICE,), {"max_mb": number(0.0, open_lo=True, what="a size in MB")}, {}),
@@ -128,6 +131,7 @@ class _Builder:
         observers = top.mapping("observers")
         if observers is not None:
             self._observers(observers)
+        self._foreign_transmitters()
         if self.p:
             raise ModelError(self.p.lines())
         return Model(
@@ -322,6 +326,25 @@ class _Builder:
                 hb, ConnectionType.FRAME, cid, (), False, (), via=bus,
                 cob_id=canopen_ids.hb_cob_id(node_id))
             self.connection_marks[hb] = self.component_marks[cid]
+
+    def _foreign_transmitters(self) -> None:
+        """Each bus gets its implicit foreign transmitter (after everything
+        the file names: the file cannot refer to it). A periodic frame
+        observer with a rate or DLC bound suspects it too: frames faster, or
+        of a DLC, than the producer ever sends may be another's."""
+        for cid, comp in list(self.components.items()):
+            if comp.kind is Kind.BUS and foreign_id(cid) not in self.components:
+                self.components[foreign_id(cid)] = Component(
+                    foreign_id(cid), Kind.CAN_NODE, FOREIGN_PRIOR, FaultMode.WEAK, self.repair_default,
+                    MappingProxyType({"bus": cid, "backend": Backend.OBSERVE.value, "implicit": True,
+                                      "description": FOREIGN_DESCRIPTION}))
+        for oid, obs in self.observers.items():
+            if obs.type is not ObserverType.PERIODIC_FRAME or obs.connection is None or \
+                    (obs.params.get("min_gap_ms") is None and obs.params.get("dlc") is None):
+                continue
+            fid = foreign_id(self.connections[obs.connection].via or "")
+            if self.components.get(fid) is not None and self.components[fid].implicit:
+                self.observers[oid] = replace(obs, suspects=(fid,))
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)

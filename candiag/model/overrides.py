@@ -27,7 +27,8 @@ def apply_overrides(model: Model, items: Iterable[str]) -> Model:
         comp = components.get(cid)
         if comp is None:
             problems.append(f"--set {item}: expected one of the known components "
-                            f"({', '.join(sorted(components))}), got {cid!r}")
+                            f"({', '.join(sorted(c for c, v in components.items() if not v.implicit))}),"
+                            f" got {cid!r}")
             continue
         allowed = SETTABLE.get(comp.kind.value, ())
         if param not in allowed:

@@ -128,6 +128,19 @@ DEFAULT_PRIORS: Mapping[Kind, float] = MappingProxyType(
     }
 )
 
+#: Each bus's implicit component for a transmitter the model does not name
+#: (a foreign node, a tool left on the bus): a CAN node of this prior that
+#: is never restarted. Frames on a model id faster than its producer sends
+#: them, or with a DLC it never sends, may be its (DESIGN.md).
+FOREIGN_PRIOR = 0.001
+FOREIGN_DESCRIPTION = "a transmitter the model does not name"
+
+
+def foreign_id(bus: str) -> str:
+    """The id of bus ``bus``'s implicit foreign transmitter."""
+    return f"{bus}.foreign"
+
+
 DEFAULT_FAULT_MODES: Mapping[Kind, FaultMode] = MappingProxyType(
     {
         Kind.SERVICE: FaultMode.WEAK,
@@ -192,6 +205,12 @@ class Component:
     def restartable(self) -> bool:
         return self.backend is not Backend.OBSERVE
 
+    @property
+    def implicit(self) -> bool:
+        """Added by the loader, not named in the model file (a bus's
+        foreign transmitter)."""
+        return bool(self.params.get("implicit"))
+
 
 @dataclass(frozen=True)
 class Connection:
@@ -217,8 +236,10 @@ class Connection:
 class Observer:
     """Watches a connection (``connection``) or a component itself
     (``component``). ``extra`` are components the observation also needs
-    (a periodic call observer needs its client). Type-specific settings in
-    ``params``."""
+    (a periodic call observer needs its client). ``suspects`` may break
+    the connection too as far as this observer sees it (a bus's foreign
+    transmitter, for a rate or DLC bound): its violation blames the
+    connection's cone and them. Type-specific settings in ``params``."""
 
     id: str
     type: ObserverType
@@ -226,6 +247,7 @@ class Observer:
     component: str | None = None
     extra: tuple[str, ...] = ()
     params: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))
+    suspects: tuple[str, ...] = ()
 
     @property
     def window_ms(self) -> float:

@@ -554,7 +554,8 @@ def _export_event(element: ET.Element, conn: Connection, watched: dict[str, list
 
 def _left_out(model: Model, services: list[str], used_connections: set[str],
               used_observers: set[str]) -> str:
-    kinds = Counter(c.kind for c in model.components.values() if c.kind is not Kind.SERVICE)
+    kinds = Counter(c.kind for c in model.components.values()
+                    if c.kind is not Kind.SERVICE and not c.implicit)
     conns = Counter(c.type.value for c in model.connections.values() if c.id not in used_connections)
     obs = Counter(o.type.value for o in model.observers.values() if o.id not in used_observers)
     parts = [_KIND_WORDS[kind][n != 1].format(n) for kind, n in sorted(kinds.items())]

@@ -4,8 +4,9 @@
 An error frame's CAN id holds the error classes; data bytes give details
 (data[1]: controller state, data[2..3]: protocol violation). Error-warning
 is only reported; error-passive and bus-off are violations, as is an error
-frame rate above the bound or a bus that is entirely silent when frames are
-expected.
+frame rate above the bound, a bus that is entirely silent when frames are
+expected, or a bus load above its bound (``max_load_percent`` of the
+bitrate over ``load_window_ms``; by default 90 % over 1 s).
 """
 
 from __future__ import annotations
@@ -78,15 +79,27 @@ class BusState(ObserverLogic):
     """Bus-off, error-passive, error frames per second, silence."""
 
     WINDOW_S = 1.0
+    #: how often the bus load is looked at
+    LOAD_STEP_S = 0.1
 
     def __init__(self, spec: Observer) -> None:
         super().__init__(spec)
         p = spec.params
         self.max_rate = float(p.get("max_error_rate") if p.get("max_error_rate") is not None else 10.0)
         self.silent = float(p["silent_ms"]) / 1e3 if p.get("silent_ms") else None
+        self.max_load = float(p["max_load_percent"]) if p.get("max_load_percent") is not None \
+            else 90.0
+        self.load_window = float(p["load_window_ms"]) / 1e3 if p.get("load_window_ms") else 1.0
+        #: bit/s of the bus (the frame router sets it from the model); None:
+        #: the load is not judged
+        self.bitrate: float | None = None
+        #: bits on the wire so far (the frame router adds each frame's)
+        self.bits = 0.0
         self._reset(0.0)
 
     def _reset(self, now: float) -> None:
+        self.load_marks: deque[tuple[float, float]] = deque([(now, self.bits)])
+        self.over_since: float | None = None
         self.last_frame: float | None = None
         self.errors: deque[float] = deque()
         self.by_class: dict[str, int] = {}
@@ -131,6 +144,19 @@ class BusState(ObserverLogic):
             errors.popleft()
         return len(errors) / self.WINDOW_S
 
+    def load(self, now: float) -> float | None:
+        """Percent of the bitrate used over the last ``load_window`` (None
+        before a whole window was seen since the reset)."""
+        marks = self.load_marks
+        if not marks or now > marks[-1][0]:
+            marks.append((now, self.bits))
+        while len(marks) > 1 and marks[1][0] <= now - self.load_window:
+            marks.popleft()
+        t0, bits0 = marks[0]
+        if not self.bitrate or now - t0 < self.load_window:
+            return None
+        return 100.0 * (self.bits - bits0) / (self.bitrate * (now - t0))
+
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         # The frame router sets last_frame itself, without a call: wherever
         # a frame could change the state, every tick looks (due 0).
@@ -157,7 +183,17 @@ class BusState(ObserverLogic):
                 return VIOLATED, f"bus silent for {ms(now - last)}", last + self.silent
         elif self.last_frame is None and not self.error_frames:
             return UNKNOWN, "waiting for frames", now
+        load = self.load(now) if self.bitrate else None
+        if load is not None and load > self.max_load:
+            if self.over_since is None:
+                self.over_since = now
+            self.due = now + self.LOAD_STEP_S
+            return VIOLATED, (f"bus load {load:.0f} % over {ms(self.load_window)}"
+                              f" (max {self.max_load:g} %)"), self.over_since
+        self.over_since = None
         if not self.errors and self.passive_at is None:  # errors age out: look every tick
             self.due = INF if self.silent is None else self.last_frame + self.silent  # type: ignore[operator]
+        if self.bitrate:
+            self.due = min(self.due, now + self.LOAD_STEP_S)
         detail = "error-warning" if self.warning else "error-active"
         return OK, f"{detail}, {rate:.0f} error frames/s", now

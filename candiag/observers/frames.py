@@ -88,6 +88,7 @@ class FrameRouter:
                 continue
             if spec.type is ObserverType.BUS_STATE and spec.component == self.bus:
                 assert isinstance(logic, BusState)
+                logic.bitrate = float(model.components[self.bus].params.get("bitrate") or 0) or None
                 self.bus_observers.append(logic)
                 continue
             if spec.type is ObserverType.EMCY:
@@ -143,9 +144,11 @@ class FrameRouter:
             return
         stats.frames += 1
         extended = msg.is_extended_id
-        stats.bits += FrameStats.bits_of(msg.dlc, extended)
+        bits = FrameStats.bits_of(msg.dlc, extended)
+        stats.bits += bits
         for bus in self.bus_observers:
             bus.last_frame = now
+            bus.bits += bits
             if bus.bus_off_at is not None:
                 bus.frame(now)
         key = (msg.arbitration_id, extended)
