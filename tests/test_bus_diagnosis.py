@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -74,6 +74,7 @@ class Outcome:
     violated: list[str]
     states: dict[str, ObserverState]
     after_s: float  # from the fault to the diagnosis
+    ranked: list[tuple[str, ...]] = field(default_factory=list)
 
 
 class Robot:
@@ -143,7 +144,8 @@ class Robot:
             violated = self.monitor.violated()
         result = self.kernel.diagnose(states)
         top = result.first().components if result.conflicts else ()
-        return Outcome(top, violated, states, now - t0)
+        ranked = [d.components for d in result.diagnoses(5)] if result.conflicts else []
+        return Outcome(top, violated, states, now - t0, ranked)
 
 
 @pytest.fixture(autouse=True)
@@ -201,3 +203,56 @@ def test_babbling_drive(live: Robot) -> None:
     assert outcome.diagnosis == ("drive",), outcome
     # the rate bound sees it; the conditional observer (answered in time) does not
     assert "drive_tpdo1_rate" in outcome.violated
+
+
+class Flood:
+    """A transmitter the model does not name: ``per_s`` frames a second of
+    ``can_id`` from a Bus of its own, in bursts every 10 ms."""
+
+    def __init__(self, channel: str, can_id: int, per_s: int, data: bytes = b"") -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        self.burst = max(1, per_s // 100)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="test-flood", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            for _ in range(self.burst):
+                self.bus.send(self.msg)
+            next_at += 0.01
+            self._stop.wait(max(0.0, next_at - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+        self.bus.shutdown()
+
+
+def test_a_foreign_sync_flood_ranks_the_foreign_transmitter_next(live: Robot) -> None:
+    flood = Flood(live.channel, 0x080, 2000)
+    try:
+        outcome = live.diagnose_after(flood.start)
+    finally:
+        flood.close()
+    assert "sync" in outcome.violated
+    # the CAN service (SYNC's producer) first; after its restart did not
+    # help, the agent takes the next: a transmitter the model does not name
+    assert outcome.ranked[:2] == [("CAN",), ("can0.foreign",)], outcome
+
+
+def test_a_flood_of_unknown_ids_is_a_bus_load_violation_and_no_repair(live: Robot) -> None:
+    flood = Flood(live.channel, 0x123, 4500, bytes(8))  # 123-bit frames: 111 % of 500 kbit/s
+    try:
+        outcome = live.diagnose_after(flood.start, within_s=3.0)
+        detail = live.logics["can0_state"].detail
+    finally:
+        flood.close()
+    assert "can0_state" in outcome.violated, outcome
+    assert detail.startswith("bus load "), detail
+    assert outcome.diagnosis == ()  # reported (unexplained), nothing to restart
