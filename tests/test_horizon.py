@@ -96,6 +96,24 @@ def test_the_horizon_holds_while_frames_wait_and_a_flush_reads_them(virtual) -> 
     assert wait_until(lambda: source.horizon >= sent_at, timeout=0.1)
 
 
+def test_frames_received_during_the_agents_stall_are_skipped(virtual) -> None:
+    make, sender, monitor, router = virtual
+    source = make(coalesce_s=0.5)
+    sender.send(_sync())
+    assert wait_until(lambda: router.stats.frames == 1)  # the reader now sleeps 0.5 s
+    for _ in range(9):  # received while nobody looked (the agent stopped)
+        sender.send(_sync())
+    source.skip_before(time.monotonic())  # the agent looks again
+    source.flush()
+    assert wait_until(lambda: source.skipped == 9, timeout=1.0)
+    assert router.stats.frames == 1  # not routed: no burst of SYNCs stamped when read
+    for _ in range(3):
+        sender.send(_sync())
+    source.flush()
+    assert wait_until(lambda: router.stats.frames == 4, timeout=1.0)
+    assert source.skipped == 9
+
+
 def test_without_coalescing_the_horizon_is_now(virtual) -> None:
     make, sender, monitor, router = virtual
     source = make(coalesce_s=0.0)

@@ -240,6 +240,40 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert new_pid != old_pid
 
 
+STALL_S = 5.0  # without the stall detection: {can0, mqtt} restarted (3 s: not always)
+
+
+@needs_netns
+def test_a_stalled_agent_diagnoses_nothing_from_the_time_it_was_stopped(demo):
+    """SIGSTOP the agent (the demo's process; the robot's services, nodes
+    and broker run on) for STALL_S, then SIGCONT: a paused VM or a debugger
+    must not look like the whole robot gone silent."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    (agent,) = [p for p in psutil.Process(demo.init_pid()).children()
+                if "demo" in p.cmdline()]
+    agent.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(STALL_S)
+    finally:
+        agent.send_signal(signal.SIGCONT)
+
+    def stalled() -> list[dict]:
+        return [e for e in _events(log)[seen:] if e["event"] == "stalled"]
+
+    assert wait_until(stalled, 10), "no stalled event"
+    time.sleep(4.0)  # settle time, verification: what the agent would have done by now
+    after = _events(log)[seen:]
+    first = stalled()[0]
+    assert first["source"] == "agent" and first["ms"] >= (STALL_S - 0.5) * 1e3, first
+    wrong = [e for e in after if e["event"] in ("plan", "step", "bus restart", "node reinit")
+             or (e["event"] == "diagnosis" and e.get("components"))]
+    assert wrong == [], wrong
+    report = status_until(demo, 0, timeout_s=10, poll_s=0.2)
+    assert report is not None and report["agent"]["phase"] == "watching"
+
+
 def test_status_without_an_agent_exits_2_with_a_clear_error():
     for args in ((), ("--json",)):
         proc = candiag("status", "--socket", "/nonexistent", *args)

@@ -249,6 +249,8 @@ class Agent:
         if expected is not None and now - expected > self.stall_s:
             with self.lock:
                 self.core.stalled(Stall("agent", expected, now))
+            for source in self.sources.values():
+                source.skip_before(now)
 
     def _flush(self, now: float) -> float:
         """A diagnosis is due but a reader sleeps between batches: wake the

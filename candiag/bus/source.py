@@ -170,6 +170,8 @@ class FrameSource:
         self._horizon: float | None = None  # None: nothing waits to be routed
         self._last_drain: float | None = None
         self.stamps = ArrivalClock()
+        self._skip_before: float | None = None
+        self.skipped = 0  # frames received before a stall's end, not routed
 
     @property
     def horizon(self) -> float:
@@ -199,6 +201,13 @@ class FrameSource:
         batches (the agent, when a diagnosis is due: it needs every
         observer's input up to that moment)."""
         self._wake.wake()
+
+    def skip_before(self, until: float) -> None:
+        """The agent stalled until ``until`` (of ``clock``): frames the bus
+        received before then, still waiting in the socket, are of a time
+        nobody looked at; they are counted in ``skipped``, not routed (read
+        late, they would be stamped when read: a burst)."""
+        self._skip_before = until
 
     def check(self) -> bool:
         """Restart a reader thread that died; True if it was alive."""
@@ -289,9 +298,16 @@ class FrameSource:
                     if msg is not None:
                         self._horizon = clock()  # held there until this frame is routed
                 offset = wall() - clock()  # once a batch: the frames' ages on our clock
+                skip = self._skip_before
                 while msg is not None:
                     now = clock()
-                    batch.append((arrival(now, now + offset - msg.timestamp), msg))
+                    age = now + offset - msg.timestamp
+                    if skip is not None and now - age < skip and age < STAMP_TRUST_S:
+                        self.skipped += 1
+                    else:
+                        if skip is not None:  # (frames come in order: the rest is after it)
+                            skip = self._skip_before = None
+                        batch.append((arrival(now, age), msg))
                     if not coalesce or len(batch) >= MAX_BATCH:
                         break
                     drained_at = now  # what arrives from here on is not read yet
