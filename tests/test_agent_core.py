@@ -246,6 +246,17 @@ def test_a_foreign_sync_flood_restarts_the_producer_once_then_is_a_permanent_fau
         decisions += h.run(h.core.verify_s)
     assert [d for _, d in decisions if d.plan is not None] == []
     assert len(h.verbs("plan")) == 1
+    # the flood pauses (all ok again), then comes back a while later: what
+    # did not help then does not help now
+    h.set_all(OK)
+    h.run(1.0)
+    assert h.verbs("diagnosis")[-1][1]["text"] == "all services work properly"
+    h.run(3 * h.core.verify_s)
+    h.set({"sync": VIOLATED})
+    decisions = h.run(3.0)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    assert len(h.verbs("plan")) == 1
+    assert h.verbs("persisted")[-1][1]["next"] == ["can0.foreign"]
 
 
 def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):

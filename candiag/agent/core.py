@@ -101,6 +101,9 @@ class AgentCore:
         #: reconnect) before a violation is diagnosed again
         self.grace_s = grace_s if grace_s is not None else max(2 * monitor.settle_s, 1.5)
         self._announced_given_up: tuple[str, ...] = ()
+        #: per top-ranked diagnosis, the last repair for it that changed
+        #: nothing seen, or the fault reported for it instead
+        self._futile: dict[tuple[str, ...], RepairRecord] = {}
 
     # -- the loop ---------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -204,16 +207,26 @@ class AgentCore:
         previous = self.current or self.last
         persisted = previous is not None and top == previous.top and (
             previous.reported or now - (previous.done or now) <= self.verify_s)
+        if not persisted:  # it came back: what did not help it before will not now
+            previous = self._futile.get(top)
+            persisted = previous is not None and now - (previous.done or now) <= \
+                self._memory_s(top)
         if persisted:
             assert previous is not None
+            if previous.plan.steps and not previous.changed:
+                self._futile[top] = previous  # its repair changed nothing
             # the same fault persisted after its repair: the next-ranked
             # diagnosis; past the last, the last again only where the repair
             # changed what was seen (a crash loop: the rate limit bounds it)
+            # or where it was reported, not repaired
             rank = previous.rank + 1
             if rank >= len(ranked):
-                if not previous.changed:
+                if not previous.plan.steps and previous.diagnosis in [d.components for d in ranked]:
+                    rank = [d.components for d in ranked].index(previous.diagnosis)
+                elif not previous.changed:
                     return self._unchanged(now, previous)
-                rank = len(ranked) - 1
+                else:
+                    rank = len(ranked) - 1
             self.emit("persisted", {"components": list(previous.diagnosis), "next_rank": rank,
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
@@ -247,7 +260,7 @@ class AgentCore:
         fault persists the innocent top-ranked one is not restarted again."""
         if self.phase is Phase.VERIFYING:
             self._finish_verify()
-        self.last = record
+        self.last = self._futile[record.top] = record
         new = [c for c in record.diagnosis if c not in self.given_up]
         self.given_up.update(record.diagnosis)
         safe = []
@@ -262,6 +275,12 @@ class AgentCore:
         if not new:
             return None
         return Decision(safe_state=tuple(safe), dry_run=self.dry_run)
+
+    def _memory_s(self, diagnosis: tuple[str, ...]) -> float:
+        """How long a repair that did not help is remembered: the longest
+        rate-limit interval of the components (the time a repair counts)."""
+        return max((self.model.components[c].repair.rate_limit.interval_s for c in diagnosis),
+                   default=0.0)
 
     def _unchanged(self, now: float, previous: RepairRecord) -> Decision | None:
         """Every ranked diagnosis was tried and the last repair did not
