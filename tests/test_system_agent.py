@@ -274,6 +274,81 @@ def test_a_stalled_agent_diagnoses_nothing_from_the_time_it_was_stopped(demo):
     assert report is not None and report["agent"]["phase"] == "watching"
 
 
+FLOOD_PY = """\
+import sys, time
+import can
+can_id, per_s, seconds, dlc = int(sys.argv[1], 0), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[5], receive_own_messages=False)
+msg = can.Message(arbitration_id=can_id, data=bytes(dlc), is_extended_id=False)
+burst, t, end = max(1, per_s // 100), time.monotonic(), time.monotonic() + seconds
+while t < end:
+    for _ in range(burst):
+        bus.send(msg)
+    t += 0.01
+    time.sleep(max(0.0, t - time.monotonic()))
+bus.shutdown()
+"""
+
+
+def flood(demo: RunningDemo, can_id: int, per_s: int, seconds: float, dlc: int) -> subprocess.Popen:
+    """A transmitter the model does not name, on the demo's bus (inside its
+    network namespace)."""
+    return subprocess.Popen([*demo.nsenter(), sys.executable, "-c", FLOOD_PY, hex(can_id), str(per_s),
+                             str(seconds), str(dlc), MULTICAST_GROUP], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+@needs_netns
+def test_a_flood_of_unknown_ids_is_a_bus_fault_in_status_and_no_repair(demo):
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x123, 4000, 5.0, 8)  # ~98 % of 500 kbit/s
+    try:
+        def over(report: dict) -> bool:
+            return "can0_state" in report["violated"]
+
+        report = status_until(demo, 1, timeout_s=10, poll_s=0.2, also=over)
+    finally:
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode == 0, err
+    assert report is not None, "status never showed the flood"
+    (bus,) = report["buses"]
+    assert bus["state"] == "violated" and bus["detail"].startswith("bus load "), bus
+    assert report["healthy"] is False
+    assert status_until(demo, 0, timeout_s=15, poll_s=0.2) is not None, "no recovery after the flood"
+    after = _events(log)[seen:]
+    assert [e for e in after if e["event"] in ("plan", "step", "bus restart")] == []
+
+
+@needs_netns
+def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_fault(demo):
+    """2,000 SYNC frames/s from a node the model does not know: the CAN
+    service (SYNC's producer) is restarted once; when that changed
+    nothing, can0.foreign (next-ranked) is reported, not restarted."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x080, 2000, 12.0, 0)
+    try:
+        def reported() -> bool:
+            return any(e["event"] == "permanent fault" for e in _events(log)[seen:]) or \
+                sender.poll() is not None
+
+        assert wait_until(reported, 11), "no permanent fault while the flood went on"
+    finally:
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode == 0, err
+    after = _events(log)[seen:]
+    plans = [e for e in after if e["event"] == "plan"]
+    assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
+    faults = [e for e in after if e["event"] == "permanent fault"]
+    assert [(f["component"], f["reason"]) for f in faults] == [("can0.foreign", "not restartable")]
+    report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
+    assert report is not None, "no recovery after the flood"
+    assert "can0.foreign" in report["agent"]["given_up"]
+
+
 def test_status_without_an_agent_exits_2_with_a_clear_error():
     for args in ((), ("--json",)):
         proc = candiag("status", "--socket", "/nonexistent", *args)
