@@ -303,15 +303,24 @@ def test_a_flood_of_unknown_ids_is_a_bus_fault_in_status_and_no_repair(demo):
     assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
     log = demo.workdir / "events.jsonl"
     seen = len(_events(log))
-    sender = flood(demo, 0x123, 4000, 5.0, 8)  # ~98 % of 500 kbit/s
+    sender = flood(demo, 0x123, 8000, 6.0, 8)  # 8-byte frames of 123 bits: 197 % of 500 kbit/s
+    seen_frames: list[tuple[float, int]] = []  # (uptime_s, frames of 0x123) as status saw them
     try:
         def over(report: dict) -> bool:
+            ids = {e["id"]: e["frames"] for e in report["buses"][0].get("ids", [])}
+            seen_frames.append((report["uptime_s"], ids.get("0x123", 0)))
             return "can0_state" in report["violated"]
 
-        report = status_until(demo, 1, timeout_s=10, poll_s=0.2, also=over)
+        report = status_until(demo, 1, timeout_s=12, poll_s=0.2, also=over)
     finally:
         _, err = sender.communicate(timeout=30)
     assert sender.returncode == 0, err
+    if report is None:  # what the agent received: a starved machine may not carry the flood
+        need = 0.95 * 500_000 / 123
+        got = max([(n1 - n0) / (t1 - t0) for (t0, n0) in seen_frames for (t1, n1) in seen_frames
+                   if t1 - t0 >= 1.0], default=0.0)
+        if got < need:
+            pytest.skip(f"the flood reached the agent at {got:.0f} frames/s here, not {need:.0f}")
     assert report is not None, "status never showed the flood"
     (bus,) = report["buses"]
     assert bus["state"] == "violated" and bus["detail"].startswith("bus load "), bus
@@ -329,19 +338,23 @@ def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_
     assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
     log = demo.workdir / "events.jsonl"
     seen = len(_events(log))
-    sender = flood(demo, 0x080, 2000, 12.0, 0)
+    sender = flood(demo, 0x080, 2000, 20.0, 0)
     try:
         def reported() -> bool:
             return any(e["event"] == "permanent fault" for e in _events(log)[seen:]) or \
                 sender.poll() is not None
 
-        assert wait_until(reported, 11), "no permanent fault while the flood went on"
+        assert wait_until(reported, 19), "no permanent fault while the flood went on"
+        time.sleep(2.0)  # the flood goes on: nothing more is restarted
+        after = _events(log)[seen:]
     finally:
+        # (ended early: the robot's own services do not stand such a flood for long here)
+        sender.terminate()
         _, err = sender.communicate(timeout=30)
-    assert sender.returncode == 0, err
-    after = _events(log)[seen:]
+    assert sender.returncode in (0, -signal.SIGTERM), err
     plans = [e for e in after if e["event"] == "plan"]
     assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
+    assert [e for e in after if e["event"] == "stalled"] == []  # (a stall re-arms: not this test)
     faults = [e for e in after if e["event"] == "permanent fault"]
     assert [(f["component"], f["reason"]) for f in faults] == [("can0.foreign", "not restartable")]
     report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
