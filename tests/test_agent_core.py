@@ -174,3 +174,101 @@ def test_recovered_fault_free_system_reports_all_services_work(robot):
     h.set_all(OK)
     h.run(0.5)
     assert h.verbs("diagnosis")[-1][1] == {"components": [], "text": "all services work properly"}
+
+
+def test_a_stall_of_the_agent_is_no_evidence_and_what_comes_after_is(robot):
+    from candiag.monitor import Stall
+
+    h = Harness(robot, settle_s=0.5)
+    h.run(1.0)
+    h.set_all(VIOLATED)  # what the stalled seconds look like: the robot silent
+    h.core.stalled(Stall("agent", 1.0, 4.0))  # the loop sees its gap before it ticks
+    assert h.verbs("stalled") == [("stalled", {"source": "agent", "at": 1.0, "ms": 3000.0})]
+    assert all(l.state is UNKNOWN for l in h.monitor.logics.values())  # re-armed
+    assert h.monitor.violated() == []
+    h.now = 4.0
+    h.set_all(OK)  # watching again: all is well
+    assert h.run(2.0) == []
+    assert h.verbs("diagnosis", "plan") == []
+    deadlock_motion(h)  # a fault after the stall is diagnosed as ever
+    (decision,) = h.run(1.0)
+    assert h.verbs("diagnosis")[-1][1]["components"] == ["Motion"]
+
+
+def test_without_the_stall_the_same_silence_is_diagnosed(robot):
+    # the twin of the test above: the same observations, not known as a stall
+    h = Harness(robot, settle_s=0.5)
+    h.run(1.0)
+    h.set_all(VIOLATED)
+    assert h.run(1.0)
+    assert h.verbs("diagnosis")
+
+
+def test_a_stall_during_verification_is_no_time_to_recover_in(robot):
+    from candiag.monitor import Stall
+
+    h = Harness(robot, settle_s=0.2, verify_s=2.0)
+    h.run(0.3)
+    deadlock_motion(h)
+    assert len(h.run(1.0)) == 1
+    h.core.repair_done(h.now, ok=True)
+    deadline = h.core._verify_deadline
+    h.core.stalled(Stall("agent", h.now, h.now + 1.5))
+    h.now += 1.5
+    assert h.core._verify_deadline == deadline + 1.5
+    h.set_all(OK)
+    h.run(0.2)
+    assert h.verbs("recovered") and not h.verbs("not recovered")
+
+
+def test_a_foreign_sync_flood_restarts_the_producer_once_then_is_a_permanent_fault(robot):
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"sync": VIOLATED})  # SYNC far faster than the CAN service sends it
+    (first,) = h.run(0.5)
+    assert first[1].plan.diagnosis == ("CAN",)
+    assert h.verbs("diagnosis")[-1][1]["ranked"][:2] == [["CAN"], ["can0.foreign"]]
+    h.core.repair_done(h.now, ok=True)
+    h.set_all(OK)
+    h.set({"sync": VIOLATED})  # the frames went on: the restart changed nothing
+    decisions = h.run(3.0)
+    assert [d for _, d in decisions if d.plan is not None] == []  # no second restart
+    assert h.verbs("persisted")[-1][1]["next"] == ["can0.foreign"]
+    (fault,) = h.verbs("permanent fault")
+    assert fault[1]["component"] == "can0.foreign" and fault[1]["reason"] == "not restartable"
+    assert fault[1]["description"] == "a transmitter the model does not name"
+    assert h.core.phase is Phase.WATCHING and "can0.foreign" in h.core.status()["given_up"]
+    # the flood goes on for minutes, the other observers flap: still no restart
+    for _ in range(4):
+        h.set({"drive_tpdo1_rate": VIOLATED})
+        h.run(h.core.verify_s)
+        h.set({"drive_tpdo1_rate": OK})
+        decisions += h.run(h.core.verify_s)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    assert len(h.verbs("plan")) == 1
+    # the flood pauses (all ok again), then comes back a while later: what
+    # did not help then does not help now
+    h.set_all(OK)
+    h.run(1.0)
+    assert h.verbs("diagnosis")[-1][1]["text"] == "all services work properly"
+    h.run(3 * h.core.verify_s)
+    h.set({"sync": VIOLATED})
+    decisions = h.run(3.0)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    assert len(h.verbs("plan")) == 1
+    assert h.verbs("persisted")[-1][1]["next"] == ["can0.foreign"]
+
+
+def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"worldmodel_alive": VIOLATED})  # one diagnosis only: {WorldModel}
+    (first,) = h.run(0.5)
+    assert first[1].plan.diagnosis == ("WorldModel",)
+    h.core.repair_done(h.now, ok=True)
+    h.set_all(OK)
+    h.set({"worldmodel_alive": VIOLATED})  # never seen alive after its restart
+    assert h.run(3.0) == []
+    assert h.verbs("not repaired")[-1][1] == {
+        "components": ["WorldModel"], "reason": "its repair did not change what was seen"}
+    assert len(h.verbs("plan")) == 1

@@ -269,6 +269,128 @@ def test_status_and_inject_find_the_demo_without_options(demo, tmp_path):
     assert repaired is not None, "no repair of the sonar within 30 s"
 
 
+STALL_S = 5.0  # without the stall detection: {can0, mqtt} restarted (3 s: not always)
+
+
+@needs_netns
+def test_a_stalled_agent_diagnoses_nothing_from_the_time_it_was_stopped(demo):
+    """SIGSTOP the agent (the demo's process; the robot's services, nodes
+    and broker run on) for STALL_S, then SIGCONT: a paused VM or a debugger
+    must not look like the whole robot gone silent."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    (agent,) = [p for p in psutil.Process(demo.init_pid()).children()
+                if "demo" in p.cmdline()]
+    agent.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(STALL_S)
+    finally:
+        agent.send_signal(signal.SIGCONT)
+
+    def stalled() -> list[dict]:
+        return [e for e in _events(log)[seen:] if e["event"] == "stalled"]
+
+    assert wait_until(stalled, 10), "no stalled event"
+    time.sleep(4.0)  # settle time, verification: what the agent would have done by now
+    after = _events(log)[seen:]
+    first = stalled()[0]
+    assert first["source"] == "agent" and first["ms"] >= (STALL_S - 0.5) * 1e3, first
+    wrong = [e for e in after if e["event"] in ("plan", "step", "bus restart", "node reinit")
+             or (e["event"] == "diagnosis" and e.get("components"))]
+    assert wrong == [], wrong
+    report = status_until(demo, 0, timeout_s=10, poll_s=0.2)
+    assert report is not None and report["agent"]["phase"] == "watching"
+
+
+FLOOD_PY = """\
+import sys, time
+import can
+can_id, per_s, seconds, dlc = int(sys.argv[1], 0), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[5], receive_own_messages=False)
+msg = can.Message(arbitration_id=can_id, data=bytes(dlc), is_extended_id=False)
+burst, t, end = max(1, per_s // 100), time.monotonic(), time.monotonic() + seconds
+while t < end:
+    for _ in range(burst):
+        bus.send(msg)
+    t += 0.01
+    time.sleep(max(0.0, t - time.monotonic()))
+bus.shutdown()
+"""
+
+
+def flood(demo: RunningDemo, can_id: int, per_s: int, seconds: float, dlc: int) -> subprocess.Popen:
+    """A transmitter the model does not name, on the demo's bus (inside its
+    network namespace)."""
+    return subprocess.Popen([*demo.nsenter(), sys.executable, "-c", FLOOD_PY, hex(can_id), str(per_s),
+                             str(seconds), str(dlc), MULTICAST_GROUP], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+@needs_netns
+def test_a_flood_of_unknown_ids_is_a_bus_fault_in_status_and_no_repair(demo):
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x123, 8000, 6.0, 8)  # 8-byte frames of 123 bits: 197 % of 500 kbit/s
+    seen_frames: list[tuple[float, int]] = []  # (uptime_s, frames of 0x123) as status saw them
+    try:
+        def over(report: dict) -> bool:
+            ids = {e["id"]: e["frames"] for e in report["buses"][0].get("ids", [])}
+            seen_frames.append((report["uptime_s"], ids.get("0x123", 0)))
+            return "can0_state" in report["violated"]
+
+        report = status_until(demo, 1, timeout_s=12, poll_s=0.2, also=over)
+    finally:
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode == 0, err
+    if report is None:  # what the agent received: a starved machine may not carry the flood
+        need = 0.95 * 500_000 / 123
+        got = max([(n1 - n0) / (t1 - t0) for (t0, n0) in seen_frames for (t1, n1) in seen_frames
+                   if t1 - t0 >= 1.0], default=0.0)
+        if got < need:
+            pytest.skip(f"the flood reached the agent at {got:.0f} frames/s here, not {need:.0f}")
+    assert report is not None, "status never showed the flood"
+    (bus,) = report["buses"]
+    assert bus["state"] == "violated" and bus["detail"].startswith("bus load "), bus
+    assert report["healthy"] is False
+    assert status_until(demo, 0, timeout_s=15, poll_s=0.2) is not None, "no recovery after the flood"
+    after = _events(log)[seen:]
+    assert [e for e in after if e["event"] in ("plan", "step", "bus restart")] == []
+
+
+@needs_netns
+def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_fault(demo):
+    """2,000 SYNC frames/s from a node the model does not know: the CAN
+    service (SYNC's producer) is restarted once; when that changed
+    nothing, can0.foreign (next-ranked) is reported, not restarted."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x080, 2000, 20.0, 0)
+    try:
+        def reported() -> bool:
+            return any(e["event"] == "permanent fault" for e in _events(log)[seen:]) or \
+                sender.poll() is not None
+
+        assert wait_until(reported, 19), "no permanent fault while the flood went on"
+        time.sleep(2.0)  # the flood goes on: nothing more is restarted
+        after = _events(log)[seen:]
+    finally:
+        # (ended early: the robot's own services do not stand such a flood for long here)
+        sender.terminate()
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode in (0, -signal.SIGTERM), err
+    plans = [e for e in after if e["event"] == "plan"]
+    assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
+    assert [e for e in after if e["event"] == "stalled"] == []  # (a stall re-arms: not this test)
+    faults = [e for e in after if e["event"] == "permanent fault"]
+    assert [(f["component"], f["reason"]) for f in faults] == [("can0.foreign", "not restartable")]
+    report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
+    assert report is not None, "no recovery after the flood"
+    assert "can0.foreign" in report["agent"]["given_up"]
+
+
 def test_status_without_an_agent_exits_2_with_a_clear_error():
     for args in ((), ("--json",)):
         proc = candiag("status", "--socket", "/nonexistent", *args)

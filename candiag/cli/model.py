@@ -43,7 +43,8 @@ def _do_check(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     print_warnings(model)
     warned = len(model.warnings)
-    print(f"{args.model}: ok ({len(model.components)} components, "
+    named = sum(not c.implicit for c in model.components.values())  # the file's
+    print(f"{args.model}: ok ({named} components, "
           f"{len(model.connections)} connections, {len(model.observers)} observers"
           + (f", {warned} warning{'s' if warned != 1 else ''})" if warned else ")"))
     return 0
@@ -67,6 +68,7 @@ def model_json(model: Model) -> dict:
             "prior": comp.prior,
             "fault_mode": comp.fault_mode.value,
             "restartable": comp.restartable,
+            "implicit": comp.implicit,
         })
     connections = [
         {"id": c.id, "type": c.type.value, "strong": c.strong, "producer": c.producer,
@@ -76,6 +78,7 @@ def model_json(model: Model) -> dict:
     observers = [
         {"id": o.id, "type": o.type.value, "producer": model.observer_producer(o),
          "connection": o.connection, "component": o.component, "extra": list(o.extra),
+         "suspects": list(o.suspects),
          "params": {k: (list(v) if isinstance(v, tuple) else v)
                     for k, v in o.params.items() if v is not None}}
         for o in model.observers.values()]
@@ -109,7 +112,10 @@ def _text(model: Model) -> str:
     for cid, comp in model.components.items():
         strong = ", ".join(model.strong_dependencies(cid)) or "-"
         weak = ", ".join(model.weak_dependencies(cid)) or "-"
-        lines.append(f"  {cid:<{width}}  {comp.kind.value:<12}  strong: {strong:<28}  weak: {weak}")
+        line = f"  {cid:<{width}}  {comp.kind.value:<12}  strong: {strong:<28}  weak: {weak}"
+        if comp.implicit:
+            line = f"{line}  (implicit: {comp.params.get('description')}, not restartable)"
+        lines.append(line)
     lines += ["", "observers:"]
     width = max((len(o) for o in model.observers), default=4)
     for oid, obs in model.observers.items():

@@ -99,6 +99,7 @@ class FrameRouter:
                 continue
             if spec.type is ObserverType.BUS_STATE and spec.component == self.bus:
                 assert isinstance(logic, BusState)
+                logic.bitrate = float(model.components[self.bus].params.get("bitrate") or 0) or None
                 self.bus_observers.append(logic)
                 continue
             if spec.type is ObserverType.EMCY:
@@ -164,11 +165,13 @@ class FrameRouter:
         stats.frames += 1
         extended = msg.is_extended_id
         try:
-            stats.bits += _BITS[extended][msg.dlc]
+            bits = _BITS[extended][msg.dlc]
         except IndexError:  # a DLC over 64 from a broken log
-            stats.bits += FrameStats.bits_of(msg.dlc, extended)
+            bits = FrameStats.bits_of(msg.dlc, extended)
+        stats.bits += bits
         for bus in self.bus_observers:
             bus.last_frame = now
+            bus.bits += bits
             if bus.bus_off_at is not None:
                 bus.frame(now)
         key = (msg.arbitration_id, extended)
