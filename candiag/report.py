@@ -41,6 +41,7 @@ def build_report(model: Model, logics: Mapping[str, ObserverLogic], now: float, 
         "services": [_service(model, cid, logics, samples, cpu_percent or {}, now)
                      for cid, c in model.components.items() if c.kind is Kind.SERVICE],
         "observers": observers,
+        "components": {cid: c.kind.value for cid, c in model.components.items()},
     }
     if channel is not None:
         report["channel"] = channel
@@ -66,10 +67,11 @@ def _bus(model: Model, cid: str, logics, router: FrameRouter | None, now: float,
     if router is not None and elapsed:
         stats = router.stats
         out.update({
-            "frames": stats.frames, "frames_per_s": round(stats.frames / elapsed, 1),
+            "frames": stats.frames, "bits": round(stats.bits), "frames_per_s": round(stats.frames / elapsed, 1),
             "load_percent": round(stats.load_percent(comp.params["bitrate"], elapsed), 2),
             "error_frames": stats.error_frames, "remote_frames": stats.remote_frames,
             "unwatched_frames": stats.unwatched,
+            "error_frames_by_class_total": dict(sorted(stats.error_classes.items())),
         })
         ids = []
         periodic = {model.connections[o.spec.connection].cob_id: o for o in logics.values()
@@ -81,11 +83,14 @@ def _bus(model: Model, cid: str, logics, router: FrameRouter | None, now: float,
                                      "last_seen_s": round(now - last, 3)}
             if cob_id in periodic:
                 entry.update(periodic[cob_id].gaps())
+            if cob_id in stats.gaps:
+                entry["gap_histogram"] = stats.gaps[cob_id].to_json()
             ids.append(entry)
         out["ids"] = ids
     if isinstance(state, BusState):
         out["error_frames_by_class"] = dict(sorted(state.by_class.items()))
         out["error_rate_per_s"] = state.rate(now)
+        out["controller_state"] = state.controller_state()
     return out
 
 
@@ -138,6 +143,7 @@ def _service(model: Model, cid: str, logics, samples, cpu_percent, now: float) -
         "cpu_s": round(sample.cpu_s, 3) if sample else None,
         "cpu_percent": round(cpu_percent[cid], 1) if cid in cpu_percent else None,
         "rss_mb": round(sample.rss_mb, 1) if sample else None,
+        "rss_bytes": int(sample.rss_mb * 1024 * 1024) if sample else None,
         "last_event_s": round(now - last, 3) if last is not None else None,
     }
 

@@ -174,3 +174,22 @@ def test_recovered_fault_free_system_reports_all_services_work(robot):
     h.set_all(OK)
     h.run(0.5)
     assert h.verbs("diagnosis")[-1][1] == {"components": [], "text": "all services work properly"}
+
+
+def test_status_counts_diagnoses_and_repairs_and_holds_the_abnormal_until_recovered(robot):
+    h = Harness(robot, settle_s=0.5)
+    h.run(0.5)
+    status = h.core.status()
+    assert (status["diagnoses"], status["repairs"], status["abnormal"]) == (0, {}, [])
+    deadlock_motion(h)
+    h.run(1.0)
+    assert h.core.status()["diagnoses"] == 1
+    assert h.core.status()["abnormal"] == ["Motion"]  # during the repair too
+    h.core.repair_done(h.now, ok=False)
+    assert h.core.status()["repairs"] == {"Motion": {"ok": 0, "failed": 1}}
+    assert h.core.status()["abnormal"] == ["Motion"]  # verifying: not recovered yet
+    h.set_all(OK)
+    h.run(0.2)
+    status = h.core.status()
+    assert status["abnormal"] == [] and status["diagnoses"] == 1
+    assert status["repairs"] == {"Motion": {"ok": 0, "failed": 1}}

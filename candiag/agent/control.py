@@ -36,7 +36,7 @@ class ControlServer:
     def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists():
-            if _answers(self.path):
+            if answers(self.path):
                 raise CandiagError(f"another agent (or demo) answers on {self.path}")
             self.path.unlink()
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -102,7 +102,8 @@ def _read_line(conn: socket.socket, limit: int = 65536) -> str:
     return data.split(b"\n", 1)[0].decode()
 
 
-def _answers(path: Path) -> bool:
+def answers(path: str | Path) -> bool:
+    """Whether an agent (or a demo) answers on ``path``."""
     try:
         query(path, {"cmd": "ping"}, timeout=0.5)
         return True

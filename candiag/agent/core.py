@@ -89,6 +89,12 @@ class AgentCore:
         #: reconnect) before a violation is diagnosed again
         self.grace_s = grace_s if grace_s is not None else max(2 * monitor.settle_s, 1.5)
         self._announced_given_up: tuple[str, ...] = ()
+        #: for the metrics: diagnoses run, repairs ended per component and
+        #: result ("ok", "failed"), and the components held abnormal now (the
+        #: chosen diagnosis, until its violations end or it recovered)
+        self.diagnoses = 0
+        self.repair_results: dict[str, dict[str, int]] = {}
+        self.abnormal: tuple[str, ...] = ()
 
     # -- the loop ---------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -112,6 +118,7 @@ class AgentCore:
         if self.phase is Phase.VERIFYING:
             return self._verify(now, violated)
         if not violated:
+            self.abnormal = ()
             if self._diagnosed_violations:
                 self._diagnosed_violations = ()
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
@@ -127,6 +134,7 @@ class AgentCore:
         states = self.monitor.states()
         if not violated and all(states[o] is ObserverState.OK for o in record.violated):
             record.recovered_at = now
+            self.abnormal = ()
             self.emit("recovered", {"components": list(record.diagnosis),
                                     "recover_ms": round((now - record.fault_at) * 1e3, 1)})
             self._finish_verify()
@@ -155,6 +163,7 @@ class AgentCore:
         result = self.kernel.diagnose(states)
         self.last_result = result
         self.last_diagnosis_at = now
+        self.diagnoses += 1
         ranked = result.diagnoses(20)
         self.emit("diagnosis", {
             "components": list(ranked[0].components) if ranked else [],
@@ -174,6 +183,7 @@ class AgentCore:
             self.emit("persisted", {"components": list(previous.diagnosis), "next_rank": rank,
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
+        self.abnormal = chosen
         plan = plan_repair(self.model, chosen)
         members = restart_set(self.model, chosen)
         blocked = self._rate_limit(now, chosen)
@@ -232,6 +242,9 @@ class AgentCore:
         if record is None:
             return
         record.done, record.ok = now, ok
+        for comp in record.diagnosis:
+            counts = self.repair_results.setdefault(comp, {"ok": 0, "failed": 0})
+            counts["ok" if ok else "failed"] += 1
         self.emit("repaired" if ok else "repair failed",
                   {"components": list(record.diagnosis),
                    "duration_ms": round((now - record.started) * 1e3, 1), **(detail or {})})
@@ -256,4 +269,7 @@ class AgentCore:
                 "components": list(last.diagnosis), "rank": last.rank, "started": last.started,
                 "done": last.done, "ok": last.ok, "recovered_at": last.recovered_at,
                 "restart": list(last.plan.restart)},
+            "diagnoses": self.diagnoses,
+            "repairs": {c: dict(r) for c, r in sorted(self.repair_results.items())},
+            "abnormal": list(self.abnormal),
         }

@@ -45,7 +45,8 @@ class Agent:
                  launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
-                 ready_checks: Mapping[str, Callable[[], bool]] | None = None) -> None:
+                 ready_checks: Mapping[str, Callable[[], bool]] | None = None,
+                 metrics: tuple[str, int] | None = None) -> None:
         from ..supervisor import Supervisor
 
         self.model = model
@@ -86,12 +87,19 @@ class Agent:
         self.cpu_percent: dict[str, float] = {}
         self._last_cpu: dict[str, tuple[float, float, int]] = {}
         self.control = ControlServer(socket_path, self._handle) if socket_path else None
+        self.metrics = None
+        if metrics is not None:
+            from .metrics import MetricsServer
+
+            self.metrics = MetricsServer(*metrics, self.report)
         self.notify = SdNotify()
         self.started = clock()
         self._stop = threading.Event()
         self._waker = Waker()  # the loop's sleep, ended by stop()
         self._node_repairers: dict[str, Any] = {}
         self._repair_buses: list[Any] = []
+        #: how late the loop woke last time, past the wait it asked for (s)
+        self.loop_lag_s = 0.0
 
     # -- events ----------------------------------------------------------------
     def emit(self, verb: str, fields: dict) -> None:
@@ -135,6 +143,14 @@ class Agent:
     def start(self) -> None:
         if self.control is not None:
             self.control.start()
+        if self.metrics is not None:
+            try:
+                self.metrics.start()
+            except CandiagError:
+                if self.control is not None:
+                    self.control.stop()
+                raise
+            self.emit("metrics", {"listen": f"{self.metrics.host}:{self.metrics.port}"})
         if self.launch:
             for cid, comp in self.model.components.items():
                 if comp.kind in (Kind.BROKER, Kind.SERVICE) and comp.restartable and \
@@ -179,6 +195,8 @@ class Agent:
                         logger.warning("stop on exit failed: service=%s error=%s", cid, exc)
         if self.control is not None:
             self.control.stop()
+        if self.metrics is not None:
+            self.metrics.stop()
         running = self.safe_state.join(SAFE_STATE_EXIT_WAIT_S)
         if running:
             logger.warning("safe state still running at exit: components=%s", ",".join(running))
@@ -235,6 +253,8 @@ class Agent:
                     elif due <= 0 and not self.monitor.stable(clock):
                         wait = 0.001  # due, but a reader has not delivered up to now: soon again
                 self._waker.sleep(wait)
+                if not self._stop.is_set():
+                    self.loop_lag_s = max(0.0, self.clock() - clock - wait)
         finally:
             self.close()
 
@@ -351,6 +371,7 @@ class Agent:
             agent["events"] = self.log.count
             agent["event_log"] = self.log.status()
             agent["safe_state"] = self.safe_state.status()
+            agent["loop_lag_s"] = round(self.loop_lag_s, 6)
             report = build_report(self.model, self.logics, now, routers=self.routers,
                                 samples=self.samples, cpu_percent=self.cpu_percent,
                                 started=self.started, agent=agent,

@@ -9,11 +9,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from ..agent.control import default_socket_path, query
+from ..agent.control import answers, default_socket_path, query
 from ..errors import CandiagError
 from ..model import load_model
 from ..report import render_report
-from .args import positive
+from .args import listen_address, positive
 from .model import print_warnings
 
 
@@ -35,6 +35,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                      help="start the model's process services that are not running")
     run.add_argument("--stop-on-exit", action="store_true",
                      help="stop the services candiag supervises when it exits")
+    add_metrics_option(run)
     _set_option(run)
     run.set_defaults(func=_do_run)
 
@@ -42,8 +43,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "status", help="health report of a running agent",
         description="Ask a running agent. Exit 0 all healthy (every observer ok), 1 faults "
                     "present or observers still unknown, 2 error (no agent, bad arguments).")
-    status.add_argument("--socket", default=None, help="the agent's control socket")
+    status.add_argument("--socket", default=None,
+                        help="the agent's control socket (default: the agent's, else a running "
+                             "demo's)")
     status.add_argument("--json", action="store_true", help="print the report object")
+    status.add_argument("--openmetrics", action="store_true",
+                        help="print the report as Prometheus metrics (the text format that "
+                             "node_exporter's textfile collector reads; the same as run --metrics)")
     status.add_argument("--watch", nargs="?", type=positive, const=1.0, metavar="S",
                         help="refresh in place every S seconds (default 1)")
     status.set_defaults(func=_do_status)
@@ -58,6 +64,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     check.add_argument("--json", action="store_true", help="print the report object")
     _set_option(check)
     check.set_defaults(func=_do_check)
+
+
+def add_metrics_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--metrics", type=listen_address, metavar="HOST:PORT",
+                        help="serve Prometheus metrics over HTTP there (e.g. 127.0.0.1:9464)")
 
 
 def _set_option(parser: argparse.ArgumentParser) -> None:
@@ -81,13 +92,26 @@ def _do_run(args: argparse.Namespace) -> int:
     agent = Agent(model, event_log=args.event_log, socket_path=args.socket or default_socket_path(),
                   log_dir=args.log_dir, dry_run=args.dry_run,
                   settle_s=args.settle_ms / 1e3 if args.settle_ms else None,
-                  launch=args.launch, stop_on_exit=args.stop_on_exit)
+                  launch=args.launch, stop_on_exit=args.stop_on_exit, metrics=args.metrics)
     agent.run()
     return 0
 
 
+def _status_socket(given: str | None) -> Path:
+    """The socket asked: the one given, else the agent's default where an
+    agent answers, else a running demo's (which answers for its agent)."""
+    if given:
+        return Path(given)
+    from ..demo.run import DEMO_SOCKET
+
+    path = default_socket_path()
+    if DEMO_SOCKET.exists() and not answers(path):
+        return DEMO_SOCKET
+    return path
+
+
 def _do_status(args: argparse.Namespace) -> int:
-    path = args.socket or default_socket_path()
+    path = _status_socket(args.socket)
     if args.watch is not None:
         try:
             while True:
@@ -100,7 +124,12 @@ def _do_status(args: argparse.Namespace) -> int:
     report = query(path, {"cmd": "status"})
     if "error" in report:
         raise CandiagError(f"the agent answered: {report['error']}")
-    _print(report, args.json)
+    if args.openmetrics:
+        from ..agent.metrics import exposition
+
+        sys.stdout.write(exposition(report))
+    else:
+        _print(report, args.json)
     return 0 if report.get("healthy") else 1
 
 

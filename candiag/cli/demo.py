@@ -14,6 +14,7 @@ from ..diagnosis import Kernel
 from ..model import load_model
 from ..repair import plan_repair
 from ..scenarios import scenarios_for
+from .agent import add_metrics_option
 from .args import positive
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "robot.yaml"
@@ -39,6 +40,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                         help="after the faults, keep the robot running for candiag inject")
     parser.add_argument("--settle-ms", type=positive, help="the agent's settle time")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_metrics_option(parser)
     parser.set_defaults(func=_do_demo)
 
 
@@ -69,7 +71,7 @@ def _do_demo(args: argparse.Namespace) -> int:
         environment.end_with_parent()
         environment.setup_loopback()
     return run_demo(bus, faults, as_json=args.json, keep_running=args.keep_running,
-                    settle_s=args.settle_ms / 1e3 if args.settle_ms else None)
+                    settle_s=args.settle_ms / 1e3 if args.settle_ms else None, metrics=args.metrics)
 
 
 def _do_offline(args: argparse.Namespace) -> int:

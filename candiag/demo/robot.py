@@ -81,7 +81,7 @@ class DemoRobot:
     """Everything the demo starts; :meth:`close` ends all of it."""
 
     def __init__(self, bus: BusChoice, workdir: Path, on_event: Callable[[dict], None],
-                 settle_s: float | None = None,
+                 settle_s: float | None = None, metrics: tuple[str, int] | None = None,
                  adapt: Callable[[Model], Model] | None = None,
                  path: Path = ROBOT_YAML) -> None:
         """``adapt`` changes the demo model before it is used (the VM tests
@@ -105,7 +105,7 @@ class DemoRobot:
         self.agent = Agent(self.model, event_log=workdir / "events.jsonl",
                            socket_path=workdir / "agent.sock", log_dir=workdir / "logs",
                            settle_s=settle_s, launch=True, stop_on_exit=True, on_event=on_event,
-                           ready_checks={"mqtt": lambda: accepts(host, port)})
+                           ready_checks={"mqtt": lambda: accepts(host, port)}, metrics=metrics)
         self.emulator: subprocess.Popen[str] | None = None
         self._thread: threading.Thread | None = None
         self._publisher = None

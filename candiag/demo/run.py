@@ -100,12 +100,13 @@ def measure(fault: str, expected: tuple[str, ...], t0: float, events: list[dict]
 
 
 def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: bool,
-             out: TextIO = sys.stdout, settle_s: float | None = None) -> int:
+             out: TextIO = sys.stdout, settle_s: float | None = None,
+             metrics: tuple[str, int] | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="candiag-demo-"))
     show = None if as_json else out
     _log_to_file(workdir / "candiag.log")
     timeline = Timeline(show)
-    robot = DemoRobot(bus, workdir, timeline.on_event, settle_s=settle_s)
+    robot = DemoRobot(bus, workdir, timeline.on_event, settle_s=settle_s, metrics=metrics)
     server = ControlServer(DEMO_SOCKET, lambda req: _control(robot, req))
     rows: list[dict] = []
     try:
@@ -177,7 +178,9 @@ def _control(robot: DemoRobot, request: dict) -> dict:
         return {"injected": request.get("fault")}
     if request.get("cmd") == "faults":
         return {"faults": [f.name for f in FAULTS]}
-    return {"error": "known commands: inject, faults, ping"}
+    if request.get("cmd") == "status":  # candiag status without options
+        return robot.agent.report()
+    return {"error": "known commands: inject, faults, status, ping"}
 
 
 def _table(rows: list[dict], out: TextIO) -> None:

@@ -74,6 +74,10 @@ def decode_error_frame(can_id: int, data: bytes) -> ErrorFrame:
     )
 
 
+#: what BusState.controller_state() returns
+CONTROLLER_STATES = ("error_active", "error_warning", "error_passive", "bus_off", "down")
+
+
 class BusState(ObserverLogic):
     """Bus-off, error-passive, error frames per second, silence."""
 
@@ -124,6 +128,17 @@ class BusState(ObserverLogic):
         """The frame source reports the interface down (ENETDOWN) or up."""
         self.down_since = now if down else None
         self.due = 0.0
+
+    def controller_state(self) -> str:
+        """The CAN controller's state as the error frames and the source tell
+        it: one of CONTROLLER_STATES."""
+        if self.down_since is not None:
+            return "down"
+        if self.bus_off_at is not None:
+            return "bus_off"
+        if self.passive_at is not None:
+            return "error_passive"
+        return "error_warning" if self.warning else "error_active"
 
     def rate(self, now: float) -> float:
         errors = self.errors

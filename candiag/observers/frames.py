@@ -12,6 +12,7 @@ rejects them; unknown ids are only counted.
 
 from __future__ import annotations
 
+from bisect import bisect_left
 from typing import Any, Callable
 
 from ..model import canopen_ids
@@ -33,12 +34,44 @@ def _sdo_key(msg: Any) -> tuple[int, ...]:
     return tuple(data[1:4]) if len(data) >= 4 else ()
 
 
+#: upper bounds (s) of the frame gap histogram's buckets: 1 ms to 10 s
+GAP_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+
+class GapHistogram:
+    """The gaps between frames of one watched id, bucketed (not cumulative:
+    ``counts[i]`` is the gaps in (GAP_BUCKETS_S[i-1], GAP_BUCKETS_S[i]], the
+    last the gaps above every bound). Never reset: it feeds a counter."""
+
+    __slots__ = ("counts", "sum_s")
+
+    def __init__(self) -> None:
+        self.counts = [0] * (len(GAP_BUCKETS_S) + 1)
+        self.sum_s = 0.0
+
+    def observe(self, gap: float) -> None:
+        self.counts[bisect_left(GAP_BUCKETS_S, gap)] += 1
+        self.sum_s += gap
+
+    def to_json(self) -> dict:
+        cumulative, buckets = 0, []
+        for bound, count in zip((*GAP_BUCKETS_S, "+Inf"), self.counts):
+            cumulative += count
+            buckets.append([bound, cumulative])
+        return {"buckets": buckets, "count": cumulative, "sum_s": round(self.sum_s, 6)}
+
+
 class FrameStats:
     """Counts for the health report: per id frames, first and last seen,
-    and the bits on the wire (for bus load)."""
+    the bits on the wire (for bus load), and the gap histograms of the
+    watched exact ids."""
 
     def __init__(self) -> None:
         self.per_id: dict[int, list[float]] = {}  # id -> [count, first, last]
+        self.gaps: dict[int, GapHistogram] = {}
+        #: error frames by class since the start (the bus-state observer's
+        #: own counts start again at each reset)
+        self.error_classes: dict[str, int] = {}
         self.frames = 0
         self.bits = 0.0
         self.error_frames = 0
@@ -72,6 +105,8 @@ class FrameRouter:
         self.bus_observers: list[BusState] = []
         self._build(logics)
         self.watched_ids = sorted({key for key in self._exact} | {(i, e) for i, _, e, _ in self._masked})
+        # a bounded set: the model's exact ids, never an id seen on the wire
+        self.stats.gaps = {cob_id: GapHistogram() for cob_id, _ext in self._exact}
 
     # -- building the index ------------------------------------------------
     def _add(self, cob_id: int, mask: int | None, extended: bool, handler: Handler) -> None:
@@ -138,6 +173,9 @@ class FrameRouter:
         if msg.is_error_frame:
             stats.error_frames += 1
             err = decode_error_frame(msg.arbitration_id, bytes(msg.data))
+            classes = stats.error_classes
+            for name in err.classes:
+                classes[name] = classes.get(name, 0) + 1
             for bus in self.bus_observers:
                 bus.error_frame(now, err)
             return
@@ -153,6 +191,9 @@ class FrameRouter:
         if entry is None:
             stats.per_id[msg.arbitration_id] = [1, now, now]
         else:
+            gaps = stats.gaps.get(msg.arbitration_id)
+            if gaps is not None:
+                gaps.observe(now - entry[2])
             entry[0] += 1
             entry[2] = now
         if msg.is_remote_frame:
