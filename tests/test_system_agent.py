@@ -66,17 +66,18 @@ def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
 
 # -- the running robot ------------------------------------------------------------
 class RunningDemo:
-    """``candiag demo --faults none --keep-running`` in its namespaces."""
+    """``candiag demo --faults none --keep-running [EXTRA...]`` in its namespaces."""
 
-    def __init__(self) -> None:
+    def __init__(self, *extra: str) -> None:
         # short: Unix socket paths are at most 107 bytes
         self.tmpdir = Path(tempfile.mkdtemp(prefix="cdt-"))
         self.out_path = self.tmpdir / "demo.out"
         self.report = self.tmpdir / "left.json"
         env = dict(os.environ, TMPDIR=str(self.tmpdir), PYTHONUNBUFFERED="1",
                    **{netns_helper.NETNS_ENV: "1"})
+        self.env = env  # the demo's: its TMPDIR holds the demo's control socket
         cmd = netns_helper.wrap([sys.executable, "-m", "candiag", "demo", "--faults", "none",
-                                 "--keep-running"], report=self.report)
+                                 "--keep-running", *extra], report=self.report)
         with open(self.out_path, "w") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out,
                                          stderr=subprocess.STDOUT, text=True)
