@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+import re
 import socket
 import urllib.request
+from pathlib import Path
 
 import can
 import pytest
@@ -268,3 +271,51 @@ def test_a_bad_metrics_address_is_a_usage_error(bad, capsys):
         main(["run", "models/robot.yaml", "--metrics", bad])
     assert exit_.value.code == 2
     assert "--metrics: expected " in capsys.readouterr().err
+
+
+# -- the Grafana dashboard (packaging/grafana) ------------------------------------
+DASHBOARD = Path(__file__).resolve().parents[1] / "packaging" / "grafana" / "candiag-dashboard.json"
+#: labels that Prometheus adds when it scrapes
+SCRAPE_LABELS = {"instance", "job"}
+
+
+def dashboard_queries() -> list[str]:
+    """Every PromQL expression of the dashboard: panels, annotations, variables."""
+    dash = json.loads(DASHBOARD.read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p.get("targets", ())]
+    exprs += [a["expr"] for a in dash["annotations"]["list"] if "expr" in a]
+    exprs += [v["definition"] for v in dash["templating"]["list"] if v["type"] == "query"]
+    return exprs
+
+
+def test_every_dashboard_query_names_metrics_and_labels_the_agent_serves(agent):
+    feed(agent, 1.0)
+    labels: dict[str, set[str]] = {}  # sample name -> its labels (none where no sample yet)
+    suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count"), "gauge": ("",)}
+    for family in text_string_to_metric_families(exposition(agent.report())):
+        for suffix in suffixes[family.type]:
+            labels.setdefault(family.name + suffix, set())
+        for s in family.samples:
+            labels[s.name].update(s.labels)
+    queries = dashboard_queries()
+    assert len(queries) >= 15
+    seen = set()
+    for expr in queries:
+        names = re.findall(r"\bcandiag_[a-z0-9_]+", expr)
+        assert names, expr
+        for name in names:
+            assert name in labels, f"{name} (in {expr}) is not served"
+            seen.add(name)
+        for name, selector in re.findall(r"\b(candiag_[a-z0-9_]+)\{([^}]*)\}", expr):
+            used = set(re.findall(r"(\w+)\s*(?:=~|!~|!=|=)", selector))
+            if labels[name]:  # (the services' are checked on the demo, test_system_prometheus)
+                assert used - SCRAPE_LABELS <= labels[name], (name, used, expr)
+        known = set().union(*(labels[n] for n in names)) | SCRAPE_LABELS
+        if all(labels[n] for n in names):
+            for group in re.findall(r"\bby \(([^)]*)\)", expr):
+                assert {g.strip() for g in group.split(",")} <= known, (group, expr)
+    # the dashboard shows what the issue asks: health, bus, nodes, repairs over time
+    for needed in ("candiag_healthy", "candiag_can_bits_total", "candiag_can_error_frames_total",
+                   "candiag_canopen_heartbeat_age_seconds", "candiag_canopen_nmt_state",
+                   "candiag_repairs_total"):
+        assert needed in seen, needed

@@ -21,6 +21,7 @@ import urllib.parse
 
 import pytest
 
+from tests.test_metrics import dashboard_queries
 from tests.test_system_agent import ROOT, RunningDemo, needs_netns, wait_until
 
 pytestmark = pytest.mark.system
@@ -129,6 +130,19 @@ def test_prometheus_sees_a_silent_drive_its_diagnosis_and_its_repair():
             'max_over_time(candiag_component_abnormal{component="sonar"}[60s])') == 0
         assert prometheus.scalar("candiag_diagnoses_total") >= 1
         assert prometheus.scalar('candiag_repairs_total{component="drive",result="failed"}') == 0
+
+        # every query of the Grafana dashboard runs and, but for the lists of
+        # what is wrong now (nothing, after the repair), finds series
+        empty = []
+        for expr in dashboard_queries():
+            if expr.startswith("label_values("):  # Grafana's, not PromQL
+                continue
+            promql = expr.replace("$instance", ".*").replace("$__rate_interval", "5s")
+            answer = prometheus.api("query", query=promql)
+            assert answer.get("status") == "success", (promql, answer)
+            if not answer["data"]["result"]:
+                empty.append(promql)
+        assert all("== 1" in e and ("abnormal" in e or "violated" in e) for e in empty), empty
     finally:
         log = prometheus.close() if prometheus is not None else ""
         left = demo.close()

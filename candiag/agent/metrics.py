@@ -22,13 +22,15 @@ from prometheus_client.registry import CollectorRegistry
 
 from ..errors import CandiagError
 from ..model.types import NMTState, ObserverState
-from ..observers.busstate import CONTROLLER_STATES
+from ..observers.busstate import CONTROLLER_STATES, ERROR_CLASSES
 
 logger = logging.getLogger(__name__)
 
 OBSERVER_STATES = tuple(s.value for s in ObserverState)
 NMT_STATES = tuple(s.value for s in NMTState)
 REPAIR_RESULTS = ("ok", "failed")
+#: every class from the start, at 0 until the first: rate() sees the first one
+ERROR_CLASS_NAMES = tuple(ERROR_CLASSES.values())
 
 
 def families(report: dict) -> list[Metric]:
@@ -103,8 +105,10 @@ def _buses(buses: Iterable[dict], gauge: Callable, counter: Callable, out: list[
             frames.add_metric([bus], float(b["frames"]))
             bits.add_metric([bus], float(b.get("bits", 0)))
             load.add_metric([bus], b["load_percent"] / 100.0)
-        for cls, count in (b.get("error_frames_by_class_total") or {}).items():
-            errors.add_metric([bus, cls], float(count))
+        if "frames" in b:
+            seen = b.get("error_frames_by_class_total") or {}
+            for cls in (*ERROR_CLASS_NAMES, *sorted(set(seen) - set(ERROR_CLASS_NAMES))):
+                errors.add_metric([bus, cls], float(seen.get(cls, 0)))
         current = b.get("controller_state")
         if current is not None:
             for name in CONTROLLER_STATES:
