@@ -46,7 +46,8 @@ class Agent:
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
                  ready_checks: Mapping[str, Callable[[], bool]] | None = None,
-                 metrics: tuple[str, int] | None = None) -> None:
+                 metrics: tuple[str, int] | None = None,
+                 publish_health: dict | None = None) -> None:
         from ..supervisor import Supervisor
 
         self.model = model
@@ -92,6 +93,8 @@ class Agent:
             from .metrics import MetricsServer
 
             self.metrics = MetricsServer(*metrics, self.report)
+        #: publish_health: {"topic", "format", "period_s"} (HealthPublisher)
+        self.health = self._health_publisher(publish_health) if publish_health else None
         self.notify = SdNotify()
         self.started = clock()
         self._stop = threading.Event()
@@ -106,6 +109,8 @@ class Agent:
         record = self.log.append(verb, fields)
         text = " ".join(f"{k}={_short(v)}" for k, v in fields.items())
         logger.info("%s: %s", verb, text)
+        if self.health is not None:
+            self.health.poke()
         if self.on_event is not None:
             try:
                 self.on_event(record)
@@ -113,6 +118,23 @@ class Agent:
                 logger.exception("event listener failed")
 
     # -- set-up ------------------------------------------------------------------
+    def _health_publisher(self, options: dict) -> Any:
+        from ..sources.channel import watched_topics
+        from .healthpub import HealthPublisher
+
+        brokers = [cid for cid, c in self.model.components.items() if c.kind is Kind.BROKER]
+        if not brokers:
+            raise CandiagError("--publish-health needs a broker in the model: it publishes there")
+        broker = self.model.components[brokers[0]]
+        events, calls = watched_topics(self.model, broker.id)
+        topic = options["topic"]
+        if topic in events or any(topic == c or topic.startswith(c + "/") for c in calls):
+            raise CandiagError(f"the health topic {options['topic']!r} is one the model watches")
+        return HealthPublisher(broker.params["host"], broker.params["port"], options["topic"],
+                               self.report, model=self.model.name,
+                               fmt=options.get("format", "report"),
+                               period_s=options.get("period_s", 10.0))
+
     def _process_source(self) -> Any:
         from ..sources.processes import ProcessSource
 
@@ -163,6 +185,8 @@ class Agent:
         for source in self.sources.values():
             source.start()
         self._start_taps()
+        if self.health is not None:
+            self.health.start()
         with self.lock:
             self.core.start(self.clock())
         self.notify.ready("watching")
@@ -173,6 +197,8 @@ class Agent:
 
     def close(self) -> None:
         self.notify.stopping()
+        if self.health is not None:
+            self.health.stop()
         for tap in self.taps.values():
             tap.stop()
         for source in self.sources.values():

@@ -36,6 +36,15 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--stop-on-exit", action="store_true",
                      help="stop the services candiag supervises when it exits")
     add_metrics_option(run)
+    run.add_argument("--publish-health", metavar="TOPIC",
+                     help="publish the health report, retained, on the model's broker (its first) "
+                          "on each change and every --health-period; the last will marks the "
+                          "agent offline (default: off)")
+    run.add_argument("--health-format", choices=("report", "vda5050"), default="report",
+                     help="report: the object of status --json; vda5050: a VDA 5050 'errors' "
+                          "array (default: report)")
+    run.add_argument("--health-period", type=positive, default=10.0, metavar="S",
+                     help="publish at least every S seconds (default 10)")
     _set_option(run)
     run.set_defaults(func=_do_run)
 
@@ -92,7 +101,10 @@ def _do_run(args: argparse.Namespace) -> int:
     agent = Agent(model, event_log=args.event_log, socket_path=args.socket or default_socket_path(),
                   log_dir=args.log_dir, dry_run=args.dry_run,
                   settle_s=args.settle_ms / 1e3 if args.settle_ms else None,
-                  launch=args.launch, stop_on_exit=args.stop_on_exit, metrics=args.metrics)
+                  launch=args.launch, stop_on_exit=args.stop_on_exit, metrics=args.metrics,
+                  publish_health=None if args.publish_health is None else {
+                      "topic": args.publish_health, "format": args.health_format,
+                      "period_s": args.health_period})
     agent.run()
     return 0
 
