@@ -17,12 +17,12 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import CandiagError, ModelError
-from . import agent, demo, diagnose, emulate, inject, model, replay
+from . import agent, demo, diagnose, emulate, inject, model, plot, replay
 
 EXIT_OK, EXIT_FAULT, EXIT_ERROR = 0, 1, 2
 
 #: subcommand modules, in the order ``--help`` lists them
-SUBCOMMANDS = (model, diagnose, replay, agent, demo, inject, emulate)
+SUBCOMMANDS = (model, diagnose, replay, agent, demo, inject, emulate, plot)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -41,6 +41,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--settle-ms", type=positive, help="the agent's settle time")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_metrics_option(parser)
+    parser.add_argument("--plot", type=Path, metavar="DIR",
+                        help="write a timeline picture of each fault, DIR/FAULT.svg (needs "
+                             "matplotlib: pip install 'candiag[plot]')")
     parser.set_defaults(func=_do_demo)
 
 
@@ -59,6 +62,12 @@ def _do_demo(args: argparse.Namespace) -> int:
         print(f"error: unknown fault {', '.join(unknown)}; known faults: "
               f"{', '.join(FAULTS_BY_NAME)}", file=sys.stderr)
         return 2
+    if args.plot is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            print("error: --plot needs matplotlib: pip install 'candiag[plot]'", file=sys.stderr)
+            return 2
     bus = environment.choose()
     if bus is None:
         reason = environment.can_unshare()
@@ -71,7 +80,8 @@ def _do_demo(args: argparse.Namespace) -> int:
         environment.end_with_parent()
         environment.setup_loopback()
     return run_demo(bus, faults, as_json=args.json, keep_running=args.keep_running,
-                    settle_s=args.settle_ms / 1e3 if args.settle_ms else None, metrics=args.metrics)
+                    settle_s=args.settle_ms / 1e3 if args.settle_ms else None, metrics=args.metrics,
+                    plot_dir=args.plot.resolve() if args.plot else None)
 
 
 def _do_offline(args: argparse.Namespace) -> int:

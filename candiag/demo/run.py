@@ -101,7 +101,7 @@ def measure(fault: str, expected: tuple[str, ...], t0: float, events: list[dict]
 
 def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: bool,
              out: TextIO = sys.stdout, settle_s: float | None = None,
-             metrics: tuple[str, int] | None = None) -> int:
+             metrics: tuple[str, int] | None = None, plot_dir: Path | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="candiag-demo-"))
     show = None if as_json else out
     _log_to_file(workdir / "candiag.log")
@@ -127,6 +127,7 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
         for name in faults:
             fault = FAULTS_BY_NAME[name]
             time.sleep(0.5)
+            before = _states(robot, time.monotonic() - PLOT_BEFORE_S) if plot_dir else []
             t0 = time.monotonic()
             timeline.mark(t0, f"fault injected: {fault.description}")
             robot.inject(name)
@@ -134,6 +135,9 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
                                  for e in timeline.since(t0)), RECOVER_TIMEOUT_S, 0.05)
             row = measure(name, fault.expected, t0, timeline.since(t0))
             rows.append(row)
+            if plot_dir is not None:
+                row["plot"] = str(_plot(plot_dir, name, fault.description, t0, before,
+                                        timeline.since(t0)))
             wait_for(robot.healthy, 10.0, 0.1)  # settle before the next fault
             if show:
                 print("", file=show)
@@ -153,6 +157,28 @@ def run_demo(bus: BusChoice, faults: list[str], *, as_json: bool, keep_running: 
         server.stop()
         robot.close()
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+#: the picture of a fault starts this long before it
+PLOT_BEFORE_S = 0.5
+
+
+def _states(robot: DemoRobot, at: float) -> list[dict]:
+    """Every observer's state now, as event records at ``at``: the rows of
+    the picture start from them."""
+    return [{"t": at, "event": o["state"], "observer": o["id"]}
+            for o in robot.agent.report()["observers"]]
+
+
+def _plot(plot_dir: Path, name: str, description: str, t0: float, before: list[dict],
+          events: list[dict]) -> Path:
+    from ..plot import build_timeline, render
+
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    path = plot_dir / f"{name}.svg"
+    records = [*before, {"t": t0, "event": "fault injected", "fault": name}, *events]
+    render(build_timeline(records), path, f"candiag demo: {description}")
+    return path
 
 
 def _log_to_file(path: Path) -> None:
