@@ -51,7 +51,7 @@ def test_the_timeline_has_a_row_per_observer_and_the_marks_in_order():
     assert [(round(a, 2), round(b, 2), round(ms)) for a, b, ms in tl.recoveries] == [(1.0, 2.8, 1800)]
 
 
-def _svg(path) -> tuple[list[str], list[str]]:
+def svg_content(path) -> tuple[list[str], list[str]]:
     """The texts and the element ids of an SVG."""
     root = ET.parse(path).getroot()
     texts = ["".join(el.itertext()).strip() for el in root.iter(f"{SVG}text")]
@@ -65,7 +65,7 @@ def test_the_picture_shows_the_rows_the_marks_the_steps_and_the_recovery(tmp_pat
     out = tmp_path / "timeline.svg"
     assert main(["plot", str(log), "-o", str(out)]) == 0
     assert capsys.readouterr().out.startswith(f"wrote {out}: 2 observers, 4 marks, 1 repair steps")
-    texts, ids = _svg(out)
+    texts, ids = svg_content(out)
     for label in ("drive_heartbeat", "sonar_heartbeat", "repair", "fault: silence-drive",
                   "AB(drive)", "repaired", "recovered", "reinit drive", "recovered in 1800 ms",
                   "time (s)", "events.jsonl"):
@@ -94,7 +94,7 @@ def test_a_real_agents_event_log_plots(nodes_agent, tmp_path):  # noqa: F811
     agent.log.close()
     out = tmp_path / "agent.svg"
     assert main(["plot", str(agent.log.path), "-o", str(out)]) == 0
-    texts, ids = _svg(out)
+    texts, ids = svg_content(out)
     assert "drive_heartbeat" in texts and "sonar_heartbeat" in texts and "AB(drive)" in texts
     assert "state-drive_heartbeat-violated" in ids and "mark-recovered" in ids
     assert any(t.startswith("recovered in ") for t in texts)
@@ -107,7 +107,7 @@ def test_a_replay_plots(tmp_path, capsys):
     replayed = tmp_path / "replay.jsonl"
     replayed.write_text(capsys.readouterr().out)
     assert main(["plot", str(replayed), "-o", str(tmp_path / "replay.svg")]) == 0
-    texts, ids = _svg(tmp_path / "replay.svg")
+    texts, ids = svg_content(tmp_path / "replay.svg")
     assert "drive_heartbeat" in texts and "AB(drive)" in texts
     assert "state-drive_heartbeat-violated" in ids
 

@@ -27,6 +27,7 @@ import psutil
 import pytest
 
 from tests import netns_helper
+from tests.test_plot import svg_content
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.system
@@ -144,14 +145,24 @@ def test_every_fault_diagnosed_and_repaired_as_the_paper_says(tmp_path):
 
 @needs_netns
 def test_faults_picks_the_faults_in_the_order_given(tmp_path):
+    plots = tmp_path / "plots"
     proc, left = run_demo(tmp_path, "--json", "--faults", "preop-sonar,kill-worldmodel",
-                          timeout=FEW_FAULTS_TIMEOUT_S)
+                          "--plot", str(plots), timeout=FEW_FAULTS_TIMEOUT_S)
     rows = _rows(proc)
     assert [r["fault"] for r in rows] == ["preop-sonar", "kill-worldmodel"]
     problems = [p for row in rows for p in _check_row(row)]
     assert problems == [], "\n".join(problems)
     assert proc.returncode == 0, proc.stderr
     assert left == [], f"the demo left processes behind: {left}"
+    # --plot: a picture of each fault, every observer a row, the fault and diagnosis marked
+    for row, observer, node in ((rows[0], "sonar_heartbeat", "sonar"),
+                                (rows[1], "worldmodel_alive", "WorldModel")):
+        assert row["plot"] == str(plots / f"{row['fault']}.svg")
+        texts, ids = svg_content(Path(row["plot"]))
+        assert f"fault: {row['fault']}" in texts and f"AB({node})" in texts
+        assert "motion_delta" in texts and "can0_state" in texts  # rows of the unaffected too
+        assert f"state-{observer}-violated" in ids and "mark-recovered" in ids
+        assert any(t.startswith("recovered in ") for t in texts)
 
 
 def test_an_unknown_fault_exits_2_before_anything_starts(tmp_path):
