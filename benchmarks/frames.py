@@ -9,8 +9,13 @@
    classic CAN load (about 8,500 frames/s) for a few seconds, our FrameSource
    + observers on the other end: frames lost and CPU of the receiving side
    (thread CPU time of the reader, in % of one core).
+3. Scale on one robot: 1, 2 and 4 buses, each at a full 1 Mbit/s (8,500
+   frames/s) with 50 periodic frame observers and a bus-state observer of
+   its own, each its own FrameSource (the agent's batched reader); one
+   sender thread feeds them all. Frames lost and the CPU of the readers
+   and the observer ticks together, against 25 % of one core for four.
 
-Usage: python benchmarks/frames.py [--frames N] [--live-s S] [--json]
+Usage: python benchmarks/frames.py [--frames N] [--live-s S] [--buses 1,2,4] [--json]
 """
 
 from __future__ import annotations
@@ -166,6 +171,80 @@ def bench_live(seconds: float, rate: float = 8500.0, coalesce_s: float = 0.0) ->
             "process_cpu_percent_incl_sender": round(100 * proc / sent_wall, 1)}
 
 
+PER_BUS = 50  # periodic frame observers on each bus of the multi-bus run
+
+
+def buses_model(n: int, channel: str):
+    """``n`` buses, each a full one of its own: PER_BUS periodic frames and a
+    bus-state observer."""
+    lines = ["name: buses", "buses:"]
+    lines += [f"  can{b}: {{interface: virtual, channel: {channel}-{b}, bitrate: 1000000}}"
+              for b in range(n)]
+    lines += ["can_nodes:"] + [f"  aux{b}: {{bus: can{b}}}" for b in range(n)]
+    lines += ["connections:"] + [
+        f"  x{b}_{i}: {{type: frame, from: aux{b}, bus: can{b}, cob_id: {EXTRA_IDS[i]}}}"
+        for b in range(n) for i in range(PER_BUS)]
+    lines += ["observers:"] + [
+        f"  p{b}_{i}: {{type: periodic_frame, frame: x{b}_{i}, max_gap_ms: 1000}}"
+        for b in range(n) for i in range(PER_BUS)]
+    lines += [f"  state{b}: {{type: bus_state, bus: can{b}}}" for b in range(n)]
+    return parse_model("\n".join(lines) + "\n", f"{n} buses", ROBOT.parent)
+
+
+def bench_buses(n: int, seconds: float, rate: float = 8500.0, coalesce_s: float = 0.1) -> dict:
+    """``n`` buses at ``rate`` frames/s each, through the agent's readers."""
+    channel = f"buses-{time.monotonic_ns()}"
+    model = buses_model(n, channel)
+    monitor = Monitor(model)
+    routers = routers_for(model, monitor.logics)
+    lock = threading.Lock()
+    monitor.reset(time.monotonic())
+    sources = [FrameSource(model, f"can{b}", routers[f"can{b}"], lock, coalesce_s=coalesce_s)
+               for b in range(n)]
+    for source in sources:
+        source.start()
+    txs = [can.Bus(interface="virtual", channel=f"{channel}-{b}") for b in range(n)]
+    msgs = [can.Message(arbitration_id=EXTRA_IDS[i], data=b"\x00" * 8, is_extended_id=False)
+            for i in range(PER_BUS)]
+    time.sleep(0.2)
+    stop = threading.Event()
+
+    def ticker() -> None:
+        while not stop.is_set():
+            with lock:
+                monitor.tick(time.monotonic())
+            stop.wait(0.01)
+
+    tick_thread = threading.Thread(target=ticker)
+    tick_thread.start()
+    readers = [s._thread.native_id for s in sources if s._thread is not None]
+    cpu0 = [_thread_cpu(t) for t in readers] + [_thread_cpu(tick_thread.native_id)]
+    total = int(seconds * rate * n)
+    t0 = time.perf_counter()
+    for i in range(total):
+        target = t0 + i / (rate * n)
+        delay = target - time.perf_counter()
+        if delay > 0.002:
+            time.sleep(delay)
+        txs[i % n].send(msgs[(i // n) % PER_BUS])
+    sent_wall = time.perf_counter() - t0
+    time.sleep(0.3)
+    cpu1 = [_thread_cpu(t) for t in readers] + [_thread_cpu(tick_thread.native_id)]
+    stop.set()
+    tick_thread.join()
+    received = sum(r.stats.frames for r in routers.values())
+    for source in sources:
+        source.stop()
+    for tx in txs:
+        tx.shutdown()
+    used = sum(b - a for a, b in zip(cpu0, cpu1))
+    return {"buses": n, "sent": total, "received": received, "lost": total - received,
+            "rate_fps_per_bus": round(total / sent_wall / n),
+            "observers": len(monitor.logics),
+            "readers_and_ticks_cpu_percent": round(100 * used / sent_wall, 1),
+            "ticks_cpu_percent": round(100 * (cpu1[-1] - cpu0[-1]) / sent_wall, 1)}
+
+
 def _thread_cpu(tid: int | None) -> float:
     """CPU seconds of one thread (Linux /proc); -1 where unknown."""
     try:
@@ -183,14 +262,17 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1_000_000)
     parser.add_argument("--live-s", type=float, default=5.0)
+    parser.add_argument("--buses", default="1,2,4", help="bus counts of the scale run ('' skips)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     replay = bench_replay(args.frames)
     bare = bench_bare(min(args.frames, 300_000))
     live = bench_live(args.live_s)
     batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
+    scale = [bench_buses(int(n), args.live_s) for n in args.buses.split(",") if n]
     result = {"replay": replay, "bare_python_can": bare, "live": live, "live_batched": batched,
-              "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2)}
+              "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2),
+              "buses": scale}
     if args.json:
         print(json.dumps(result))
         return 0
@@ -208,6 +290,14 @@ def main() -> int:
               f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
               f"{run['reader_cpu_percent']} %, observer ticks (100 Hz) {run['ticker_cpu_percent']} %; "
               f"whole process incl. the sender: {run['process_cpu_percent_incl_sender']} %")
+    for run in scale:
+        goal = "" if run["buses"] != 4 else (
+            f" (goal < 25)  [{'pass' if run['readers_and_ticks_cpu_percent'] < 25 else 'FAIL'}]")
+        print(f"{run['buses']} bus(es) at {run['rate_fps_per_bus']:,} frames/s each, "
+              f"{run['observers']} observers: lost {run['lost']} of {run['sent']} "
+              f"[{'pass' if run['lost'] == 0 else 'FAIL'}]; readers + ticks "
+              f"{run['readers_and_ticks_cpu_percent']} % of one core{goal} "
+              f"(ticks {run['ticks_cpu_percent']} %)")
     return 0
 
 

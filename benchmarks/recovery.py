@@ -28,7 +28,10 @@ agent costs while the robot runs fault-free.
    demo's few objects (the broker's config, an idle emulator pipe); the
    nodes' emulator, the services and the broker are processes of their
    own and not counted. The agent's threads are also summed on their own.
-   Goals: < 2 % CPU, < 80 MB RSS.
+   Twice: without metrics, and with the metrics endpoint on and scraped
+   every 5 s by a process of its own (not counted), which times each scrape
+   (HTTP request to the last byte). Goals: <= 1 % CPU (the paper's figure),
+   < 40 MB RSS, < 5 ms a scrape.
 
 Every run is its own ``unshare --net --pid --fork --mount-proc``: the bus
 (python-can udp_multicast on loopback) and the broker exist only there, and
@@ -72,7 +75,21 @@ DETECT_SLACK_MS, DIAGNOSIS_SLACK_MS = 50.0, 10.0
 #: The agent samples processes every 100 ms (Agent.sample_s): the window of
 #: observers that only see samples.
 SAMPLE_MS = 100.0
-CPU_GOAL_PERCENT, RSS_GOAL_MB = 2.0, 80.0
+CPU_GOAL_PERCENT, RSS_GOAL_MB, SCRAPE_GOAL_MS = 1.0, 40.0, 5.0
+SCRAPE_EVERY_S = 5.0
+#: the scraper, a process of its own in the namespace: times each scrape
+SCRAPER = """
+import json, sys, time, urllib.request
+url, every, n = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+times = []
+for _ in range(n):
+    time.sleep(every)
+    t0 = time.perf_counter()
+    with urllib.request.urlopen(url, timeout=10) as answer:
+        size = len(answer.read())
+    times.append((time.perf_counter() - t0) * 1e3)
+print(json.dumps({"scrape_ms": times, "bytes": size}))
+"""
 RUN_TIMEOUT_S = 300
 CHANGES = ("violated", "ok", "unknown")
 
@@ -155,20 +172,28 @@ def child_run(faults: list[str]) -> int:
     return 0
 
 
-def child_idle(seconds: float) -> int:
-    """The robot fault-free for ``seconds``: the agent's CPU and memory."""
+def child_idle(seconds: float, metrics: bool = False) -> int:
+    """The robot fault-free for ``seconds``: the agent's CPU and memory
+    (with ``metrics``: the endpoint on and scraped every 5 s)."""
     import psutil
 
     from candiag.demo.robot import DemoRobot, wait_for
 
     workdir = Path(tempfile.mkdtemp(prefix="candiag-bench-"))
-    robot = DemoRobot(_bus(), workdir, lambda record: None)
+    robot = DemoRobot(_bus(), workdir, lambda record: None,
+                      metrics=("127.0.0.1", 0) if metrics else None)
     me = psutil.Process()
+    scraper = None
     try:
         robot.start()
         if not wait_for(robot.healthy, 60, 0.1):
             raise SystemExit("error: the robot did not come up healthy")
         time.sleep(2.0)  # past the start-up
+        if metrics:
+            url = f"http://127.0.0.1:{robot.agent.metrics.port}/metrics"
+            scraper = subprocess.Popen(
+                [sys.executable, "-c", SCRAPER, url, str(SCRAPE_EVERY_S),
+                 str(max(1, int(seconds // SCRAPE_EVERY_S)))], stdout=subprocess.PIPE, text=True)
         main_tid = threading.main_thread().native_id
 
         def agent_cpu() -> float:  # every thread but this benchmark's main thread
@@ -202,8 +227,18 @@ def child_idle(seconds: float) -> int:
             "rss_mb": round(rss[-1], 1), "rss_mb_max": round(max(rss), 1),
             "uss_mb": round(me.memory_full_info().uss / 2**20, 1),
             "threads": me.num_threads(),
+            "metrics": metrics,
         }
+        if scraper is not None:
+            out, _ = scraper.communicate(timeout=60)
+            scrapes = json.loads(out)
+            result.update(scrapes=len(scrapes["scrape_ms"]), scrape_bytes=scrapes["bytes"],
+                          scrape_ms_p50=round(statistics.median(scrapes["scrape_ms"]), 2),
+                          scrape_ms_max=round(max(scrapes["scrape_ms"]), 2))
     finally:
+        if scraper is not None and scraper.poll() is None:
+            scraper.kill()
+            scraper.wait()
         robot.close()
         shutil.rmtree(workdir, ignore_errors=True)
     print(json.dumps(result))
@@ -269,12 +304,12 @@ def _fmt(stat: dict) -> str:
     return f"{stat['p50']:.0f}/{stat['max']:.0f}"
 
 
-def print_table(summaries: list[dict], idle: dict | None, runs: int, failures: list[str]) -> None:
+def print_table(summaries: list[dict], idles: list[dict], runs: int, failures: list[str]) -> None:
     if summaries:
         print_faults(summaries, runs)
     for failure in failures:
         print(f"run failed: {failure}")
-    if idle is not None:
+    for idle in idles:
         print_idle(idle)
 
 
@@ -312,12 +347,17 @@ def print_faults(summaries: list[dict], runs: int) -> None:
 
 
 def print_idle(idle: dict) -> None:
-    print(f"\nagent, robot fault-free for {idle['seconds']:g} s (healthy at the end: "
+    print(f"\nagent{' with metrics scraped every 5 s' if idle.get('metrics') else ', no metrics'}, "
+          f"robot fault-free for {idle['seconds']:g} s (healthy at the end: "
           f"{'yes' if idle['healthy_at_end'] else 'NO'}): the demo process "
           f"{idle['cpu_percent']:.2f} % of one core (max over 1 s {idle['cpu_percent_max_1s']:.2f} %;"
-          f" agent threads {idle['agent_threads_cpu_percent']:.2f} %; goal < {CPU_GOAL_PERCENT:g} %),"
+          f" agent threads {idle['agent_threads_cpu_percent']:.2f} %; goal <= {CPU_GOAL_PERCENT:g} %),"
           f" RSS {idle['rss_mb']:.1f} MB (max {idle['rss_mb_max']:.1f}; USS {idle['uss_mb']:.1f};"
           f" goal < {RSS_GOAL_MB:g} MB), {idle['threads']} threads")
+    if idle.get("scrapes"):
+        print(f"  scrapes: {idle['scrapes']}, {idle['scrape_bytes']} bytes, p50 "
+              f"{idle['scrape_ms_p50']:.2f} ms, max {idle['scrape_ms_max']:.2f} ms "
+              f"(goal < {SCRAPE_GOAL_MS:g} ms)")
     print("  by thread: " + ", ".join(f"{name} {cpu:.2f} %" for name, cpu in
                                       sorted(idle["by_thread_cpu_percent"].items(),
                                              key=lambda kv: -kv[1])))
@@ -335,6 +375,7 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--child-run", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--child-idle", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--child-metrics", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     if args.child_run or args.child_idle is not None:
@@ -344,7 +385,7 @@ def main() -> int:
     if args.child_run:
         return child_run([f for f in (args.faults or []) if f != "none"])
     if args.child_idle is not None:
-        return child_idle(args.child_idle)
+        return child_idle(args.child_idle, args.child_metrics)
 
     from candiag.demo.robot import FAULTS_BY_NAME
 
@@ -371,22 +412,26 @@ def main() -> int:
             good = sum(r["correct"] for r in answer["rows"])
             print(f"run {i + 1}/{args.runs}: {good} of {len(answer['rows'])} correct", file=sys.stderr)
     summaries = [summarize(f, rows, args.runs) for f, rows in by_fault.items()] if faults else []
-    idle = None
-    if args.idle_s > 0:
-        idle, err = in_namespace(["--child-idle", str(args.idle_s)], args.idle_s + 120)
+    idles = []
+    for metrics in ([False, True] if args.idle_s > 0 else []):
+        idle, err = in_namespace(["--child-idle", str(args.idle_s)]
+                                 + (["--child-metrics"] if metrics else []), args.idle_s + 120)
         if idle is None:
-            failures.append(f"idle run: {err.strip()}")
-        else:
-            idle["cpu_goal_percent"], idle["rss_goal_mb"] = CPU_GOAL_PERCENT, RSS_GOAL_MB
+            failures.append(f"idle run{' with metrics' if metrics else ''}: {err.strip()}")
+            continue
+        idle["cpu_goal_percent"], idle["rss_goal_mb"] = CPU_GOAL_PERCENT, RSS_GOAL_MB
+        if metrics:
+            idle["scrape_goal_ms"] = SCRAPE_GOAL_MS
+        idles.append(idle)
     if args.json:
         for s in summaries:
             print(json.dumps(s))
-        if idle is not None:
+        for idle in idles:
             print(json.dumps({"agent": idle}))
         for failure in failures:
             print(json.dumps({"failure": failure}))
     else:
-        print_table(summaries, idle, args.runs, failures)
+        print_table(summaries, idles, args.runs, failures)
     return 0 if not failures else 1
 
 

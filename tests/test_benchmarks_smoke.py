@@ -3,6 +3,7 @@ themselves are the scripts' business, not the tests')."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -11,6 +12,8 @@ from .conftest import ROOT
 
 def test_frames_benchmark_runs():
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "frames.py"), "--frames", "3000",
-                           "--live-s", "0.3", "--json"], capture_output=True, text=True, timeout=120)
+                           "--live-s", "0.3", "--buses", "1,2", "--json"], capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert '"replay"' in proc.stdout and '"live"' in proc.stdout
+    assert [run["buses"] for run in json.loads(proc.stdout)["buses"]] == [1, 2]
