@@ -119,6 +119,19 @@ def bench_bare(n: int) -> dict:
     return {"frames": got, "frames_per_s": round(got / wall)}
 
 
+def _ticker(monitor: Monitor, lock: threading.Lock, stop: threading.Event) -> threading.Thread:
+    """The agent loop's observer ticks at 100 Hz, in a thread, until ``stop``."""
+    def tick() -> None:
+        while not stop.is_set():
+            with lock:
+                monitor.tick(time.monotonic())
+            stop.wait(0.01)
+
+    thread = threading.Thread(target=tick)
+    thread.start()
+    return thread
+
+
 def bench_live(seconds: float, rate: float = 8500.0, coalesce_s: float = 0.0) -> dict:
     channel = f"live-{time.monotonic_ns()}"
     model = big_model(channel)
@@ -132,15 +145,7 @@ def bench_live(seconds: float, rate: float = 8500.0, coalesce_s: float = 0.0) ->
     frames = recorded(int(seconds * rate))
     time.sleep(0.2)
     stop = threading.Event()
-
-    def ticker() -> None:
-        while not stop.is_set():
-            with lock:
-                monitor.tick(time.monotonic())
-            stop.wait(0.01)
-
-    tick_thread = threading.Thread(target=ticker)
-    tick_thread.start()
+    tick_thread = _ticker(monitor, lock, stop)
     reader = source._thread
     assert reader is not None
     reader_cpu0 = _thread_cpu(reader.native_id)
@@ -208,15 +213,7 @@ def bench_buses(n: int, seconds: float, rate: float = 8500.0, coalesce_s: float 
             for i in range(PER_BUS)]
     time.sleep(0.2)
     stop = threading.Event()
-
-    def ticker() -> None:
-        while not stop.is_set():
-            with lock:
-                monitor.tick(time.monotonic())
-            stop.wait(0.01)
-
-    tick_thread = threading.Thread(target=ticker)
-    tick_thread.start()
+    tick_thread = _ticker(monitor, lock, stop)
     readers = [s._thread.native_id for s in sources if s._thread is not None]
     cpu0 = [_thread_cpu(t) for t in readers] + [_thread_cpu(tick_thread.native_id)]
     total = int(seconds * rate * n)
