@@ -107,6 +107,16 @@ def test_prometheus_sees_a_silent_drive_its_diagnosis_and_its_repair():
         before = prometheus.scalar('candiag_canopen_heartbeat_age_seconds{node="drive"}')
         assert before is not None and before < 0.3  # a heartbeat every 100 ms
 
+        # the demo's agent, found without options (no agent on the default socket)
+        env = dict(demo.env, CANDIAG_SOCKET=str(demo.tmpdir / "no-agent.sock"))
+        for args in (["--openmetrics"], ["--json"]):
+            status = subprocess.run([sys.executable, "-m", "candiag", "status", *args], cwd=ROOT,
+                                    env=env, capture_output=True, text=True, timeout=30)
+            assert status.returncode == 0, status.stderr
+        assert "candiag_healthy 1.0" in subprocess.run(
+            [sys.executable, "-m", "candiag", "status", "--openmetrics"], cwd=ROOT, env=env,
+            capture_output=True, text=True, timeout=30).stdout
+
         inject = subprocess.run([sys.executable, "-m", "candiag", "inject", "silence-drive"],
                                 cwd=ROOT, env=demo.env, capture_output=True, text=True, timeout=30)
         assert inject.returncode == 0, inject.stderr

@@ -55,8 +55,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     status.add_argument("--socket", default=None,
                         help="the agent's control socket (default: the agent's, else a running "
                              "demo's)")
-    status.add_argument("--json", action="store_true", help="print the report object")
-    status.add_argument("--openmetrics", action="store_true",
+    shape = status.add_mutually_exclusive_group()
+    shape.add_argument("--json", action="store_true", help="print the report object")
+    shape.add_argument("--openmetrics", action="store_true",
                         help="print the report as Prometheus metrics (the text format that "
                              "node_exporter's textfile collector reads; the same as run --metrics)")
     status.add_argument("--watch", nargs="?", type=positive, const=1.0, metavar="S",
@@ -128,7 +129,8 @@ def _do_status(args: argparse.Namespace) -> int:
         try:
             while True:
                 report = query(path, {"cmd": "status"})
-                sys.stdout.write("\x1b[H\x1b[2J" + render_report(report) + "\n")
+                text = _exposition(report) if args.openmetrics else render_report(report) + "\n"
+                sys.stdout.write("\x1b[H\x1b[2J" + text)
                 sys.stdout.flush()
                 time.sleep(max(0.1, args.watch))
         except KeyboardInterrupt:
@@ -137,12 +139,16 @@ def _do_status(args: argparse.Namespace) -> int:
     if "error" in report:
         raise CandiagError(f"the agent answered: {report['error']}")
     if args.openmetrics:
-        from ..agent.metrics import exposition
-
-        sys.stdout.write(exposition(report))
+        sys.stdout.write(_exposition(report))
     else:
         _print(report, args.json)
     return 0 if report.get("healthy") else 1
+
+
+def _exposition(report: dict) -> str:
+    from ..agent.metrics import exposition
+
+    return exposition(report)
 
 
 def _do_check(args: argparse.Namespace) -> int:
