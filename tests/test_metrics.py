@@ -247,12 +247,15 @@ def test_status_openmetrics_prints_what_the_endpoint_serves(agent, tmp_path):
 
 
 def test_status_without_options_finds_a_running_demo(agent, tmp_path, monkeypatch):
-    from candiag.demo import run as demo_run
+    import tempfile
+
+    from candiag.demo.run import demo_socket_path
 
     feed(agent, 0.5)
-    monkeypatch.setenv("CANDIAG_SOCKET", str(tmp_path / "no-agent.sock"))
-    monkeypatch.setattr(demo_run, "DEMO_SOCKET", tmp_path / "demo.sock")
-    demo = ControlServer(tmp_path / "demo.sock",
+    monkeypatch.delenv("CANDIAG_SOCKET", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))  # no agent's socket there
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the demo's, under TMPDIR
+    demo = ControlServer(demo_socket_path(),
                          lambda req: {"pong": True} if req.get("cmd") == "ping" else agent.report())
     demo.start()
     try:
@@ -262,7 +265,7 @@ def test_status_without_options_finds_a_running_demo(agent, tmp_path, monkeypatc
     assert (code, err) == (1, "")
     assert 'candiag_canopen_nmt_state{node="drive",state="operational"} 1.0' in out
     code, _out, err = _cli("status")  # no agent and no demo: the agent's socket is named
-    assert code == 2 and "no-agent.sock" in err
+    assert code == 2 and str(tmp_path / "run" / "candiag.sock") in err
 
 
 @pytest.mark.parametrize("bad", ["9100", ":9100", "host:", "host:99999", "host:x"])

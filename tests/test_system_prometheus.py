@@ -74,9 +74,12 @@ class Prometheus:
         answer = self.api("query", query=promql)
         return answer["data"]["result"] if answer.get("status") == "success" else []
 
-    def scalar(self, promql: str) -> float | None:
-        result = self.query(promql)
-        return float(result[0]["value"][1]) if len(result) == 1 else None
+    def scalar(self, promql: str, wait_s: float = 3.0) -> float | None:
+        """The one value of ``promql``; None if there is none for ``wait_s``
+        (a scrape that failed under load marks every series stale until the
+        next one)."""
+        result = wait_until(lambda: self.query(promql), wait_s, 0.2)
+        return float(result[0]["value"][1]) if result and len(result) == 1 else None
 
     def close(self) -> str:
         if self.log.closed:
@@ -108,7 +111,8 @@ def test_prometheus_sees_a_silent_drive_its_diagnosis_and_its_repair():
         assert before is not None and before < 0.3  # a heartbeat every 100 ms
 
         # the demo's agent, found without options (no agent on the default socket)
-        env = dict(demo.env, CANDIAG_SOCKET=str(demo.tmpdir / "no-agent.sock"))
+        env = {k: v for k, v in demo.env.items() if k != "CANDIAG_SOCKET"}
+        env["XDG_RUNTIME_DIR"] = str(demo.tmpdir / "run")  # nothing there
         for args in (["--openmetrics"], ["--json"]):
             status = subprocess.run([sys.executable, "-m", "candiag", "status", *args], cwd=ROOT,
                                     env=env, capture_output=True, text=True, timeout=30)
@@ -143,16 +147,25 @@ def test_prometheus_sees_a_silent_drive_its_diagnosis_and_its_repair():
 
         # every query of the Grafana dashboard runs and, but for the lists of
         # what is wrong now (nothing, after the repair), finds series
+        # (a scrape that failed under load marks every series stale until the
+        # next one: an empty answer is asked again, for a few seconds)
         empty = []
         for expr in dashboard_queries():
             if expr.startswith("label_values("):  # Grafana's, not PromQL
                 continue
             promql = expr.replace("$instance", ".*").replace("$__rate_interval", "5s")
-            answer = prometheus.api("query", query=promql)
-            assert answer.get("status") == "success", (promql, answer)
-            if not answer["data"]["result"]:
+            answers = []
+
+            def found() -> bool:
+                answers.append(prometheus.api("query", query=promql))
+                return answers[-1].get("status") == "success" and bool(answers[-1]["data"]["result"])
+
+            nothing_wrong = "== 1" in promql and ("abnormal" in promql or "violated" in promql)
+            if not wait_until(found, 0 if nothing_wrong else 5, 0.2):
+                assert answers[-1].get("status") == "success", (promql, answers[-1])
                 empty.append(promql)
-        assert all("== 1" in e and ("abnormal" in e or "violated" in e) for e in empty), empty
+        assert all("== 1" in e and ("abnormal" in e or "violated" in e) for e in empty), \
+            (empty, prometheus.query("up"))
     finally:
         log = prometheus.close() if prometheus is not None else ""
         left = demo.close()

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from ..agent.control import answers, default_socket_path, query
+from ..agent.control import default_socket_path, query
 from ..errors import CandiagError
 from ..model import load_model
+from ..model.trust import check_model_trust
+from ..paths import state_dir
 from ..report import render_report
 from .args import listen_address, positive
 from .model import print_warnings
@@ -25,11 +28,15 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                     "diagnoses and the repair plan is executed. Stops cleanly on SIGINT/SIGTERM.")
     run.add_argument("model", help="model file (YAML)")
     run.add_argument("--dry-run", action="store_true", help="diagnose and plan, change nothing")
-    run.add_argument("--event-log", default="candiag-events.jsonl",
-                     help="append-only JSON-lines event log (default: ./candiag-events.jsonl)")
+    run.add_argument("--event-log", default=str(state_dir() / "events.jsonl"),
+                     help="append-only JSON-lines event log (default: %(default)s)")
     run.add_argument("--socket", default=None,
                      help=f"control socket for 'candiag status' (default: {default_socket_path()})")
-    run.add_argument("--log-dir", default="candiag-logs", help="per-service output logs")
+    run.add_argument("--log-dir", default=str(state_dir() / "logs"),
+                     help="per-service output logs (default: %(default)s)")
+    run.add_argument("--trust-model", action="store_true",
+                     help="run a model (or EDS file) that other users can change: for "
+                          "development only (its commands run as this user)")
     run.add_argument("--settle-ms", type=positive, help="settle time (default: from the observers)")
     run.add_argument("--launch", action="store_true",
                      help="start the model's process services that are not running")
@@ -53,13 +60,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         description="Ask a running agent. Exit 0 all healthy (every observer ok), 1 faults "
                     "present or observers still unknown, 2 error (no agent, bad arguments).")
     status.add_argument("--socket", default=None,
-                        help="the agent's control socket (default: the agent's, else a running "
-                             "demo's)")
+                        help=f"the agent's control socket (default: {default_socket_path()}, or "
+                             f"a running demo's where no agent's is there)")
     shape = status.add_mutually_exclusive_group()
     shape.add_argument("--json", action="store_true", help="print the report object")
     shape.add_argument("--openmetrics", action="store_true",
-                        help="print the report as Prometheus metrics (the text format that "
-                             "node_exporter's textfile collector reads; the same as run --metrics)")
+                       help="print the report as Prometheus metrics (the text format that "
+                            "node_exporter's textfile collector reads; the same as run --metrics)")
     status.add_argument("--watch", nargs="?", type=positive, const=1.0, metavar="S",
                         help="refresh in place every S seconds (default 1)")
     status.set_defaults(func=_do_status)
@@ -92,6 +99,8 @@ def _model(args: argparse.Namespace):
 
     model = load_model(args.model)
     print_warnings(model)
+    if not getattr(args, "trust_model", True):  # (check runs none of its commands)
+        check_model_trust(args.model, model)
     return apply_overrides(model, args.set)
 
 
@@ -110,39 +119,60 @@ def _do_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _status_socket(given: str | None) -> Path:
-    """The socket asked: the one given, else the agent's default where an
-    agent answers, else a running demo's (which answers for its agent)."""
-    if given:
-        return Path(given)
-    from ..demo.run import DEMO_SOCKET
-
+def _status_socket(args: argparse.Namespace) -> Path:
+    """--socket, else $CANDIAG_SOCKET or the default, else a running
+    demo's control socket when nothing is at the default."""
+    if args.socket:
+        return Path(args.socket)
     path = default_socket_path()
-    if DEMO_SOCKET.exists() and not answers(path):
-        return DEMO_SOCKET
+    if "CANDIAG_SOCKET" not in os.environ and not path.exists():
+        from ..demo.run import demo_socket_path
+
+        if demo_socket_path().exists():
+            return demo_socket_path()
     return path
 
 
+def _status(path: Path) -> dict:
+    """The agent's report, checked for what the exit status and the text
+    rest on: a malformed one is an error, never a traceback."""
+    report = query(path, {"cmd": "status"})
+    if "error" in report:
+        raise CandiagError(f"the agent answered: {report['error']}")
+    if not isinstance(report.get("healthy"), bool):
+        raise CandiagError(f"the agent on {path} sent a malformed report: 'healthy' is "
+                           f"{report.get('healthy')!r}, not true or false")
+    return report
+
+
+def _render(report: dict, path: Path) -> str:
+    try:
+        return render_report(report)
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as exc:
+        raise CandiagError(f"the agent on {path} sent a malformed report: "
+                           f"{type(exc).__name__} {exc}") from exc
+
+
 def _do_status(args: argparse.Namespace) -> int:
-    path = _status_socket(args.socket)
+    path = _status_socket(args)
     if args.watch is not None:
         try:
             while True:
-                report = query(path, {"cmd": "status"})
-                text = _exposition(report) if args.openmetrics else render_report(report) + "\n"
+                report = _status(path)
+                text = _exposition(report) if args.openmetrics else _render(report, path) + "\n"
                 sys.stdout.write("\x1b[H\x1b[2J" + text)
                 sys.stdout.flush()
                 time.sleep(max(0.1, args.watch))
         except KeyboardInterrupt:
             return 0
-    report = query(path, {"cmd": "status"})
-    if "error" in report:
-        raise CandiagError(f"the agent answered: {report['error']}")
+    report = _status(path)
     if args.openmetrics:
         sys.stdout.write(_exposition(report))
+    elif args.json:
+        _print(report, True)
     else:
-        _print(report, args.json)
-    return 0 if report.get("healthy") else 1
+        print(_render(report, path))
+    return 0 if report["healthy"] else 1
 
 
 def _exposition(report: dict) -> str:

@@ -24,6 +24,9 @@ from .timing import Conditional, Periodic
 
 Handler = Callable[[float, Any], None]
 
+#: CAN ids counted one by one at most (a bus or a log with ever new 29-bit
+#: ids must not grow memory); frames of further ids count in ``other_ids``
+MAX_IDS = 4096
 #: bit-stuffing estimate: half of the worst case (one stuff bit per 4 bits
 #: of the stuffed fields), see FrameStats.bits
 STUFF_FACTOR = 0.5
@@ -78,6 +81,7 @@ class FrameStats:
         self.remote_frames = 0
         self.fd_frames = 0
         self.unwatched = 0
+        self.other_ids = 0  # frames of ids past MAX_IDS
 
     @staticmethod
     def bits_of(dlc: int, extended: bool) -> float:
@@ -90,6 +94,10 @@ class FrameStats:
 
     def load_percent(self, bitrate: int, seconds: float) -> float:
         return 100.0 * self.bits / (bitrate * seconds) if seconds > 0 else 0.0
+
+
+#: FrameStats.bits_of by [extended][dlc] (a lookup on the hot path, not a call)
+_BITS = tuple(tuple(FrameStats.bits_of(dlc, ext) for dlc in range(65)) for ext in (False, True))
 
 
 class FrameRouter:
@@ -181,7 +189,10 @@ class FrameRouter:
             return
         stats.frames += 1
         extended = msg.is_extended_id
-        stats.bits += FrameStats.bits_of(msg.dlc, extended)
+        try:
+            stats.bits += _BITS[extended][msg.dlc]
+        except IndexError:  # a DLC over 64 from a broken log
+            stats.bits += FrameStats.bits_of(msg.dlc, extended)
         for bus in self.bus_observers:
             bus.last_frame = now
             if bus.bus_off_at is not None:
@@ -189,7 +200,10 @@ class FrameRouter:
         key = (msg.arbitration_id, extended)
         entry = stats.per_id.get(msg.arbitration_id)
         if entry is None:
-            stats.per_id[msg.arbitration_id] = [1, now, now]
+            if len(stats.per_id) < MAX_IDS:
+                stats.per_id[msg.arbitration_id] = [1, now, now]
+            else:
+                stats.other_ids += 1
         else:
             gaps = stats.gaps.get(msg.arbitration_id)
             if gaps is not None:
