@@ -99,7 +99,7 @@ class ControlServer:
         if not stat.S_ISSOCK(st.st_mode):
             raise CandiagError(f"{self.path} exists and is not a socket: not removing it "
                                f"(choose another --socket)")
-        if answers(self.path):
+        if _answers(self.path):
             raise CandiagError(f"another agent (or demo) answers on {self.path}")
         self.path.unlink()
 
@@ -201,8 +201,7 @@ def _read_line(conn: socket.socket, limit: int = REQUEST_LIMIT) -> str:
     return data.split(b"\n", 1)[0].decode(errors="replace")
 
 
-def answers(path: str | Path) -> bool:
-    """Whether an agent (or a demo) answers on ``path``."""
+def _answers(path: Path) -> bool:
     try:
         query(path, {"cmd": "ping"}, timeout=0.5)
         return True
