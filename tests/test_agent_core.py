@@ -272,3 +272,22 @@ def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):
     assert h.verbs("not repaired")[-1][1] == {
         "components": ["WorldModel"], "reason": "its repair did not change what was seen"}
     assert len(h.verbs("plan")) == 1
+
+
+def test_status_counts_diagnoses_and_repairs_and_holds_the_abnormal_until_recovered(robot):
+    h = Harness(robot, settle_s=0.5)
+    h.run(0.5)
+    status = h.core.status()
+    assert (status["diagnoses"], status["repairs"], status["abnormal"]) == (0, {}, [])
+    deadlock_motion(h)
+    h.run(1.0)
+    assert h.core.status()["diagnoses"] == 1
+    assert h.core.status()["abnormal"] == ["Motion"]  # during the repair too
+    h.core.repair_done(h.now, ok=False)
+    assert h.core.status()["repairs"] == {"Motion": {"ok": 0, "failed": 1}}
+    assert h.core.status()["abnormal"] == ["Motion"]  # verifying: not recovered yet
+    h.set_all(OK)
+    h.run(0.2)
+    status = h.core.status()
+    assert status["abnormal"] == [] and status["diagnoses"] == 1
+    assert status["repairs"] == {"Motion": {"ok": 0, "failed": 1}}

@@ -46,7 +46,9 @@ class Agent:
                  stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
-                 ready_checks: Mapping[str, Callable[[], bool]] | None = None) -> None:
+                 ready_checks: Mapping[str, Callable[[], bool]] | None = None,
+                 metrics: tuple[str, int] | None = None,
+                 publish_health: dict | None = None) -> None:
         from ..supervisor import Supervisor
 
         self.model = model
@@ -92,18 +94,29 @@ class Agent:
         self.cpu_percent: dict[str, float] = {}
         self._last_cpu: dict[str, tuple[float, float, int]] = {}
         self.control = ControlServer(socket_path, self._handle) if socket_path else None
+        self.metrics = None
+        if metrics is not None:
+            from .metrics import MetricsServer
+
+            self.metrics = MetricsServer(*metrics, self.report)
+        #: publish_health: {"topic", "format", "period_s"} (HealthPublisher)
+        self.health = self._health_publisher(publish_health) if publish_health else None
         self.notify = SdNotify()
         self.started = clock()
         self._stop = threading.Event()
         self._waker = Waker()  # the loop's sleep, ended by stop()
         self._node_repairers: dict[str, Any] = {}
         self._repair_buses: list[Any] = []
+        #: how late the loop woke last time, past the wait it asked for (s)
+        self.loop_lag_s = 0.0
 
     # -- events ----------------------------------------------------------------
     def emit(self, verb: str, fields: dict) -> None:
         record = self.log.append(verb, fields)
         text = " ".join(f"{k}={_short(v)}" for k, v in fields.items())
         logger.info("%s: %s", verb, text)
+        if self.health is not None:
+            self.health.poke()
         if self.on_event is not None:
             try:
                 self.on_event(record)
@@ -111,6 +124,23 @@ class Agent:
                 logger.exception("event listener failed")
 
     # -- set-up ------------------------------------------------------------------
+    def _health_publisher(self, options: dict) -> Any:
+        from ..sources.channel import watched_topics
+        from .healthpub import HealthPublisher
+
+        brokers = [cid for cid, c in self.model.components.items() if c.kind is Kind.BROKER]
+        if not brokers:
+            raise CandiagError("--publish-health needs a broker in the model: it publishes there")
+        broker = self.model.components[brokers[0]]
+        events, calls = watched_topics(self.model, broker.id)
+        topic = options["topic"]
+        if topic in events or any(topic == c or topic.startswith(c + "/") for c in calls):
+            raise CandiagError(f"the health topic {options['topic']!r} is one the model watches")
+        return HealthPublisher(broker.params["host"], broker.params["port"], options["topic"],
+                               self.report, model=self.model.name,
+                               fmt=options.get("format", "report"),
+                               period_s=options.get("period_s", 10.0))
+
     def _process_source(self) -> Any:
         from ..sources.processes import ProcessSource
 
@@ -142,6 +172,14 @@ class Agent:
     def start(self) -> None:
         if self.control is not None:
             self.control.start()
+        if self.metrics is not None:
+            try:
+                self.metrics.start()
+            except CandiagError:
+                if self.control is not None:
+                    self.control.stop()
+                raise
+            self.emit("metrics", {"listen": f"{self.metrics.host}:{self.metrics.port}"})
         if self.launch:
             for cid, comp in self.model.components.items():
                 if comp.kind in (Kind.BROKER, Kind.SERVICE) and comp.restartable and \
@@ -154,6 +192,8 @@ class Agent:
         for source in self.sources.values():
             source.start()
         self._start_taps()
+        if self.health is not None:
+            self.health.start()
         with self.lock:
             self.core.start(self.clock())
         self.notify.ready("watching")
@@ -164,6 +204,8 @@ class Agent:
 
     def close(self) -> None:
         self.notify.stopping()
+        if self.health is not None:
+            self.health.stop()
         for tap in self.taps.values():
             tap.stop()
         for source in self.sources.values():
@@ -186,6 +228,8 @@ class Agent:
                         logger.warning("stop on exit failed: service=%s error=%s", cid, exc)
         if self.control is not None:
             self.control.stop()
+        if self.metrics is not None:
+            self.metrics.stop()
         running = self.safe_state.join(SAFE_STATE_EXIT_WAIT_S)
         if running:
             logger.warning("safe state still running at exit: components=%s", ",".join(running))
@@ -248,6 +292,8 @@ class Agent:
                         wait = 0.001  # due, but a reader has not delivered up to now: soon again
                 looked = now + wait  # (from the tick: a stall after it counts too)
                 self._waker.sleep(wait)
+                if not self._stop.is_set():
+                    self.loop_lag_s = max(0.0, self.clock() - clock - wait)
         finally:
             self.close()
 
@@ -374,6 +420,7 @@ class Agent:
             agent["events"] = self.log.count
             agent["event_log"] = self.log.status()
             agent["safe_state"] = self.safe_state.status()
+            agent["loop_lag_s"] = round(self.loop_lag_s, 6)
             report = build_report(self.model, self.logics, now, routers=self.routers,
                                 samples=self.samples, cpu_percent=self.cpu_percent,
                                 started=self.started, agent=agent,

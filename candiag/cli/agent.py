@@ -16,7 +16,7 @@ from ..model import load_model
 from ..model.trust import check_model_trust
 from ..paths import state_dir
 from ..report import render_report
-from .args import positive
+from .args import listen_address, positive
 from .model import print_warnings
 
 
@@ -42,6 +42,16 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                      help="start the model's process services that are not running")
     run.add_argument("--stop-on-exit", action="store_true",
                      help="stop the services candiag supervises when it exits")
+    add_metrics_option(run)
+    run.add_argument("--publish-health", metavar="TOPIC",
+                     help="publish the health report, retained, on the model's broker (its first) "
+                          "on each change and every --health-period; the last will marks the "
+                          "agent offline (default: off)")
+    run.add_argument("--health-format", choices=("report", "vda5050"), default="report",
+                     help="report: the object of status --json; vda5050: a VDA 5050 'errors' "
+                          "array (default: report)")
+    run.add_argument("--health-period", type=positive, default=10.0, metavar="S",
+                     help="publish at least every S seconds (default 10)")
     _set_option(run)
     run.set_defaults(func=_do_run)
 
@@ -52,7 +62,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     status.add_argument("--socket", default=None,
                         help=f"the agent's control socket (default: {default_socket_path()}, or "
                              f"a running demo's where no agent's is there)")
-    status.add_argument("--json", action="store_true", help="print the report object")
+    shape = status.add_mutually_exclusive_group()
+    shape.add_argument("--json", action="store_true", help="print the report object")
+    shape.add_argument("--openmetrics", action="store_true",
+                       help="print the report as Prometheus metrics (the text format that "
+                            "node_exporter's textfile collector reads; the same as run --metrics)")
     status.add_argument("--watch", nargs="?", type=positive, const=1.0, metavar="S",
                         help="refresh in place every S seconds (default 1)")
     status.set_defaults(func=_do_status)
@@ -67,6 +81,11 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     check.add_argument("--json", action="store_true", help="print the report object")
     _set_option(check)
     check.set_defaults(func=_do_check)
+
+
+def add_metrics_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--metrics", type=listen_address, metavar="HOST:PORT",
+                        help="serve Prometheus metrics over HTTP there (e.g. 127.0.0.1:9464)")
 
 
 def _set_option(parser: argparse.ArgumentParser) -> None:
@@ -92,7 +111,10 @@ def _do_run(args: argparse.Namespace) -> int:
     agent = Agent(model, event_log=args.event_log, socket_path=args.socket or default_socket_path(),
                   log_dir=args.log_dir, dry_run=args.dry_run,
                   settle_s=args.settle_ms / 1e3 if args.settle_ms else None,
-                  launch=args.launch, stop_on_exit=args.stop_on_exit)
+                  launch=args.launch, stop_on_exit=args.stop_on_exit, metrics=args.metrics,
+                  publish_health=None if args.publish_health is None else {
+                      "topic": args.publish_health, "format": args.health_format,
+                      "period_s": args.health_period})
     agent.run()
     return 0
 
@@ -137,17 +159,26 @@ def _do_status(args: argparse.Namespace) -> int:
         try:
             while True:
                 report = _status(path)
-                sys.stdout.write("\x1b[H\x1b[2J" + _render(report, path) + "\n")
+                text = _exposition(report) if args.openmetrics else _render(report, path) + "\n"
+                sys.stdout.write("\x1b[H\x1b[2J" + text)
                 sys.stdout.flush()
                 time.sleep(max(0.1, args.watch))
         except KeyboardInterrupt:
             return 0
     report = _status(path)
-    if args.json:
+    if args.openmetrics:
+        sys.stdout.write(_exposition(report))
+    elif args.json:
         _print(report, True)
     else:
         print(_render(report, path))
     return 0 if report["healthy"] else 1
+
+
+def _exposition(report: dict) -> str:
+    from ..agent.metrics import exposition
+
+    return exposition(report)
 
 
 def _do_check(args: argparse.Namespace) -> int:
