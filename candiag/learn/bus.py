@@ -1,0 +1,173 @@
+"""What a bus says about itself: per CAN id its gaps, data lengths and how
+it follows SYNC; per CANopen node its heartbeats and NMT states; the bus's
+error frames and its longest silence. Frames in (python-can Message-like:
+``timestamp``, ``arbitration_id``, ``is_extended_id``, ``is_error_frame``,
+``is_remote_frame``, ``dlc``, ``data``), statistics out; memory bounded by
+the number of ids (at most :data:`MAX_IDS`), never by the frame count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..model import canopen_ids
+from ..model.types import NMTState
+from .stats import GapStats
+
+#: ids tracked on one bus; frames of further ids are only counted
+MAX_IDS = 4096
+HEARTBEAT_LOW, HEARTBEAT_HIGH = 0x701, 0x77F
+EMCY_LOW, EMCY_HIGH = 0x081, 0x0FF
+
+
+@dataclass
+class IdStats:
+    """One CAN id: its gaps, its DLCs and, once SYNC is on the bus, the
+    SYNC cycles it answered (the first frame of the id after a SYNC)."""
+
+    cob_id: int
+    extended: bool
+    frames: int = 0
+    first: float = 0.0
+    last: float = 0.0
+    gaps: GapStats = field(default_factory=GapStats)
+    dlc: int | None = None
+    dlc_varies: bool = False
+    first_cycle: int | None = None  # the SYNC count at its first answer
+    last_cycle: int = -1
+    answered: int = 0  # SYNC cycles with this id in them
+    doubles: int = 0  # further frames of this id in a cycle already answered
+    latency: GapStats = field(default_factory=GapStats)  # SYNC -> first frame of the cycle
+
+    @property
+    def cycles_spanned(self) -> int:
+        """SYNC cycles from its first answer to its last."""
+        return 0 if self.first_cycle is None else self.last_cycle - self.first_cycle + 1
+
+
+@dataclass
+class NodeStats:
+    """A CANopen node heard on its heartbeat id (0x700 + node_id)."""
+
+    node_id: int
+    heartbeats: int = 0
+    bootups: int = 0
+    states: dict[NMTState, int] = field(default_factory=dict)  # every state heard, counted
+    steady: set[NMTState] = field(default_factory=set)  # states heard since it was first operational
+    operational: bool = False
+    emcy: int = 0  # EMCY frames heard from it
+
+    def add_state(self, code: int) -> None:
+        self.heartbeats += 1
+        try:
+            state = NMTState.from_code(code)
+        except ValueError:
+            return
+        if state is NMTState.BOOTUP:
+            self.bootups += 1
+        self.states[state] = self.states.get(state, 0) + 1
+        if state is NMTState.OPERATIONAL:
+            self.operational = True
+        if self.operational:
+            self.steady.add(state)
+
+
+class BusLearner:
+    """Feed it a bus's frames in time order (:meth:`feed`); read ``ids``,
+    ``nodes``, ``sync`` and the bus-wide counters."""
+
+    def __init__(self) -> None:
+        self.ids: dict[tuple[int, bool], IdStats] = {}
+        self.nodes: dict[int, NodeStats] = {}
+        self.frames = 0
+        self.error_frames = 0
+        self.remote_frames = 0
+        self.untracked = 0  # frames of ids past MAX_IDS
+        self.out_of_order = 0
+        self.first: float | None = None
+        self.last = 0.0
+        self.bus_gaps = GapStats()  # between any two frames: the bus's silences
+        self.sync_count = 0
+        self.last_sync = 0.0
+        self.peak_error_rate = 0  # error frames in the busiest second
+        self._error_second = -1
+        self._errors_this_second = 0
+
+    @property
+    def duration(self) -> float:
+        return 0.0 if self.first is None else self.last - self.first
+
+    @property
+    def sync(self) -> IdStats | None:
+        return self.ids.get((canopen_ids.SYNC, False))
+
+    def feed(self, msg: Any) -> None:
+        ts = float(msg.timestamp)
+        if self.first is None:
+            self.first = self.last = ts
+        elif ts < self.last:  # out of order in the log: time kept monotonic, as replay does
+            self.out_of_order += 1
+            ts = self.last
+        else:
+            self.bus_gaps.add(ts - self.last)
+        self.last = ts
+        self.frames += 1
+        if msg.is_error_frame:
+            self._error(ts)
+            return
+        if msg.is_remote_frame:  # requests (node guarding, RTR): not a producer's own frame
+            self.remote_frames += 1
+            return
+        key = (msg.arbitration_id, bool(msg.is_extended_id))
+        stats = self.ids.get(key)
+        if stats is None:
+            if len(self.ids) >= MAX_IDS:
+                self.untracked += 1
+                return
+            stats = self.ids[key] = IdStats(key[0], key[1], first=ts, last=ts, dlc=msg.dlc)
+        else:
+            stats.gaps.add(ts - stats.last)
+            stats.last = ts
+            if msg.dlc != stats.dlc:
+                stats.dlc_varies = True
+        stats.frames += 1
+        cob = key[0]
+        if key[1]:
+            self._cycle(stats, ts)
+        elif cob == canopen_ids.SYNC:
+            self.sync_count += 1
+            self.last_sync = ts
+        else:
+            self._cycle(stats, ts)
+            if HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH and msg.dlc >= 1:
+                self._node(cob - 0x700).add_state(msg.data[0])
+            elif EMCY_LOW <= cob <= EMCY_HIGH:
+                self._node(cob - 0x080).emcy += 1
+
+    def _cycle(self, stats: IdStats, ts: float) -> None:
+        if not self.sync_count:
+            return
+        if stats.last_cycle == self.sync_count:
+            stats.doubles += 1
+            return
+        stats.answered += 1
+        stats.latency.add(ts - self.last_sync)
+        if stats.first_cycle is None:
+            stats.first_cycle = self.sync_count
+        stats.last_cycle = self.sync_count
+
+    def _node(self, node_id: int) -> NodeStats:
+        node = self.nodes.get(node_id)
+        if node is None:
+            node = self.nodes[node_id] = NodeStats(node_id)
+        return node
+
+    def _error(self, ts: float) -> None:
+        self.error_frames += 1
+        second = math.floor(ts)
+        if second != self._error_second:
+            self._error_second, self._errors_this_second = second, 0
+        self._errors_this_second += 1
+        self.peak_error_rate = max(self.peak_error_rate, self._errors_this_second)

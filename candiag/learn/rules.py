@@ -1,0 +1,86 @@
+"""The rules that turn measured gaps into an observer's bounds
+(docs/learn.md says them in words; the constants are the rules' numbers).
+
+- An id is **periodic** when it has at least :data:`MIN_GAPS` gaps and they
+  are regular: p99 at most :data:`SPREAD` x p50, and the mean gap within
+  :data:`MEAN_SPREAD` of p50 (as many frames as its period makes: a late
+  frame followed at once by the next one is jitter, bursts are not). Any
+  other id with enough gaps is **event-driven** (no periodic bound); one
+  with fewer is **too rare to judge**.
+- Its **max gap** is the larger of :data:`MARGIN` x the p99.9 gap and
+  :data:`OBSERVED_MARGIN` x the longest gap seen, rounded up to a whole ms:
+  the recording it was learned from is accepted by construction.
+- Its **min gap** (babbling) is set only when the traffic is strictly
+  periodic, its shortest gap at least :data:`STRICT` x p50: half the
+  shortest gap, rounded down to a whole ms (none below 1 ms).
+- It **follows SYNC** when it answered every SYNC cycle from its first
+  answer to its last (at least :data:`MIN_GAPS` of them) with exactly one
+  frame; ``within_ms`` is the max-gap rule over the SYNC-to-frame
+  latencies.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import Enum
+
+from .bus import IdStats
+from .stats import GapStats
+
+MIN_GAPS = 20
+SPREAD = 3.0
+MEAN_SPREAD = 0.25
+MARGIN = 3.0
+OBSERVED_MARGIN = 1.5
+STRICT = 0.5
+#: heartbeat consumer time: this many producer periods (docs/model.md's default)
+CONSUMER_FACTOR = 3
+
+
+class Traffic(str, Enum):
+    PERIODIC = "periodic"
+    EVENT = "event-driven"
+    RARE = "too rare to judge"
+
+
+def traffic(gaps: GapStats) -> Traffic:
+    if gaps.count < MIN_GAPS:
+        return Traffic.RARE
+    p50 = gaps.quantile(0.5)
+    if p50 > 0 and gaps.quantile(0.99) <= SPREAD * p50 \
+            and abs(gaps.mean / p50 - 1) <= MEAN_SPREAD:
+        return Traffic.PERIODIC
+    return Traffic.EVENT
+
+
+def max_gap_ms(gaps: GapStats) -> int:
+    """The longest gap an observer allows (see the module's rules)."""
+    bound = max(MARGIN * gaps.quantile(0.999), OBSERVED_MARGIN * gaps.max)
+    return max(1, math.ceil(bound * 1e3 - 1e-9))
+
+
+def min_gap_ms(gaps: GapStats) -> int | None:
+    """The shortest gap allowed, or None where the traffic is not strictly
+    periodic."""
+    if gaps.count < MIN_GAPS or gaps.min < STRICT * gaps.quantile(0.5):
+        return None
+    bound = math.floor(gaps.min * 1e3 / 2)
+    return bound if bound >= 1 else None
+
+
+def follows_sync(stats: IdStats) -> bool:
+    return (stats.answered >= MIN_GAPS and stats.doubles == 0
+            and stats.answered == stats.cycles_spanned)
+
+
+def heartbeat_ms(gaps: GapStats) -> int:
+    """The producer time (0x1017) a node's heartbeats keep: the p50 gap to
+    a whole ms."""
+    return max(1, round(gaps.quantile(0.5) * 1e3))
+
+
+def consumer_ms(gaps: GapStats, producer_ms: int) -> int | None:
+    """A consumer time above the default of 3 x the producer time where the
+    measured gaps need it (the max-gap rule), else None (the default)."""
+    needed = max_gap_ms(gaps)
+    return needed if needed > CONSUMER_FACTOR * producer_ms else None
