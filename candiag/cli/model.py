@@ -1,18 +1,20 @@
-"""``candiag model check|show|import|export``."""
+"""``candiag model check|show|import|export|learn``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 from ..model import Model, load_model
 from ..model.types import CONNECTION_OBSERVERS
+from .args import positive
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("model", help="check, show, import or export a model")
+    parser = subparsers.add_parser("model", help="check, show, import, export or learn a model")
     sub = parser.add_subparsers(dest="model_command", metavar="ACTION")
     sub.required = True
 
@@ -37,6 +39,40 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument("model", help="model file (YAML)")
     exp.add_argument("-o", "--output", help="write the XML here instead of stdout")
     exp.set_defaults(func=_do_export)
+
+    learn = sub.add_parser(
+        "learn", help="a draft model from a live bus, recorded logs, the broker and processes",
+        description="Listen to a live bus (any python-can interface) or read recorded logs, "
+                    "optionally subscribe to the broker and sample processes, and write a draft "
+                    "model that passes model check: nodes, frames, topics and calls with "
+                    "observers whose bounds come from the measured gaps (docs/learn.md). What "
+                    "cannot be learned is marked FILL IN in the YAML and listed on stderr. "
+                    "Exit 0 written, 2 usage or input error.")
+    learn.add_argument("logs", nargs="*", metavar="LOG", help="recorded bus logs (candump .log, "
+                       ".asc, .blf, .trc, .csv, ...)")
+    learn.add_argument("--interface", help="listen live on this python-can interface")
+    learn.add_argument("--channel", help="the live bus's channel")
+    learn.add_argument("--duration", type=positive, metavar="S",
+                       help="seconds to listen (live bus, broker, processes)")
+    learn.add_argument("--broker", type=_host_port, metavar="HOST:PORT",
+                       help="subscribe to this MQTT broker while listening")
+    learn.add_argument("--topics", default="#", metavar="PATTERN",
+                       help="MQTT topic filter to subscribe to (default #: all)")
+    learn.add_argument("--service", action="append", default=[], type=_name_value,
+                       metavar="NAME=PATTERN", help="a service found by its name or command "
+                       "line (repeatable)")
+    learn.add_argument("--unit", action="append", default=[], metavar="UNIT",
+                       help="a service run by this systemd unit (repeatable)")
+    learn.add_argument("--eds", action="append", default=[], type=_node_eds,
+                       metavar="NODE_ID=FILE", help="the EDS of a node: its product name and "
+                       "PDO COB-IDs (repeatable)")
+    learn.add_argument("--dbc", action="append", default=[], metavar="FILE",
+                       help="a DBC file: message and node names (needs cantools; repeatable)")
+    learn.add_argument("--name", default="learned", help="the model's name (default learned)")
+    learn.add_argument("-o", "--output", metavar="OUT.yaml",
+                       help="write the model here (default stdout)")
+    learn.add_argument("--force", action="store_true", help="overwrite OUT.yaml if it exists")
+    learn.set_defaults(func=_do_learn)
 
 
 def _do_check(args: argparse.Namespace) -> int:
@@ -162,3 +198,61 @@ def _write(text: str, output: str | None) -> None:
         Path(output).write_text(text if text.endswith("\n") else text + "\n", encoding="utf-8")
     else:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT (port 1..65535), got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def _name_value(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=PATTERN, got {text!r}")
+    return name, value
+
+
+def _node_eds(text: str) -> tuple[int, str]:
+    node, sep, path = text.partition("=")
+    if not sep or not node.isdigit() or not 1 <= int(node) <= 127 or not path:
+        raise argparse.ArgumentTypeError(f"expected NODE_ID=FILE (node id 1..127), got {text!r}")
+    return int(node), path
+
+
+def _do_learn(args: argparse.Namespace) -> int:
+    from ..learn import LearnRequest, learn
+
+    out = Path(args.output) if args.output else None
+    if out is not None and out.exists() and not args.force:
+        print(f"error: {out} exists (--force overwrites it)", file=sys.stderr)
+        return 2
+    req = LearnRequest(logs=args.logs, interface=args.interface, channel=args.channel,
+                       duration=args.duration, broker=args.broker, topics=args.topics,
+                       services=args.service, units=args.unit, eds=args.eds, dbc=args.dbc,
+                       model_dir=out.resolve().parent if out is not None else None,
+                       name=args.name)
+    problems = req.problems()
+    if problems:
+        for line in problems:
+            print(f"error: {line}", file=sys.stderr)
+        return 2
+    result = learn(req)
+    if out is None:
+        with tempfile.TemporaryDirectory() as tmp:  # checked before it is printed
+            check = Path(tmp) / "learned.yaml"
+            check.write_text(result.text, encoding="utf-8")
+            load_model(str(check))
+        sys.stdout.write(result.text)
+    else:
+        out.write_text(result.text, encoding="utf-8")
+        load_model(str(out))  # the draft passes model check as it is (else: exit 2, problems)
+    for line in result.notes:
+        print(f"learned: {line}", file=sys.stderr)
+    for line in result.todo:
+        print(f"fill in: {line}", file=sys.stderr)
+    where = str(out) if out is not None else "the model"
+    print(f"learned: {where}: {len(result.todo)} places marked FILL IN to complete",
+          file=sys.stderr)
+    return 0

@@ -9,6 +9,7 @@ the number of ids (at most :data:`MAX_IDS`), never by the frame count.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,8 @@ from .stats import GapStats
 MAX_IDS = 4096
 HEARTBEAT_LOW, HEARTBEAT_HIGH = 0x701, 0x77F
 EMCY_LOW, EMCY_HIGH = 0x081, 0x0FF
+#: SYNC times kept to measure how late an answer came
+SYNC_RING = 64
 
 
 @dataclass
@@ -35,17 +38,14 @@ class IdStats:
     gaps: GapStats = field(default_factory=GapStats)
     dlc: int | None = None
     dlc_varies: bool = False
-    first_cycle: int | None = None  # the SYNC count at its first answer
-    last_cycle: int = -1
-    answered: int = 0  # SYNC cycles with this id in them
-    doubles: int = 0  # further frames of this id in a cycle already answered
-    latency: GapStats = field(default_factory=GapStats)  # SYNC -> first frame of the cycle
-
-    @property
-    def cycles_spanned(self) -> int:
-        """SYNC cycles from its first answer to its last."""
-        return 0 if self.first_cycle is None else self.last_cycle - self.first_cycle + 1
-
+    segment: int = 0  # the recording its last frame came from
+    sync_seen: int = 0  # the SYNC count at its last frame (or at its recording's start)
+    cycle_segment: int = -1  # the recording of that
+    single: int = 0  # frames that answered exactly one SYNC (the first after it)
+    multi: int = 0  # frames that answered several (SYNCs went unanswered before it)
+    extra: int = 0  # frames with no SYNC since its last
+    lost: int = 0  # frames whose earliest unanswered SYNC is past the ring
+    latency: GapStats = field(default_factory=GapStats)  # earliest unanswered SYNC -> frame
 
 @dataclass
 class NodeStats:
@@ -90,29 +90,49 @@ class BusLearner:
         self.last = 0.0
         self.bus_gaps = GapStats()  # between any two frames: the bus's silences
         self.sync_count = 0
-        self.last_sync = 0.0
+        self.last_sync: float | None = None  # in this recording
+        self.sync_times: deque[float] = deque(maxlen=SYNC_RING)
+        self._recording_syncs = 0  # the SYNC count at the recording's start
+        self.segment = 0
+        self._bus_last: float | None = None
         self.peak_error_rate = 0  # error frames in the busiest second
+        self._duration = 0.0
+        self._start = 0.0
         self._error_second = -1
         self._errors_this_second = 0
-
-    @property
-    def duration(self) -> float:
-        return 0.0 if self.first is None else self.last - self.first
 
     @property
     def sync(self) -> IdStats | None:
         return self.ids.get((canopen_ids.SYNC, False))
 
+    def new_recording(self) -> None:
+        """The frames that follow are of another recording: no gap, no
+        SYNC cycle spans the two."""
+        self.segment += 1
+        self.last_sync = None
+        self._recording_syncs = self.sync_count
+        self._bus_last = None
+
+    @property
+    def duration(self) -> float:
+        """The time covered by the recordings (each from its first frame to its last)."""
+        return self._duration + (0.0 if self._bus_last is None else self._bus_last - self._start)
+
     def feed(self, msg: Any) -> None:
         ts = float(msg.timestamp)
-        if self.first is None:
-            self.first = self.last = ts
-        elif ts < self.last:  # out of order in the log: time kept monotonic, as replay does
+        last = self._bus_last
+        if last is None:
+            if self.first is not None:
+                self._duration += self.last - self._start
+            self._start = ts
+            if self.first is None:
+                self.first = ts
+        elif ts < last:  # out of order in the log: time kept monotonic, as replay does
             self.out_of_order += 1
-            ts = self.last
+            ts = last
         else:
-            self.bus_gaps.add(ts - self.last)
-        self.last = ts
+            self.bus_gaps.add(ts - last)
+        self._bus_last = self.last = ts
         self.frames += 1
         if msg.is_error_frame:
             self._error(ts)
@@ -126,9 +146,13 @@ class BusLearner:
             if len(self.ids) >= MAX_IDS:
                 self.untracked += 1
                 return
-            stats = self.ids[key] = IdStats(key[0], key[1], first=ts, last=ts, dlc=msg.dlc)
+            stats = self.ids[key] = IdStats(key[0], key[1], first=ts, last=ts, dlc=msg.dlc,
+                                            segment=self.segment)
         else:
-            stats.gaps.add(ts - stats.last)
+            if stats.segment == self.segment:
+                stats.gaps.add(ts - stats.last)
+            else:
+                stats.segment = self.segment
             stats.last = ts
             if msg.dlc != stats.dlc:
                 stats.dlc_varies = True
@@ -139,24 +163,38 @@ class BusLearner:
         elif cob == canopen_ids.SYNC:
             self.sync_count += 1
             self.last_sync = ts
+            self.sync_times.append(ts)
         else:
             self._cycle(stats, ts)
-            if HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH and msg.dlc >= 1:
-                self._node(cob - 0x700).add_state(msg.data[0])
+            if HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH:
+                node = self._node(cob - 0x700)
+                if msg.dlc >= 1:
+                    node.add_state(msg.data[0])
             elif EMCY_LOW <= cob <= EMCY_HIGH:
                 self._node(cob - 0x080).emcy += 1
 
     def _cycle(self, stats: IdStats, ts: float) -> None:
-        if not self.sync_count:
+        """What the conditional observer (pair none) would see: this frame
+        answers every SYNC since the id's last frame; its latency is from
+        the earliest of them."""
+        if self.last_sync is None:
             return
-        if stats.last_cycle == self.sync_count:
-            stats.doubles += 1
+        if stats.cycle_segment != self.segment:
+            stats.cycle_segment, stats.sync_seen = self.segment, self._recording_syncs
+        pending = self.sync_count - stats.sync_seen
+        stats.sync_seen = self.sync_count
+        if pending == 0:
+            stats.extra += 1
             return
-        stats.answered += 1
-        stats.latency.add(ts - self.last_sync)
-        if stats.first_cycle is None:
-            stats.first_cycle = self.sync_count
-        stats.last_cycle = self.sync_count
+        if pending == 1:
+            stats.single += 1
+        else:
+            stats.multi += 1
+        back = pending - 1  # the earliest unanswered SYNC, counted back from the last
+        if back >= len(self.sync_times):
+            stats.lost += 1
+            return
+        stats.latency.add(ts - self.sync_times[-1 - back])
 
     def _node(self, node_id: int) -> NodeStats:
         node = self.nodes.get(node_id)

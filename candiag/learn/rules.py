@@ -13,10 +13,11 @@
 - Its **min gap** (babbling) is set only when the traffic is strictly
   periodic, its shortest gap at least :data:`STRICT` x p50: half the
   shortest gap, rounded down to a whole ms (none below 1 ms).
-- It **follows SYNC** when it answered every SYNC cycle from its first
-  answer to its last (at least :data:`MIN_GAPS` of them) with exactly one
-  frame; ``within_ms`` is the max-gap rule over the SYNC-to-frame
-  latencies.
+- It **follows SYNC** when at least :data:`MIN_GAPS` of its frames came
+  after a SYNC and at least :data:`RELIABLE` of them answered exactly one
+  SYNC (the first frame after it, no SYNC skipped); ``within_ms`` is the
+  max-gap rule over the latencies from each frame's earliest unanswered
+  SYNC, as the conditional observer measures them.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ MEAN_SPREAD = 0.25
 MARGIN = 3.0
 OBSERVED_MARGIN = 1.5
 STRICT = 0.5
+RELIABLE = 0.99
 #: heartbeat consumer time: this many producer periods (docs/model.md's default)
 CONSUMER_FACTOR = 3
 
@@ -64,13 +66,14 @@ def min_gap_ms(gaps: GapStats) -> int | None:
     periodic."""
     if gaps.count < MIN_GAPS or gaps.min < STRICT * gaps.quantile(0.5):
         return None
-    bound = math.floor(gaps.min * 1e3 / 2)
+    bound = math.floor(gaps.min * 1e3 / 2 + 1e-6)
     return bound if bound >= 1 else None
 
 
 def follows_sync(stats: IdStats) -> bool:
-    return (stats.answered >= MIN_GAPS and stats.doubles == 0
-            and stats.answered == stats.cycles_spanned)
+    judged = stats.single + stats.multi + stats.extra
+    return (stats.single + stats.multi >= MIN_GAPS and not stats.lost
+            and stats.single >= RELIABLE * judged)
 
 
 def heartbeat_ms(gaps: GapStats) -> int:
