@@ -44,6 +44,7 @@ class IdStats:
     single: int = 0  # frames that answered exactly one SYNC (the first after it)
     multi: int = 0  # frames that answered several (SYNCs went unanswered before it)
     extra: int = 0  # frames with no SYNC since its last
+    syncs_answered: int = 0  # SYNCs answered by its frames
     lost: int = 0  # frames whose earliest unanswered SYNC is past the ring
     latency: GapStats = field(default_factory=GapStats)  # earliest unanswered SYNC -> frame
 
@@ -186,6 +187,7 @@ class BusLearner:
         if pending == 0:
             stats.extra += 1
             return
+        stats.syncs_answered += pending
         if pending == 1:
             stats.single += 1
         else:

@@ -169,7 +169,7 @@ class _Bus:
             self.frames.append(frame)
         for frame in self.frames:
             if frame.conn != "SYNC" and frame.producer in self.node_names.values() \
-                    and rules.follows_sync(frame.stats) and frame.producer not in sync_to:
+                    and rules.follows_sync(frame.stats, learner.sync) and frame.producer not in sync_to:
                 sync_to.append(frame.producer)
         for frame in self.frames:
             if frame.conn == "SYNC":
@@ -347,7 +347,7 @@ def _connections(w: _Writer, b: _Bus | None, broker: LearnedBroker | None) -> No
             if f.conn == "SYNC" or f.producer == MASTER:
                 items["inputs"] = []
             elif f.producer in b.node_names.values():
-                items["inputs"] = ["SYNC"] if rules.follows_sync(f.stats) and _has_sync(b) else []
+                items["inputs"] = ["SYNC"] if rules.follows_sync(f.stats, b.learner.sync) else []
             w.entry(f.conn, items)
     if broker is not None:
         for topic in broker.events:
@@ -405,7 +405,7 @@ def _frame_observers(w: _Writer, b: _Bus, notes: list[str]) -> None:
                 params["dlc"] = f.stats.dlc
             w.comment(f"gaps: {gaps.summary_ms()}; {rule}")
             w.entry(oid if f.conn != "SYNC" else "sync", params)
-        if sync and f.conn != "SYNC" and rules.follows_sync(f.stats):
+        if sync and f.conn != "SYNC" and rules.follows_sync(f.stats, b.learner.sync):
             lat = f.stats.latency
             st = f.stats
             w.comment(f"after SYNC: {st.single} frames answered one SYNC, {st.multi} several, "

@@ -2,7 +2,7 @@
 (docs/learn.md says them in words; the constants are the rules' numbers).
 
 - An id is **periodic** when it has at least :data:`MIN_GAPS` gaps and they
-  are regular: p99 at most :data:`SPREAD` x p50, and the mean gap within
+  are regular: p95 at most :data:`SPREAD` x p50, and the mean gap within
   :data:`MEAN_SPREAD` of p50 (as many frames as its period makes: a late
   frame followed at once by the next one is jitter, bursts are not). Any
   other id with enough gaps is **event-driven** (no periodic bound); one
@@ -14,8 +14,12 @@
   periodic, its shortest gap at least :data:`STRICT` x p50: half the
   shortest gap, rounded down to a whole ms (none below 1 ms).
 - It **follows SYNC** when at least :data:`MIN_GAPS` of its frames came
-  after a SYNC and at least :data:`RELIABLE` of them answered exactly one
-  SYNC (the first frame after it, no SYNC skipped); ``within_ms`` is the
+  after a SYNC, it sent one frame per SYNC (its frames since the first
+  SYNC within :data:`RELIABLE` of the SYNCs they answered: a loaded
+  device that answers two SYNCs late with two frames still counts), and
+  its median latency
+  is at most :data:`PROMPT` of the SYNC period (a frame of its own period
+  that only shares SYNC's rate comes anywhere in the cycle); ``within_ms`` is the
   max-gap rule over the latencies from each frame's earliest unanswered
   SYNC, as the conditional observer measures them.
 """
@@ -34,7 +38,8 @@ MEAN_SPREAD = 0.25
 MARGIN = 3.0
 OBSERVED_MARGIN = 1.5
 STRICT = 0.5
-RELIABLE = 0.99
+RELIABLE = 0.1
+PROMPT = 0.25
 #: heartbeat consumer time: this many producer periods (docs/model.md's default)
 CONSUMER_FACTOR = 3
 
@@ -49,7 +54,7 @@ def traffic(gaps: GapStats) -> Traffic:
     if gaps.count < MIN_GAPS:
         return Traffic.RARE
     p50 = gaps.quantile(0.5)
-    if p50 > 0 and gaps.quantile(0.99) <= SPREAD * p50 \
+    if p50 > 0 and gaps.quantile(0.95) <= SPREAD * p50 \
             and abs(gaps.mean / p50 - 1) <= MEAN_SPREAD:
         return Traffic.PERIODIC
     return Traffic.EVENT
@@ -70,16 +75,24 @@ def min_gap_ms(gaps: GapStats) -> int | None:
     return bound if bound >= 1 else None
 
 
-def follows_sync(stats: IdStats) -> bool:
+def follows_sync(stats: IdStats, sync: IdStats | None) -> bool:
+    if sync is None or sync.gaps.count < MIN_GAPS:
+        return False
     judged = stats.single + stats.multi + stats.extra
     return (stats.single + stats.multi >= MIN_GAPS and not stats.lost
-            and stats.single >= RELIABLE * judged)
+            and abs(judged / stats.syncs_answered - 1) <= RELIABLE
+            and stats.latency.quantile(0.5) <= PROMPT * sync.gaps.quantile(0.5))
 
 
 def heartbeat_ms(gaps: GapStats) -> int:
     """The producer time (0x1017) a node's heartbeats keep: the p50 gap to
-    a whole ms."""
-    return max(1, round(gaps.quantile(0.5) * 1e3))
+    a whole ms, or to the nearest 10 ms from 50 ms on where that is within
+    3 % (a device's timer runs a little late, its setting is round)."""
+    p50 = gaps.quantile(0.5) * 1e3
+    tens = round(p50 / 10) * 10
+    if p50 >= 50 and abs(p50 - tens) <= 0.03 * tens:
+        return tens
+    return max(1, round(p50))
 
 
 def consumer_ms(gaps: GapStats, producer_ms: int) -> int | None:
