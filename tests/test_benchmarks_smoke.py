@@ -14,3 +14,11 @@ def test_frames_benchmark_runs():
                            "--live-s", "0.3", "--json"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert '"replay"' in proc.stdout and '"live"' in proc.stdout
+
+
+def test_learn_benchmark_runs():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learn.py"), "--minutes", "0.5"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "learned in" in proc.stdout and "peak RSS" in proc.stdout
+    assert "node2_tpdo1_after_sync" in proc.stdout  # the bounds table, beside robot.yaml's

@@ -17,6 +17,9 @@ RATIO = 1.01
 _LOG_RATIO = math.log(RATIO)
 #: gaps below this (1 us) share bucket 0
 FLOOR_S = 1e-6
+_SCALE = 1 / _LOG_RATIO
+_OFFSET = 1 - math.log(FLOOR_S) * _SCALE  # bucket i > 0 holds FLOOR * RATIO**(i-1) .. FLOOR * RATIO**i
+_log = math.log
 
 
 class GapStats:
@@ -38,7 +41,7 @@ class GapStats:
             self.min = gap
         if gap > self.max:
             self.max = gap
-        index = 0 if gap <= FLOOR_S else int(math.log(gap / FLOOR_S) / _LOG_RATIO) + 1
+        index = int(_log(gap) * _SCALE + _OFFSET) if gap > FLOOR_S else 0
         buckets = self._buckets
         buckets[index] = buckets.get(index, 0) + 1
 
