@@ -252,6 +252,11 @@ def test_an_existing_model_is_not_overwritten_and_a_broken_log_is_an_error(tmp_p
     assert not fresh.exists()
     assert main(["model", "learn", str(tmp_path / "missing.log")]) == 2
     assert "missing.log" in capsys.readouterr().err
+    empty = tmp_path / "empty.log"
+    empty.write_text("")
+    assert main(["model", "learn", str(empty), "-o", str(fresh)]) == 0
+    assert "learned: no frame on bus can0: nothing learned from it" in capsys.readouterr().err
+    assert "observers: {}" in fresh.read_text() and main(["model", "check", str(fresh)]) == 0
 
 
 def test_stdout_gets_the_model_and_stderr_what_to_fill_in(capsys):

@@ -27,19 +27,11 @@ from candiag.model import load_model
 from candiag.replay import BUS_LEVEL
 
 from .conftest import MODELS
+from .test_frame_source import wait_until
 from .test_replay import write_log
 
 LEARN_S = 10.0
 DRIVE_EDS, SONAR_EDS = MODELS / "eds" / "drive.eds", MODELS / "eds" / "sonar.eds"
-
-
-def _wait(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +49,7 @@ def learned(tmp_path_factory):
     sync = None
     try:
         master.send(can.Message(arbitration_id=0x000, data=b"\x01\x00", is_extended_id=False))
-        assert _wait(lambda: all(n.state.value == "operational" for n in net))
+        assert wait_until(lambda: all(n.state.value == "operational" for n in net))
         sync = master.send_periodic(can.Message(arbitration_id=0x080, dlc=0, is_extended_id=False),
                                     0.02)
         time.sleep(0.3)  # the first SYNCs and heartbeats since the start

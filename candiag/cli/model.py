@@ -253,6 +253,7 @@ def _do_learn(args: argparse.Namespace) -> int:
     for line in result.todo:
         print(f"fill in: {line}", file=sys.stderr)
     where = str(out) if out is not None else "the model"
-    print(f"learned: {where}: {len(result.todo)} places marked FILL IN to complete",
+    count = len(result.todo)
+    print(f"learned: {where}: {count} place{'s' if count != 1 else ''} marked FILL IN to complete",
           file=sys.stderr)
     return 0

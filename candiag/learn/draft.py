@@ -251,6 +251,10 @@ def draft(learner: BusLearner | None, *, bus: str = "can0", interface: str | Non
         _nodes(w, b, names)
     _connections(w, b, broker)
     _observers(w, b, services or [], broker, notes)
+    if w.lines[-1] == "observers:":
+        w.lines[-1] = "observers: {}"
+    if learner is not None and not learner.frames:
+        notes.append(f"no frame on bus {bus}: nothing learned from it")
     if learner is not None:
         if learner.untracked:
             notes.append(f"{learner.untracked} frames of ids past the first {len(learner.ids)} "
