@@ -17,7 +17,7 @@ import pytest
 
 from candiag.cli import main
 from candiag.errors import AdapterError
-from candiag.learn import BusLearner, draft
+from candiag.learn import BusLearner, Names, draft
 from candiag.learn import rules
 from candiag.learn.broker import BrokerLearner
 from candiag.learn.sources import ProcessSampler, dbc_names, listen
@@ -266,14 +266,12 @@ def test_stdout_gets_the_model_and_stderr_what_to_fill_in(capsys):
     assert "learned: the model: 4 places marked FILL IN to complete" in captured.err
 
 
-def test_dbc_without_cantools_is_a_clear_error(tmp_path):
-    try:
-        import cantools  # noqa: F401
-    except ImportError:
-        with pytest.raises(AdapterError, match=r"--dbc needs cantools \(pip install cantools\)"):
-            dbc_names([str(tmp_path / "x.dbc")], draft.__globals__["Names"]())
-    else:  # pragma: no cover - where cantools is installed
-        pytest.skip("cantools is installed")
+def test_dbc_without_cantools_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "cantools", None)  # import cantools fails, as where it is missing
+    with pytest.raises(AdapterError, match=r"--dbc needs cantools \(pip install cantools\)"):
+        dbc_names([str(DATA / "abs.dbc")], Names())
+    assert main(["model", "learn", str(ISSUE_1256), "--dbc", str(DATA / "abs.dbc")]) == 2
+    assert "error: --dbc needs cantools" in capsys.readouterr().err
 
 
 def test_a_live_bus_is_listened_to_for_its_duration():
@@ -373,3 +371,35 @@ def test_a_real_broker_gives_events_and_calls(mosquitto, tmp_path, capsys):
     calls = model.observers["learn_call_x_calls"].params
     assert 50 < calls["max_gap_ms"] < 3000 and calls["answer_within_ms"] >= 1
     assert "fill in: services.client" in capsys.readouterr().err
+
+
+def test_dbc_names_name_the_frames_and_their_senders(tmp_path, capsys):
+    pytest.importorskip("cantools")
+    frames = []
+    for i in range(300):
+        t = 1000.0 + i * 0.01
+        frames.append(frame(t, 0x343, bytes(8)))  # BREMSE_33 from ABS
+        if i % 2 == 0:
+            frames.append(frame(t + 0.001, 0x080, bytes(8)))  # MM5_10_TX2 from DRS_MM5_10, not SYNC
+        frames.append(frame(t + 0.002, 0x123, bytes(2)))  # in no DBC
+    log = tmp_path / "abs.log"
+    write_log(log, frames)
+    out = tmp_path / "abs.yaml"
+    assert main(["model", "learn", str(log), "--dbc", str(DATA / "abs.dbc"), "-o", str(out)]) == 0
+    model = load_model(out)
+    assert model.connections["BREMSE_33"].producer == "ABS"
+    assert model.connections["MM5_10_TX2"].producer == "DRS_MM5_10"
+    assert model.connections["frame_0x123"].producer == "unknown"
+    assert {c for c, comp in model.components.items() if comp.kind.value == "can_node"} == \
+        {"ABS", "DRS_MM5_10", "unknown"}
+    assert "master" not in model.components  # 0x080 is the DBC's message here, not SYNC
+    assert main(["replay", str(out), str(log)]) == 0
+
+
+def test_a_systemd_unit_that_is_not_running_is_still_written(tmp_path, capsys):
+    out = tmp_path / "unit.yaml"
+    assert main(["model", "learn", "--unit", "candiag-learn-none.service", "--duration", "0.3",
+                 "-o", str(out)]) == 0
+    svc = load_model(out).components["candiag-learn-none"]
+    assert svc.params["backend"] == "systemd" and svc.params["unit"] == "candiag-learn-none.service"
+    assert "fill in: services.candiag-learn-none: not running while learning" in capsys.readouterr().err
