@@ -138,6 +138,31 @@ def test_a_frame_of_its_own_period_does_not_follow_sync(tmp_path):
     assert model.connections["frame_0x281"].producer == "unknown"  # node 1 is not on the bus
 
 
+def test_a_status_that_answers_each_command_follows_it(tmp_path, capsys):
+    rng = random.Random(11)
+    frames, t = [], 1000.0
+    for i in range(400):
+        frames.append(frame(1000.0 + i * 0.01, 0x100, bytes(8)))  # traffic between them
+    while t < 1003.9:
+        t += rng.uniform(0.02, 0.06)  # a command now and then
+        frames.append(frame(t, 0x300, bytes(2)))
+        frames.append(frame(t + rng.uniform(0.001, 0.003), 0x310, bytes(4)))  # its status
+    frames.sort(key=lambda m: m.timestamp)
+    path, model = learned_model(tmp_path, frames)
+    obs = model.observers["frame_0x310_after_frame_0x300"]
+    assert obs.params["after"] == "frame_0x300" and 3 <= obs.params["within_ms"] <= 10
+    assert not any(o.endswith("_after_frame_0x310") or o.startswith("frame_0x100_after")
+                   for o in model.observers)
+    log = tmp_path / "bus.log"
+    write_log(log, frames)
+    assert main(["replay", str(path), str(log)]) == 0
+    unanswered = [m for m in frames if not (m.arbitration_id == 0x310 and m.timestamp > 1002.0)]
+    write_log(log, unanswered)
+    capsys.readouterr()
+    assert main(["replay", str(path), str(log)]) == 1
+    assert "frame_0x310_after_frame_0x300: no frame within" in capsys.readouterr().out
+
+
 def test_event_driven_ids_get_no_periodic_bound(tmp_path, capsys):
     rng = random.Random(5)
     frames, t = [], 1000.0

@@ -1,9 +1,10 @@
 """What a bus says about itself: per CAN id its gaps, data lengths and how
-it follows SYNC; per CANopen node its heartbeats and NMT states; the bus's
-error frames and its longest silence. Frames in (python-can Message-like:
-``timestamp``, ``arbitration_id``, ``is_extended_id``, ``is_error_frame``,
-``is_remote_frame``, ``dlc``, ``data``), statistics out; memory bounded by
-the number of ids (at most :data:`MAX_IDS`), never by the frame count.
+it follows SYNC or another frame; per CANopen node its heartbeats and NMT
+states; the bus's error frames and its longest silence. Frames in
+(python-can Message-like: ``timestamp``, ``arbitration_id``,
+``is_extended_id``, ``is_error_frame``, ``is_remote_frame``, ``dlc``,
+``data``), statistics out; memory bounded by the number of ids (at most
+:data:`MAX_IDS`), never by the frame count.
 """
 
 from __future__ import annotations
@@ -21,14 +22,40 @@ from .stats import GapStats
 MAX_IDS = 4096
 HEARTBEAT_LOW, HEARTBEAT_HIGH = 0x701, 0x77F
 EMCY_LOW, EMCY_HIGH = 0x081, 0x0FF
-#: SYNC times kept to measure how late an answer came
-SYNC_RING = 64
+SYNC_KEY = (canopen_ids.SYNC, False)
+#: the times of an id's last frames, kept to measure how late an answer came
+RING = 64
+#: a frame that answers none of its trigger's frames this often in a row
+#: (from its first) is no answer: another trigger is tried
+TRY_FRAMES = 20
+
+Key = tuple[int, bool]  # (CAN id, extended)
+
+
+@dataclass
+class Follow:
+    """How an id answers the frames of one trigger id, as a conditional
+    frame observer (``pair: none``) sees it: each of its frames answers
+    every trigger frame since its last; the latency is from the earliest."""
+
+    seen: int  # the trigger's frame count at this id's last frame
+    segment: int  # the recording of that (-1: count from the recording's start)
+    single: int = 0  # frames that answered exactly one trigger frame
+    multi: int = 0  # frames that answered several (some went unanswered before it)
+    extra: int = 0  # frames with no trigger frame since the last
+    answered: int = 0  # trigger frames answered
+    lost: int = 0  # frames whose earliest unanswered trigger is past the ring
+    latency: GapStats = field(default_factory=GapStats)
+
+    @property
+    def judged(self) -> int:
+        return self.single + self.multi + self.extra
 
 
 @dataclass
 class IdStats:
-    """One CAN id: its gaps, its DLCs and, once SYNC is on the bus, the
-    SYNC cycles it answered (the first frame of the id after a SYNC)."""
+    """One CAN id: its gaps, its DLCs and how it follows SYNC and the one
+    other id tried as its trigger."""
 
     cob_id: int
     extended: bool
@@ -39,14 +66,10 @@ class IdStats:
     dlc: int | None = None
     dlc_varies: bool = False
     segment: int = 0  # the recording its last frame came from
-    sync_seen: int = 0  # the SYNC count at its last frame (or at its recording's start)
-    cycle_segment: int = -1  # the recording of that
-    single: int = 0  # frames that answered exactly one SYNC (the first after it)
-    multi: int = 0  # frames that answered several (SYNCs went unanswered before it)
-    extra: int = 0  # frames with no SYNC since its last
-    syncs_answered: int = 0  # SYNCs answered by its frames
-    lost: int = 0  # frames whose earliest unanswered SYNC is past the ring
-    latency: GapStats = field(default_factory=GapStats)  # earliest unanswered SYNC -> frame
+    segment_start: int = 0  # its frame count when that recording began
+    recent: deque[float] = field(default_factory=lambda: deque(maxlen=RING))
+    follows: dict[Key, Follow] = field(default_factory=dict)  # SYNC and one other trigger
+
 
 @dataclass
 class NodeStats:
@@ -80,7 +103,7 @@ class BusLearner:
     ``nodes``, ``sync`` and the bus-wide counters."""
 
     def __init__(self) -> None:
-        self.ids: dict[tuple[int, bool], IdStats] = {}
+        self.ids: dict[Key, IdStats] = {}
         self.nodes: dict[int, NodeStats] = {}
         self.frames = 0
         self.error_frames = 0
@@ -90,13 +113,10 @@ class BusLearner:
         self.first: float | None = None
         self.last = 0.0
         self.bus_gaps = GapStats()  # between any two frames: the bus's silences
-        self.sync_count = 0
-        self.last_sync: float | None = None  # in this recording
-        self.sync_times: deque[float] = deque(maxlen=SYNC_RING)
-        self._recording_syncs = 0  # the SYNC count at the recording's start
         self.segment = 0
-        self._bus_last: float | None = None
         self.peak_error_rate = 0  # error frames in the busiest second
+        self._bus_last: float | None = None
+        self._previous: IdStats | None = None  # the last data frame's id, in this recording
         self._duration = 0.0
         self._start = 0.0
         self._error_second = -1
@@ -104,15 +124,14 @@ class BusLearner:
 
     @property
     def sync(self) -> IdStats | None:
-        return self.ids.get((canopen_ids.SYNC, False))
+        return self.ids.get(SYNC_KEY)
 
     def new_recording(self) -> None:
-        """The frames that follow are of another recording: no gap, no
-        SYNC cycle spans the two."""
+        """The frames that follow are of another recording: no gap, and no
+        answer to a frame, spans the two."""
         self.segment += 1
-        self.last_sync = None
-        self._recording_syncs = self.sync_count
         self._bus_last = None
+        self._previous = None
 
     @property
     def duration(self) -> float:
@@ -153,50 +172,59 @@ class BusLearner:
             if stats.segment == self.segment:
                 stats.gaps.add(ts - stats.last)
             else:
-                stats.segment = self.segment
+                stats.segment, stats.segment_start = self.segment, stats.frames
             stats.last = ts
             if msg.dlc != stats.dlc:
                 stats.dlc_varies = True
+        if key != SYNC_KEY:
+            self._answers(key, stats, ts)
         stats.frames += 1
+        stats.recent.append(ts)
+        self._previous = stats
         cob = key[0]
-        if key[1]:
-            self._cycle(stats, ts)
-        elif cob == canopen_ids.SYNC:
-            self.sync_count += 1
-            self.last_sync = ts
-            self.sync_times.append(ts)
-        else:
-            self._cycle(stats, ts)
-            if HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH:
-                node = self._node(cob - 0x700)
-                if msg.dlc >= 1:
-                    node.add_state(msg.data[0])
-            elif EMCY_LOW <= cob <= EMCY_HIGH:
-                self._node(cob - 0x080).emcy += 1
+        if not key[1] and HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH:
+            node = self._node(cob - 0x700)
+            if msg.dlc >= 1:
+                node.add_state(msg.data[0])
+        elif not key[1] and EMCY_LOW <= cob <= EMCY_HIGH:
+            self._node(cob - 0x080).emcy += 1
 
-    def _cycle(self, stats: IdStats, ts: float) -> None:
-        """What the conditional observer (pair none) would see: this frame
-        answers every SYNC since the id's last frame; its latency is from
-        the earliest of them."""
-        if self.last_sync is None:
+    def _answers(self, key: Key, stats: IdStats, ts: float) -> None:
+        """This frame as the answer to SYNC and to the one other trigger
+        tried for its id (the frame before it, when it had none: a trigger
+        that it failed to answer in its first :data:`TRY_FRAMES` frames is
+        dropped for the next)."""
+        follows = stats.follows
+        if SYNC_KEY not in follows and SYNC_KEY in self.ids:
+            follows[SYNC_KEY] = Follow(0, -1)
+        previous = self._previous
+        if len(follows) < (2 if SYNC_KEY in follows else 1) and previous is not None \
+                and previous is not stats and (previous.cob_id, previous.extended) != SYNC_KEY:
+            follows[(previous.cob_id, previous.extended)] = Follow(previous.frames - 1, self.segment)
+        for trigger_key, follow in list(follows.items()):
+            self._answer(follow, self.ids[trigger_key], ts)
+            if trigger_key != SYNC_KEY and follow.judged == TRY_FRAMES \
+                    and follow.extra + follow.answered - follow.single - follow.multi > TRY_FRAMES // 10:
+                del follows[trigger_key]  # frames without a trigger, or triggers without a frame
+
+    def _answer(self, f: Follow, trigger: IdStats, ts: float) -> None:
+        if f.segment != self.segment:
+            f.segment = self.segment
+            f.seen = trigger.segment_start if trigger.segment == self.segment else trigger.frames
+        pending = trigger.frames - f.seen
+        f.seen = trigger.frames
+        if pending <= 0:
+            f.extra += 1
             return
-        if stats.cycle_segment != self.segment:
-            stats.cycle_segment, stats.sync_seen = self.segment, self._recording_syncs
-        pending = self.sync_count - stats.sync_seen
-        stats.sync_seen = self.sync_count
-        if pending == 0:
-            stats.extra += 1
-            return
-        stats.syncs_answered += pending
+        f.answered += pending
         if pending == 1:
-            stats.single += 1
+            f.single += 1
         else:
-            stats.multi += 1
-        back = pending - 1  # the earliest unanswered SYNC, counted back from the last
-        if back >= len(self.sync_times):
-            stats.lost += 1
+            f.multi += 1
+        if pending > len(trigger.recent):
+            f.lost += 1
             return
-        stats.latency.add(ts - self.sync_times[-1 - back])
+        f.latency.add(ts - trigger.recent[-pending])
 
     def _node(self, node_id: int) -> NodeStats:
         node = self.nodes.get(node_id)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from ..model import canopen_ids
 from ..model.types import NMTState
 from . import rules
-from .bus import BusLearner, IdStats
+from .bus import SYNC_KEY, BusLearner, Follow, IdStats
 from .stats import GapStats
 
 FILL_IN = "FILL IN:"
@@ -133,6 +133,8 @@ class _Frame:
     cob: str  # as the model writes it: 0x080, tpdo1, node2.rpdo1
     to: list[str]
     bus: str | None = None  # written where the producer is no node of the bus
+    after: str | None = None  # the connection it follows (SYNC or another frame)
+    follow: Follow | None = None
 
 
 def _hex(cob: int, extended: bool) -> str:
@@ -167,13 +169,29 @@ class _Bus:
                 frame.conn = f"{frame.conn}_{_hex(cob, ext)}"
             conn_ids.add(frame.conn)
             self.frames.append(frame)
+        conn_of = {(f.stats.cob_id, f.stats.extended): f.conn for f in self.frames}
+        conn_of.update({(0x700 + n, False): f"{node}.heartbeat" for n, node in self.node_names.items()})
         for frame in self.frames:
-            if frame.conn != "SYNC" and frame.producer in self.node_names.values() \
-                    and rules.follows_sync(frame.stats, learner.sync) and frame.producer not in sync_to:
+            frame.after, frame.follow = self._trigger(frame, conn_of)
+            if frame.after == "SYNC" and frame.producer in self.node_names.values() \
+                    and frame.producer not in sync_to:
                 sync_to.append(frame.producer)
         for frame in self.frames:
             if frame.conn == "SYNC":
                 frame.to = sync_to
+
+    def _trigger(self, frame: _Frame, conn_of: dict) -> tuple[str | None, Follow | None]:
+        """The connection the frame follows by the rules: SYNC first, else
+        the other frame tried as its trigger."""
+        ids = self.learner.ids
+        for key, follow in frame.stats.follows.items():
+            sync = key == SYNC_KEY
+            if key in conn_of and rules.follows(frame.stats, ids[key], follow, whole=not sync) \
+                    and (sync or SYNC_KEY not in frame.stats.follows
+                         or not rules.follows(frame.stats, ids[SYNC_KEY],
+                                              frame.stats.follows[SYNC_KEY], whole=False)):
+                return conn_of[key], follow
+        return None, None
 
     def _assign(self, cob: int, ext: bool, stats: IdStats) -> _Frame | None:
         nodes = self.node_names
@@ -351,7 +369,7 @@ def _connections(w: _Writer, b: _Bus | None, broker: LearnedBroker | None) -> No
             if f.conn == "SYNC" or f.producer == MASTER:
                 items["inputs"] = []
             elif f.producer in b.node_names.values():
-                items["inputs"] = ["SYNC"] if rules.follows_sync(f.stats, b.learner.sync) else []
+                items["inputs"] = ["SYNC"] if f.after == "SYNC" else []
             w.entry(f.conn, items)
     if broker is not None:
         for topic in broker.events:
@@ -388,7 +406,6 @@ def _oid(conn: str) -> str:
 
 
 def _frame_observers(w: _Writer, b: _Bus, notes: list[str]) -> None:
-    sync = _has_sync(b)
     for f in b.frames:
         gaps = f.stats.gaps
         kind = rules.traffic(gaps)
@@ -409,13 +426,13 @@ def _frame_observers(w: _Writer, b: _Bus, notes: list[str]) -> None:
                 params["dlc"] = f.stats.dlc
             w.comment(f"gaps: {gaps.summary_ms()}; {rule}")
             w.entry(oid if f.conn != "SYNC" else "sync", params)
-        if sync and f.conn != "SYNC" and rules.follows_sync(f.stats, b.learner.sync):
-            lat = f.stats.latency
-            st = f.stats
-            w.comment(f"after SYNC: {st.single} frames answered one SYNC, {st.multi} several, "
+        if f.after is not None and f.follow is not None:
+            lat, st = f.follow.latency, f.follow
+            w.comment(f"after {f.after}: {st.single} frames answered one, {st.multi} several, "
                       f"{st.extra} none; latency {lat.summary_ms()}; within = the max-gap rule")
-            w.entry(f"{oid}_after_sync", {"type": "conditional_frame", "frame": f.conn,
-                                          "after": "SYNC", "within_ms": rules.max_gap_ms(lat)})
+            w.entry(f"{oid}_after_{_oid(f.after).lower()}", {
+                "type": "conditional_frame", "frame": f.conn, "after": f.after,
+                "within_ms": rules.max_gap_ms(lat)})
 
 
 def _node_observers(w: _Writer, b: _Bus) -> None:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from enum import Enum
 
-from .bus import IdStats
+from .bus import TRY_FRAMES, Follow, IdStats
 from .stats import GapStats
 
 MIN_GAPS = 20
@@ -39,6 +39,7 @@ MARGIN = 3.0
 OBSERVED_MARGIN = 1.5
 STRICT = 0.5
 RELIABLE = 0.1
+COVERED = 0.98
 PROMPT = 0.25
 #: heartbeat consumer time: this many producer periods (docs/model.md's default)
 CONSUMER_FACTOR = 3
@@ -75,13 +76,19 @@ def min_gap_ms(gaps: GapStats) -> int | None:
     return bound if bound >= 1 else None
 
 
-def follows_sync(stats: IdStats, sync: IdStats | None) -> bool:
-    if sync is None or sync.gaps.count < MIN_GAPS:
+def follows(stats: IdStats, trigger: IdStats, follow: Follow, *, whole: bool) -> bool:
+    """Whether ``stats``'s id answers ``trigger``'s frames (the module's
+    rule); ``whole``: the rule holds only where ``follow`` judged nearly
+    every frame of the id (:data:`COVERED` of them, or all but the first
+    two tries), as for any trigger but SYNC, which is tried from its first
+    frame on."""
+    if trigger.gaps.count < MIN_GAPS or not follow.answered:
         return False
-    judged = stats.single + stats.multi + stats.extra
-    return (stats.single + stats.multi >= MIN_GAPS and not stats.lost
-            and abs(judged / stats.syncs_answered - 1) <= RELIABLE
-            and stats.latency.quantile(0.5) <= PROMPT * sync.gaps.quantile(0.5))
+    return (follow.single + follow.multi >= MIN_GAPS and not follow.lost
+            and abs(follow.judged / follow.answered - 1) <= RELIABLE
+            and (not whole or follow.judged >= min(COVERED * stats.frames,
+                                                   stats.frames - 2 * TRY_FRAMES))
+            and follow.latency.quantile(0.5) <= PROMPT * trigger.gaps.quantile(0.5))
 
 
 def heartbeat_ms(gaps: GapStats) -> int:
