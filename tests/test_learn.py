@@ -20,7 +20,7 @@ from candiag.errors import AdapterError
 from candiag.learn import BusLearner, Names, draft
 from candiag.learn import rules
 from candiag.learn.broker import BrokerLearner
-from candiag.learn.sources import ProcessSampler, dbc_names, listen
+from candiag.learn.sources import dbc_names, listen
 from candiag.learn.stats import GapStats
 from candiag.model import load_model
 

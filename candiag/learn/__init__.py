@@ -10,6 +10,7 @@ is, with every learned bound commented by the statistics it came from and
 - :mod:`~candiag.learn.bus`: per CAN id and per CANopen node, from frames;
 - :mod:`~candiag.learn.broker`: per topic and per call, from messages;
 - :mod:`~candiag.learn.rules`: the rules that make bounds of statistics;
+- :mod:`~candiag.learn.records`: what was learned of services and the broker, and names from files;
 - :mod:`~candiag.learn.draft`: the model's YAML text;
 - :mod:`~candiag.learn.sources`: the edges (python-can, psutil, MQTT,
   canopen's and cantools' file readers);
@@ -19,7 +20,8 @@ docs/learn.md has the rules in words.
 """
 
 from .bus import BusLearner
-from .draft import Draft, Names, draft
+from .draft import Draft, draft
+from .records import Names
 from .run import LearnRequest, learn
 
 __all__ = ["BusLearner", "Draft", "LearnRequest", "Names", "draft", "learn"]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 
-from .draft import LearnedBroker, LearnedCall, LearnedTopic
+from .records import LearnedBroker, LearnedCall, LearnedTopic
 
 REQUEST, RESPONSE = "/request", "/response"
 #: requests waiting for their answer, at most (the oldest are forgotten)

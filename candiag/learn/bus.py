@@ -185,7 +185,7 @@ class BusLearner:
         if not key[1] and HEARTBEAT_LOW <= cob <= HEARTBEAT_HIGH:
             node = self._node(cob - 0x700)
             if msg.dlc >= 1:
-                node.add_state(msg.data[0])
+                node.add_state(msg.data[0] & 0x7F)  # bit 7: a node-guarding answer's toggle
         elif not key[1] and EMCY_LOW <= cob <= EMCY_HIGH:
             self._node(cob - 0x080).emcy += 1
 

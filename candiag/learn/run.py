@@ -9,7 +9,8 @@ from pathlib import Path
 from ..errors import CandiagError
 from . import sources
 from .bus import BusLearner
-from .draft import Draft, Names, draft
+from .draft import Draft, draft
+from .records import Names
 
 
 @dataclass

@@ -21,7 +21,7 @@ from ..replay import LogError, read_log
 from ..sources import mqttwire
 from .broker import BrokerLearner
 from .bus import BusLearner
-from .draft import LearnedService, Names
+from .records import LearnedService, Names
 from .stats import GapStats
 
 logger = logging.getLogger(__name__)
