@@ -428,3 +428,41 @@ def test_a_systemd_unit_that_is_not_running_is_still_written(tmp_path, capsys):
     svc = load_model(out).components["candiag-learn-none"]
     assert svc.params["backend"] == "systemd" and svc.params["unit"] == "candiag-learn-none.service"
     assert "fill in: services.candiag-learn-none: not running while learning" in capsys.readouterr().err
+
+
+def test_a_broker_that_is_not_there_is_a_clear_error(capsys):
+    import socket
+
+    with socket.socket() as sock:  # a free port, closed again: nothing listens there
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    assert main(["model", "learn", "--broker", f"127.0.0.1:{port}", "--duration", "0.2"]) == 2
+    assert f"error: cannot connect to broker 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+def test_names_yaml_would_misread_are_quoted_and_ids_stay_unique(tmp_path):
+    learner = BrokerLearner("127.0.0.1", 1883)
+    for i in range(30):
+        for topic in ("on", "a/b", "a.b", "robot/event/X"):
+            learner.message(i * 0.1, topic, b"{}")
+    learner.broker.duration_s = 3.0
+    path = tmp_path / "topics.yaml"
+    path.write_text(draft(None, broker=learner.broker).text)
+    model = load_model(path)
+    topics = {c.id: c.topic for c in model.connections.values()}
+    assert topics == {"on": "on", "a.b": "a/b", "a.b_2": "a.b", "robot.event.X": "robot/event/X"}
+    assert model.observers["on"].params["max_gap_ms"] == 300
+
+
+def test_a_service_named_master_is_the_master(tmp_path, capsys):
+    log = tmp_path / "bus.log"
+    write_log(log, robot_bus(seconds=2))
+    out = tmp_path / "m.yaml"
+    assert main(["model", "learn", str(log), "--service", "master=no-such-process-xyz",
+                 "--duration", "0.2", "-o", str(out)]) == 0
+    model = load_model(out)
+    assert model.connections["SYNC"].producer == "master"
+    assert model.components["master"].params["match"] == "no-such-process-xyz"
+    assert "services.master: the service that sends SYNC" not in capsys.readouterr().err
+    assert main(["model", "learn", "--service", "a=x", "--unit", "a.service", "--duration", "1"]) == 2
+    assert "a service named twice (--service, --unit): a" in capsys.readouterr().err

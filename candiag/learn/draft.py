@@ -40,6 +40,18 @@ def _q(text: str) -> str:
     return json.dumps(text, ensure_ascii=False)
 
 
+_PLAIN = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\Z")
+#: plain words YAML 1.1 reads as something else than a string
+_YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null"}
+#: keys whose values are ids (of components, connections)
+_NAME_KEYS = {"from", "to", "frame", "after", "node", "service", "bus", "event", "call", "client"}
+
+
+def _name(text: str) -> str:
+    """An id as YAML reads it back as that string: plain where it can be."""
+    return text if _PLAIN.match(text) and text.lower() not in _YAML_WORDS else _q(text)
+
+
 def _flow(items: dict[str, object]) -> str:
     parts = []
     for key, value in items.items():
@@ -48,7 +60,9 @@ def _flow(items: dict[str, object]) -> str:
         if isinstance(value, bool):
             value = "true" if value else "false"
         elif isinstance(value, list):
-            value = "[" + ", ".join(str(v) for v in value) + "]"
+            value = "[" + ", ".join(_name(v) if key in _NAME_KEYS else str(v) for v in value) + "]"
+        elif key in _NAME_KEYS and isinstance(value, str):
+            value = _name(value)
         parts.append(f"{key}: {value}")
     return "{" + ", ".join(parts) + "}"
 
@@ -69,7 +83,7 @@ class _Writer:
         self.todo.append(what or text)
 
     def entry(self, key: str, items: dict[str, object]) -> None:
-        self.lines.append(f"  {key}: {_flow(items)}")
+        self.lines.append(f"  {_name(key)}: {_flow(items)}")
 
 
 @dataclass
@@ -214,8 +228,9 @@ def draft(learner: BusLearner | None, *, bus: str = "can0", interface: str | Non
     _services(w, b, services or [], broker)
     if b is not None:
         _nodes(w, b, names)
-    _connections(w, b, broker)
-    _observers(w, b, services or [], broker, notes)
+    topics = _topic_ids(broker, {f.conn for f in b.frames} if b is not None else set())
+    _connections(w, b, broker, topics)
+    _observers(w, b, services or [], broker, topics, notes)
     if w.lines[-1] == "observers:":
         w.lines[-1] = "observers: {}"
     if learner is not None and not learner.frames:
@@ -234,7 +249,8 @@ def _services(w: _Writer, b: _Bus | None, services: list[LearnedService],
     if not services and (b is None or not b.master_needed) and broker is None:
         return
     w.section("services")
-    if b is not None and b.master_needed:
+    named = {safe_name(s.name) for s in services}  # a service named master is the master
+    if b is not None and b.master_needed and MASTER not in named:
         w.fill_in(f"{MASTER} is the CANopen master that sends SYNC, NMT and the RPDOs: name "
                   "the service that does (and how candiag runs it: run or unit)",
                   f"services.{MASTER}: the service that sends SYNC, NMT and the RPDOs")
@@ -257,6 +273,8 @@ def _services(w: _Writer, b: _Bus | None, services: list[LearnedService],
         w.entry(safe_name(s.name), items)
     if broker is not None:
         for producer in _broker_producers(broker):
+            if producer in named:
+                continue
             w.fill_in(f"{producer} stands for the services that {_ROLES[producer]}: name them",
                       f"services.{producer}: the services that {_ROLES[producer]}")
             w.entry(producer, {})
@@ -300,7 +318,8 @@ def _nodes(w: _Writer, b: _Bus, names: Names) -> None:
             w.entry(node, {"bus": b.bus})
 
 
-def _connections(w: _Writer, b: _Bus | None, broker: LearnedBroker | None) -> None:
+def _connections(w: _Writer, b: _Bus | None, broker: LearnedBroker | None,
+                 topics: dict[str, str]) -> None:
     if (b is None or not b.frames) and (broker is None or not (broker.events or broker.calls)):
         return
     w.section("connections")
@@ -320,23 +339,36 @@ def _connections(w: _Writer, b: _Bus | None, broker: LearnedBroker | None) -> No
             w.entry(f.conn, items)
     if broker is not None:
         for topic in broker.events:
-            w.entry(_topic_id(topic), {"type": "event", "from": "publisher", "to": [],
-                                       "via": "mqtt", "topic": _q(topic)})
+            w.entry(topics[topic], {"type": "event", "from": "publisher", "to": [],
+                                    "via": "mqtt", "topic": _q(topic)})
         for topic in broker.calls:
-            w.entry(_topic_id(topic), {"type": "call", "from": "server", "to": ["client"],
-                                       "via": "mqtt", "topic": _q(topic)})
+            w.entry(topics[topic], {"type": "call", "from": "server", "to": ["client"],
+                                    "via": "mqtt", "topic": _q(topic)})
 
 
 def _has_sync(b: _Bus) -> bool:
     return any(f.conn == "SYNC" for f in b.frames)
 
 
-def _topic_id(topic: str) -> str:
-    return safe_name(topic.replace("/", "."))
+def _topic_ids(broker: LearnedBroker | None, taken: set[str]) -> dict[str, str]:
+    """A connection id for each topic (``robot/event/X`` -> ``robot.event.X``),
+    none the same as another or a frame's."""
+    out: dict[str, str] = {}
+    if broker is None:
+        return out
+    used = set(taken)
+    for topic in [*broker.events, *broker.calls]:
+        cid = base = safe_name(topic.replace("/", "."))
+        n = 2
+        while cid in used:
+            cid, n = f"{base}_{n}", n + 1
+        used.add(cid)
+        out[topic] = cid
+    return out
 
 
 def _observers(w: _Writer, b: _Bus | None, services: list[LearnedService],
-               broker: LearnedBroker | None, notes: list[str]) -> None:
+               broker: LearnedBroker | None, topics: dict[str, str], notes: list[str]) -> None:
     w.section("observers")
     if b is not None:
         _frame_observers(w, b, notes)
@@ -345,7 +377,7 @@ def _observers(w: _Writer, b: _Bus | None, services: list[LearnedService],
     for s in services:
         _service_observers(w, s)
     if broker is not None:
-        _broker_observers(w, broker, notes)
+        _broker_observers(w, broker, topics, notes)
 
 
 def _oid(conn: str) -> str:
@@ -425,7 +457,8 @@ def _service_observers(w: _Writer, s: LearnedService) -> None:
                   f"learning ({0 if gaps is None else gaps.count} times)")
 
 
-def _broker_observers(w: _Writer, broker: LearnedBroker, notes: list[str]) -> None:
+def _broker_observers(w: _Writer, broker: LearnedBroker, topics: dict[str, str],
+                      notes: list[str]) -> None:
     for topic, t in broker.events.items():
         kind = rules.traffic(t.gaps)
         if kind is not rules.Traffic.PERIODIC:
@@ -433,7 +466,7 @@ def _broker_observers(w: _Writer, broker: LearnedBroker, notes: list[str]) -> No
             notes.append(f"{topic}: {kind.value} ({t.messages} messages)")
             continue
         w.comment(f"gaps: {t.gaps.summary_ms()}; max = the max-gap rule")
-        w.entry(_oid(_topic_id(topic)), {"type": "periodic_event", "event": _topic_id(topic),
+        w.entry(_oid(topics[topic]), {"type": "periodic_event", "event": topics[topic],
                                          "max_gap_ms": rules.max_gap_ms(t.gaps)})
     for topic, c in broker.calls.items():
         kind = rules.traffic(c.requests)
@@ -444,7 +477,7 @@ def _broker_observers(w: _Writer, broker: LearnedBroker, notes: list[str]) -> No
             continue
         w.comment(f"calls: {c.requests.summary_ms()}; answers ({c.answered} of {c.calls}): "
                   f"{c.answers.summary_ms()}; both by the max-gap rule")
-        w.entry(f"{_oid(_topic_id(topic))}_calls", {
-            "type": "periodic_call", "call": _topic_id(topic), "client": "client",
+        w.entry(f"{_oid(topics[topic])}_calls", {
+            "type": "periodic_call", "call": topics[topic], "client": "client",
             "max_gap_ms": rules.max_gap_ms(c.requests),
             "answer_within_ms": rules.max_gap_ms(c.answers) if c.answers.count else None})

@@ -38,6 +38,10 @@ class LearnRequest:
             out.append("--interface needs --channel and --duration")
         if (self.broker or self.services or self.units) and self.duration is None:
             out.append("--broker, --service and --unit need --duration (how long to listen)")
+        names = [n for n, _ in self.services] + [sources.unit_name(u) for u in self.units]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            out.append(f"a service named twice (--service, --unit): {', '.join(twice)}")
         if not (self.logs or self.interface or self.broker or self.services or self.units):
             out.append("nothing to learn from: give LOG files, --interface, --broker, "
                        "--service or --unit")

@@ -30,6 +30,8 @@ Clock = Callable[[], float]
 #: how often processes are sampled while learning
 SAMPLE_S = 0.1
 READ_S = 0.05
+#: MQTT keepalive of the learning subscriber (a PINGREQ every half of it)
+KEEPALIVE_S = 60
 
 
 def learn_logs(learner: BusLearner, paths: Sequence[str]) -> None:
@@ -90,7 +92,7 @@ class ProcessSampler:
     def __init__(self, patterns: Sequence[tuple[str, str]], units: Sequence[str]) -> None:
         self.services = [LearnedService(name, "process", pattern=pattern)
                          for name, pattern in patterns]
-        self.services += [LearnedService(_unit_name(unit), "systemd", unit=unit) for unit in units]
+        self.services += [LearnedService(unit_name(unit), "systemd", unit=unit) for unit in units]
         self._cpu: dict[str, tuple[float, float]] = {}  # name -> (cpu s, when it last advanced)
         self._find()
 
@@ -138,7 +140,7 @@ class ProcessSampler:
                 self._cpu[s.name] = (cpu, now)
 
 
-def _unit_name(unit: str) -> str:
+def unit_name(unit: str) -> str:
     return unit[:-len(".service")] if unit.endswith(".service") else unit
 
 
@@ -162,22 +164,61 @@ class BrokerListener:
         self.learner = BrokerLearner(host, port)
         self.clock = clock
         self.error: str | None = None
+        self._decoder = mqttwire.Decoder()
         try:
             self.sock = socket.create_connection((host, port), timeout=5)
-            self.sock.sendall(mqttwire.connect(f"candiag-learn-{os.getpid()}", 60))
-            self.sock.sendall(mqttwire.subscribe(1, [pattern]))
-        except (OSError, ValueError) as exc:
-            raise AdapterError(f"cannot subscribe to {pattern} on broker {host}:{port}: {exc}") from exc
+        except OSError as exc:
+            raise AdapterError(f"cannot connect to broker {host}:{port}: {exc}") from exc
+        try:
+            self._subscribe(host, port, pattern)
+        except BaseException:
+            self.sock.close()
+            raise
         self.sock.settimeout(READ_S)
         self._stop = threading.Event()
         self._started = clock()
         self._thread = threading.Thread(target=self._run, name="learn-broker", daemon=True)
         self._thread.start()
 
+    def _subscribe(self, host: str, port: int, pattern: str) -> None:
+        try:
+            self.sock.sendall(mqttwire.connect(f"candiag-learn-{os.getpid()}", KEEPALIVE_S))
+            _, code = mqttwire.decode_connack(self._expect(mqttwire.CONNACK))
+            if code:
+                raise AdapterError(f"broker {host}:{port} refused the connection: "
+                                   f"{mqttwire.connack_reason(code)}")
+            self.sock.sendall(mqttwire.subscribe(1, [pattern]))
+            _, codes = mqttwire.decode_suback(self._expect(mqttwire.SUBACK))
+            if mqttwire.SUBACK_FAILURE in codes:
+                raise AdapterError(f"broker {host}:{port} refused the subscription to {pattern}")
+        except (OSError, mqttwire.ProtocolError) as exc:
+            raise AdapterError(f"cannot subscribe to {pattern} on broker {host}:{port}: {exc}") from exc
+
+    def _expect(self, kind: int) -> bytes:
+        """The body of the next packet, which must be of ``kind`` (the
+        broker's answer to CONNECT or SUBSCRIBE; a PUBLISH before the SUBACK
+        is kept)."""
+        while True:
+            data = self.sock.recv(65536)
+            if not data:
+                raise mqttwire.ProtocolError("the broker closed the connection")
+            for got, flags, body in self._decoder.feed(data):
+                if got == kind:
+                    return body
+                if got == mqttwire.PUBLISH:
+                    self.learner.message(self.clock(), *mqttwire.decode_publish(flags, body))
+                else:
+                    raise mqttwire.ProtocolError(f"expected {mqttwire.PACKET_NAMES[kind]}, got "
+                                                 f"{mqttwire.PACKET_NAMES.get(got, got)}")
+
     def _run(self) -> None:
-        decoder = mqttwire.Decoder()
+        decoder = self._decoder
+        pinged = self.clock()
         try:
             while not self._stop.is_set():
+                if self.clock() - pinged >= KEEPALIVE_S / 2:  # the broker keeps us past the keepalive
+                    self.sock.sendall(mqttwire.pingreq())
+                    pinged = self.clock()
                 try:
                     data = self.sock.recv(65536)
                 except socket.timeout:
@@ -187,12 +228,7 @@ class BrokerListener:
                     return
                 now = self.clock()
                 for kind, flags, body in decoder.feed(data):
-                    if kind == mqttwire.CONNACK:
-                        ok, code = mqttwire.decode_connack(body)
-                        if code:
-                            self.error = f"refused: {mqttwire.connack_reason(code)}"
-                            return
-                    elif kind == mqttwire.PUBLISH:
+                    if kind == mqttwire.PUBLISH:
                         topic, payload = mqttwire.decode_publish(flags, body)
                         self.learner.message(now, topic, payload)
         except (OSError, mqttwire.ProtocolError) as exc:
