@@ -425,8 +425,9 @@ def _node_observers(w: _Writer, b: _Bus) -> None:
                                         "consumer_ms": rules.consumer_ms(hb.gaps, producer),
                                         "states": sorted(s.value for s in steady) or None,
                                         "mandatory": True}
-            w.comment(f"states: those heard since it was first operational; consumer_ms: "
-                      f"3 x heartbeat_ms unless the gaps need more (max {hb.gaps.max * 1e3:.1f})")
+            w.comment(f"heartbeat gaps: {hb.gaps.summary_ms()}; consumer_ms: 3 x heartbeat_ms "
+                      "unless the max-gap rule needs more; states: those heard since it was "
+                      "first operational")
             w.entry(f"{node}_heartbeat", items)
         if stats.emcy:
             w.comment(f"{stats.emcy} EMCY frames while learning: the recording was not healthy there")
