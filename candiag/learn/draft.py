@@ -303,7 +303,7 @@ def _nodes(w: _Writer, b: _Bus, names: Names) -> None:
                 items["heartbeat_ms"] = rules.heartbeat_ms(hb.gaps)
                 states = ", ".join(f"{s.value} {n}" for s, n in stats.states.items())
                 w.comment(f"heartbeats: {hb.gaps.summary_ms()}; states heard: {states}; "
-                          f"boot-ups: {stats.bootups}; heartbeat_ms = p50")
+                          f"boot-ups: {stats.bootups}; heartbeat_ms = p50, to 10 ms where within 3 %")
             else:
                 w.comment(f"no heartbeat heard (EMCY {stats.emcy}): a node by its EMCY id")
             w.entry(node, items)
