@@ -177,7 +177,7 @@ class BusLearner:
             if msg.dlc != stats.dlc:
                 stats.dlc_varies = True
         if key != SYNC_KEY:
-            self._answers(key, stats, ts)
+            self._answers(stats, ts)
         stats.frames += 1
         stats.recent.append(ts)
         self._previous = stats
@@ -189,7 +189,7 @@ class BusLearner:
         elif not key[1] and EMCY_LOW <= cob <= EMCY_HIGH:
             self._node(cob - 0x080).emcy += 1
 
-    def _answers(self, key: Key, stats: IdStats, ts: float) -> None:
+    def _answers(self, stats: IdStats, ts: float) -> None:
         """This frame as the answer to SYNC and to the one other trigger
         tried for its id (the frame before it, when it had none: a trigger
         that it failed to answer in its first :data:`TRY_FRAMES` frames is
