@@ -18,3 +18,11 @@ def test_frames_benchmark_runs():
     assert '"replay"' in proc.stdout and '"live"' in proc.stdout and '"replay_logs"' in proc.stdout
     assert '"dbc"' in proc.stdout
     assert [run["buses"] for run in json.loads(proc.stdout)["buses"]] == [1, 2]
+
+
+def test_learn_benchmark_runs():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learn.py"), "--minutes", "0.5"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "learned in" in proc.stdout and "peak RSS" in proc.stdout
+    assert "node2_tpdo1_after_sync" in proc.stdout  # the bounds table, beside robot.yaml's
