@@ -52,6 +52,8 @@ from pathlib import Path
 
 PARTS = ("startup", "frames", "cpu")
 FRAMES = 1000
+#: sends of a frame that does not come back within a second, before giving up
+RESENDS = 3
 CPU_STEPS = 200_000
 STARTUP_CODE = "import can, canopen, paho.mqtt.client"
 DEFAULT_MARGIN = 1.5
@@ -96,10 +98,14 @@ def measure_frames(channel: str | None, can_id: int, frames: int = FRAMES) -> tu
         t0 = time.perf_counter()
         for i in range(frames):
             msg.data[0] = i & 0xFF
-            tx.send(msg)
-            got = rx.recv(timeout=5.0)
-            if got is None or got.arbitration_id != can_id:
-                raise RuntimeError(f"frame {i} of {frames} not received on {kwargs}")
+            for _ in range(RESENDS):  # (once, a first frame in a CI run never arrived)
+                tx.send(msg)
+                got = rx.recv(timeout=1.0)
+                if got is not None and got.arbitration_id == can_id:
+                    break
+            else:
+                raise RuntimeError(f"frame {i} of {frames} not received on {kwargs} "
+                                   f"({RESENDS} sends)")
         return time.perf_counter() - t0, kwargs["interface"]
     finally:
         tx.shutdown()
@@ -188,7 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     host = json.loads(args.reference.read_text())
     t0 = time.monotonic()
-    guest = measure(args.parallel)
+    try:
+        guest = measure(args.parallel)
+    except (RuntimeError, OSError, ValueError) as exc:  # once more, then it is the run's error
+        print(f"vmtest: measuring the guest failed ({exc}); measuring again", flush=True)
+        guest = measure(args.parallel)
     factor = round(factor_of(guest, host), 2)  # as written out: the scale follows from it
     scale = scale_of(factor, args.margin, args.floor)
     print(f"vmtest: guest measured {factor:.1f}x slower than the host "
