@@ -211,14 +211,16 @@ def child_idle(seconds: float) -> int:
 
 
 # -- outside -----------------------------------------------------------------------------
-def in_namespace(args: list[str], timeout: float) -> tuple[dict | None, str]:
-    """This script with ``args`` as PID 1 of private network and PID
-    namespaces; its JSON answer (None if it failed) and its stderr."""
+def in_namespace(args: list[str], timeout: float,
+                 script: Path = Path(__file__)) -> tuple[dict | None, str]:
+    """``script`` (default: this one) with ``args`` as PID 1 of private
+    network, PID and mount namespaces; its JSON answer (the last line
+    that is a JSON object; None if it failed) and its stderr."""
     from candiag.demo import environment
 
     tmp = tempfile.mkdtemp(prefix="cdr-")  # the demo's control socket and work folder
     env = dict(os.environ, CANDIAG_DEMO_NETNS="1", TMPDIR=tmp)
-    cmd = [*environment.UNSHARE, sys.executable, str(Path(__file__).resolve()), *args]
+    cmd = [*environment.UNSHARE, sys.executable, str(script.resolve()), *args]
     try:  # SIGTERM, SIGHUP or the death of this script end the child as SIGINT does
         proc = environment.run_child(cmd, cwd=ROOT, env=env, capture=True, timeout=timeout)
     except subprocess.TimeoutExpired as exc:

@@ -112,11 +112,7 @@ class DemoRobot:
 
     # -- up and down -------------------------------------------------------------
     def start(self) -> None:
-        self.emulator = subprocess.Popen(
-            [sys.executable, "-m", "candiag", "emulate", str(self.path), "--interface",
-             self.bus.interface, "--channel", self.bus.channel, "--control", "stdin"],
-            stdin=subprocess.PIPE, stdout=open(self.workdir / "emulate.log", "w"),
-            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.emulator = start_emulator(self.path, self.bus, self.workdir)
         self._thread = threading.Thread(target=self.agent.run, name="agent", daemon=True)
         self._thread.start()
 
@@ -130,13 +126,8 @@ class DemoRobot:
                 self._publisher.disconnect()
             except Exception:  # noqa: BLE001 - closing down: say so, go on
                 logger.debug("demo publisher close failed", exc_info=True)
-        if self.emulator is not None and self.emulator.poll() is None:
-            try:
-                self.emulator.send_signal(signal.SIGINT)
-                self.emulator.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.emulator.kill()
-                self.emulator.wait()
+        if self.emulator is not None:
+            stop_emulator(self.emulator)
         # the broker is a supervised component: stop_on_exit stopped it
 
     def healthy(self) -> bool:
@@ -165,9 +156,8 @@ class DemoRobot:
         os.kill(pid, sig)
 
     def _node(self, node: str, payload: dict) -> None:
-        assert self.emulator is not None and self.emulator.stdin is not None
-        self.emulator.stdin.write(json.dumps({"node": node, **payload}) + "\n")
-        self.emulator.stdin.flush()
+        assert self.emulator is not None
+        switch_node(self.emulator, node, payload)
 
     def _publish(self, topic: str, payload: dict) -> None:
         import paho.mqtt.client as mqtt
@@ -180,6 +170,36 @@ class DemoRobot:
             self._publisher = client
         info = self._publisher.publish(topic, json.dumps(payload), qos=1)
         info.wait_for_publish(timeout=2.0)
+
+
+def start_emulator(path: Path, bus: BusChoice, workdir: Path) -> subprocess.Popen[str]:
+    """``candiag emulate`` running the emulated nodes of the model at
+    ``path`` on ``bus``, its fault switches on stdin, its output in
+    ``workdir/emulate.log``."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "candiag", "emulate", str(path), "--interface", bus.interface,
+         "--channel", bus.channel, "--control", "stdin"],
+        stdin=subprocess.PIPE, stdout=open(workdir / "emulate.log", "w"),
+        stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def switch_node(emulator: subprocess.Popen[str], node: str, payload: dict) -> None:
+    """Flip a fault switch of one emulated node (a JSON line on stdin)."""
+    assert emulator.stdin is not None
+    emulator.stdin.write(json.dumps({"node": node, **payload}) + "\n")
+    emulator.stdin.flush()
+
+
+def stop_emulator(emulator: subprocess.Popen[str]) -> None:
+    """SIGINT, killed after 5 s."""
+    if emulator.poll() is not None:
+        return
+    try:
+        emulator.send_signal(signal.SIGINT)
+        emulator.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        emulator.kill()
+        emulator.wait()
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.05) -> bool:
