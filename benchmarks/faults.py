@@ -1,0 +1,771 @@
+"""The fault matrix: the world misbehaving around the robot, and what the
+agent does about it.
+
+Each scenario runs the robot of models/robot.yaml (the demo's: emulated
+drive and sonar, the paper's nine services, an MQTT broker) with the agent
+as a process of its own (``candiag run MODEL --launch --stop-on-exit``, so
+that it can be stopped, frozen and killed), in a private network, PID and
+mount namespace of its own (``unshare``, as ``benchmarks/recovery.py``
+does): the bus is python-can's udp_multicast on that namespace's loopback,
+and frames of foreign transmitters and floods are sent on it by a process
+of this benchmark's own. Needs root.
+
+Per scenario the matrix counts:
+
+- **tried**: trials (a run of a scenario is one trial; a stall scenario
+  makes ``--stalls`` stalls a run, each a trial);
+- **handled**: trials that met the scenario's own judgement (below), and
+  always: no wrong repair, no agent crash, and an event log of whole lines
+  only;
+- **wrong repairs**: each component that a repair plan restarted
+  (services stopped and started, CANopen nodes reset by NMT, buses
+  restarted: the plan's ``restart`` set) or that the agent launched after
+  the robot was up, while the scenario had not broken it. The components
+  a scenario breaks are listed with it; their restart set by the paper's
+  rule (:func:`candiag.repair.planner.restart_set`: what strongly depends
+  on them is restarted with them) is what may be repaired;
+- **crashes**: the agent process exiting other than by the benchmark's
+  stop (SIGINT at the end, or the SIGKILL of the ``sigkill-repair``
+  scenario), a stop that does not exit 0, or a ``Traceback`` in its log.
+
+The scenarios and when a trial is **handled**:
+
+- ``stall-1s``, ``stall-3s``, ``stall-10s`` (breaks nothing): the agent
+  frozen (SIGSTOP) for that long and let go (SIGCONT) while the robot is
+  healthy. Handled: no diagnosis naming a component and no repair from
+  the stall until :data:`STALL_WATCH_S` after it, and the robot healthy
+  again (every observer ok) by then.
+- ``foreign-sync`` (breaks nothing the agent can repair: the transmitter
+  is nobody's in the model): a transmitter of its own sends frames with
+  SYNC's id (0x080, DLC 0) at 100 Hz for :data:`DISTURB_S`; the real SYNC
+  goes on. Handled: an observer violated while it lasts (the fault is
+  seen), and the robot healthy within :data:`RECOVER_S` after it stops.
+- ``foreign-tpdo``: the same on the drive's TPDO1 id (0x182, DLC 8).
+- ``flood`` (breaks the bus can0: a restart of the bus is no wrong
+  repair): unknown ids (0x7F0-0x7FF) sent as fast as the transmitter can
+  up to 50,000 frames/s for :data:`DISTURB_S`; the rate reached is
+  printed. Handled: as for the foreign transmitters.
+- ``mqtt-oversized`` (breaks nothing): five 2 MiB messages on a watched
+  event topic. Handled: the tap's connection kept (no ``channel lost``),
+  the robot healthy at the end.
+- ``mqtt-retained`` (breaks nothing): a retained 2 MiB message and a
+  retained malformed one on watched topics, kept for :data:`DISTURB_S`
+  then cleared. Handled: as ``mqtt-oversized``.
+- ``mqtt-malformed`` (breaks nothing): payloads no observer can take
+  (not JSON, not an object, bytes that are no UTF-8) on every watched
+  event topic, 20 a second each for :data:`DISTURB_S`. Handled: as
+  ``mqtt-oversized``.
+- ``broker-kill`` (breaks mqtt): the broker killed with SIGKILL (the agent
+  launched it, so it is the agent's to restart). Handled: the channel up
+  again and the robot healthy within :data:`RECOVER_S`.
+- ``disk-full`` (breaks WorldModel): the event log on a 256 KiB tmpfs,
+  filled; then WorldModel killed. Handled: WorldModel repaired while the
+  disk is full (``status``), and once space is back the log holds the
+  events of the full period (the plan and the recovery of WorldModel),
+  each once, in order, in whole lines.
+- ``safe-state-fails``, ``safe-state-hangs``, ``safe-state-missing``
+  (break WorldModel): WorldModel's rate limit at one repair, its safe-state
+  command exits 3 / sleeps for ever / does not exist; WorldModel killed,
+  repaired, killed again. Handled: the agent gives WorldModel up, reports
+  the command (``safe state failed``; for the one that hangs: ``running``
+  in ``status``), and keeps watching (``status`` answers, the agent alive).
+- ``sigkill-repair`` (breaks Motion: BehaviorEngine and Motion may be
+  restarted): Motion deadlocked; the agent killed with SIGKILL as soon as
+  its repair plan is logged, and started again. Handled: the second agent
+  brings the robot back healthy within :data:`RECOVER_S`; the log may hold
+  one torn line, where the first agent died, and no other.
+
+Usage: sudo python benchmarks/faults.py [--quick] [--runs N] [--stalls N]
+[--scenarios a,b] [--json]
+(``--json``: one object per line, one per scenario, then one with the
+flood's rate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import recovery  # noqa: E402  (the namespaces and the bus inside them)
+
+#: How long a disturbance lasts (foreign transmitters, floods, MQTT junk).
+DISTURB_S = 5.0
+#: How long after a disturbance the robot may take to be healthy again.
+RECOVER_S = 20.0
+#: How long a stall is watched after the agent is let go.
+STALL_WATCH_S = 6.0
+#: How long the robot may take to come up.
+START_S = 60.0
+FLOOD_RATE = 50_000
+FOREIGN_HZ = 100.0
+STALLS_S = {"stall-1s": 1.0, "stall-3s": 3.0, "stall-10s": 10.0}
+#: A run's time limit (the 10 s stalls, ten of them, and the robot's start).
+RUN_TIMEOUT_S = 600
+SAFE_STATES = {
+    "safe-state-fails": [sys.executable, "-c", "raise SystemExit(3)"],
+    "safe-state-hangs": [sys.executable, "-c", "import time; time.sleep(3600)"],
+    "safe-state-missing": ["/nonexistent/candiag-safe-state"],
+}
+WATCHED_EVENTS = ("robot/event/MotionDelta", "robot/event/ObjectMeasurement",
+                  "robot/event/WorldState", "robot/event/Plan", "robot/event/Behavior")
+MALFORMED = (b"not json", b"[1, 2]", b"\xff\xfe\x00", b"{\"truncated\": ", b"")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    breaks: tuple[str, ...]
+
+
+SCENARIOS = (
+    *(Scenario(name, ()) for name in STALLS_S),
+    Scenario("foreign-sync", ()), Scenario("foreign-tpdo", ()), Scenario("flood", ("can0",)),
+    Scenario("mqtt-oversized", ()), Scenario("mqtt-retained", ()), Scenario("mqtt-malformed", ()),
+    Scenario("broker-kill", ("mqtt",)), Scenario("disk-full", ("WorldModel",)),
+    *(Scenario(name, ("WorldModel",)) for name in SAFE_STATES),
+    Scenario("sigkill-repair", ("Motion",)),
+)
+BY_NAME = {s.name: s for s in SCENARIOS}
+
+
+# -- inside the namespace: the robot with an agent process -----------------------------
+def write_model(bus, broker_argv: list[str], port: int, path: Path,
+                repair: dict | None = None) -> Path:
+    """models/robot.yaml for ``candiag run``: on ``bus``, the broker run
+    by the agent, the services started with this Python (the services'
+    environment comes from the agent's: :meth:`AgentRobot.env`), and
+    ``repair`` added to WorldModel's repair settings."""
+    import yaml
+
+    from candiag.demo.robot import ROBOT_YAML
+
+    doc = yaml.safe_load(ROBOT_YAML.read_text())
+    doc["buses"]["can0"].update(interface=bus.interface, channel=bus.channel)
+    doc["brokers"]["mqtt"].update(port=port, run=list(broker_argv), backend="process")
+    for node in doc["nodes"].values():
+        node["eds"] = str(ROBOT_YAML.parent / node["eds"])
+    for service in doc["services"].values():
+        if service["run"][0] in ("python3", "python"):
+            service["run"][0] = sys.executable
+    if repair:
+        doc["services"]["WorldModel"]["repair"] = repair
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+class AgentRobot:
+    """The demo's robot with ``candiag run`` as the agent's process."""
+
+    def __init__(self, bus, workdir: Path, *, log_dir: Path | None = None,
+                 repair: dict | None = None) -> None:
+        from candiag.sources.broker import make_broker
+
+        self.bus, self.workdir = bus, workdir
+        self.port = _free_port()
+        broker = make_broker(self.port, workdir / "broker")
+        broker.write_config()
+        self.broker_argv = broker.argv()
+        self.model = write_model(bus, self.broker_argv, self.port, workdir / "robot.yaml", repair)
+        self.log = (log_dir or workdir) / "events.jsonl"
+        self.sock = workdir / "agent.sock"
+        self.err = workdir / "agent.err"
+        self.emulator: subprocess.Popen | None = None
+        self.agent: subprocess.Popen | None = None
+        self.crashes: list[str] = []
+        self._publisher = None
+
+    def env(self) -> dict[str, str]:
+        return dict(os.environ, CANDIAG_MQTT_HOST="127.0.0.1", CANDIAG_MQTT_PORT=str(self.port),
+                    CANDIAG_CAN_INTERFACE=self.bus.interface, CANDIAG_CAN_CHANNEL=self.bus.channel)
+
+    def start(self) -> None:
+        from candiag.demo.robot import ROBOT_YAML, start_emulator
+
+        self.emulator = start_emulator(ROBOT_YAML, self.bus, self.workdir)
+        self.start_agent()
+
+    def start_agent(self) -> None:
+        self.agent = subprocess.Popen(
+            [sys.executable, "-m", "candiag", "run", str(self.model), "--launch", "--stop-on-exit",
+             "--event-log", str(self.log), "--socket", str(self.sock),
+             "--log-dir", str(self.workdir / "logs")],
+            cwd=self.workdir, env=self.env(), stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL, stderr=open(self.err, "ab"))
+
+    def alive(self) -> bool:
+        """Whether the agent runs; an agent that exited is a crash."""
+        if self.agent is None or self.agent.poll() is None:
+            return self.agent is not None
+        self.crashes.append(f"the agent exited by itself: exit {self.agent.returncode}")
+        self.agent = None
+        return False
+
+    def kill_agent(self) -> None:
+        assert self.agent is not None
+        self.agent.send_signal(signal.SIGKILL)
+        self.agent.wait(timeout=10)
+        self.agent = None
+
+    def stop_agent(self) -> None:
+        """The benchmark's stop: SIGINT; anything but exit 0 is a crash."""
+        if not self.alive():
+            return
+        assert self.agent is not None
+        self.agent.send_signal(signal.SIGINT)
+        try:
+            code = self.agent.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.agent.kill()
+            code = self.agent.wait(timeout=10)
+            self.crashes.append("the agent did not stop within 60 s of SIGINT")
+        if code != 0:
+            self.crashes.append(f"the agent's stop exited {code}")
+        self.agent = None
+
+    def close(self) -> None:
+        from candiag.demo.robot import stop_emulator
+
+        if self._publisher is not None:
+            self._publisher.loop_stop()
+            self._publisher.disconnect()
+        self.stop_agent()
+        if self.emulator is not None:
+            stop_emulator(self.emulator)
+        text = self.err.read_text(errors="replace") if self.err.exists() else ""
+        if "Traceback" in text:
+            self.crashes.append("a traceback in the agent's log")
+
+    # -- what the agent says ----------------------------------------------------------
+    def status(self) -> dict | None:
+        from candiag.agent.control import query
+        from candiag.errors import CandiagError
+
+        try:
+            return query(self.sock, {"cmd": "status"}, timeout=3.0)
+        except CandiagError:
+            return None
+
+    def healthy(self) -> bool:
+        report = self.status()
+        return bool(report and report.get("healthy"))
+
+    def wait_healthy(self, timeout_s: float) -> bool:
+        return wait(lambda: self.alive() and self.healthy(), timeout_s, 0.2)
+
+    def events(self, since: float = float("-inf")) -> list[dict]:
+        from candiag.agent.eventlog import read_events
+
+        return [e for e in read_events(self.log) if e.get("t", 0.0) >= since]
+
+    def pid(self, component: str) -> int | None:
+        report = self.status() or {}
+        return next((s.get("pid") for s in report.get("services", []) if s["id"] == component),
+                    None)
+
+    def publisher(self):
+        """A paho client of the benchmark's own on the robot's broker."""
+        import paho.mqtt.client as mqtt
+
+        if self._publisher is None:
+            client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, protocol=mqtt.MQTTv311,
+                                 client_id=f"candiag-faults-{os.getpid()}")
+            client.connect("127.0.0.1", self.port)
+            client.loop_start()
+            self._publisher = client
+        return self._publisher
+
+    def publish(self, topic: str, payload: bytes, retain: bool = False) -> None:
+        self.publisher().publish(topic, payload, qos=1, retain=retain).wait_for_publish(timeout=10)
+
+
+def _free_port() -> int:
+    from candiag.sources.broker import free_port
+
+    return free_port()
+
+
+def wait(predicate: Callable[[], object], timeout_s: float, poll_s: float = 0.05) -> object:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(poll_s)
+
+
+def reap_orphans(keep: Callable[[], set[int]], stop: threading.Event) -> None:
+    """As PID 1 of the namespace: reap the ended processes that are not
+    this benchmark's own children (the services of a killed agent end
+    here), leaving those of ``keep`` to their Popen."""
+    import psutil
+
+    me = psutil.Process()
+    while not stop.wait(0.2):
+        for child in me.children():
+            try:
+                if child.pid not in keep() and child.status() == psutil.STATUS_ZOMBIE:
+                    os.waitpid(child.pid, os.WNOHANG)
+            except (psutil.NoSuchProcess, ChildProcessError):
+                pass
+
+
+# -- judging ------------------------------------------------------------------------
+def repairs(events: list[dict]) -> list[str]:
+    """Every component a repair restarted (a plan's restart set) or the
+    agent launched, one entry per occurrence."""
+    out: list[str] = []
+    for e in events:
+        if e["event"] == "plan" and not e.get("dry_run"):
+            out += e.get("restart", [])
+        elif e["event"] == "launched":
+            out.append(e["component"])
+    return out
+
+
+def allowed(model_path: Path, breaks: tuple[str, ...]) -> set[str]:
+    """What a scenario that breaks ``breaks`` may have repaired."""
+    from candiag.model import load_model
+    from candiag.repair.planner import restart_set
+
+    return restart_set(load_model(model_path), breaks) | set(breaks) if breaks else set()
+
+
+def torn_lines(path: Path) -> list[int]:
+    """The numbers of the lines of the event log that are no whole record
+    (a last line without its newline is one)."""
+    lines = (path.read_bytes() if path.exists() else b"").split(b"\n")
+    tail = lines.pop()  # b"" where the log ends with a newline
+    bad = [i for i, line in enumerate(lines) if _record(line) is None]
+    return bad + ([len(lines)] if tail else [])
+
+
+def _record(line: bytes) -> dict | None:
+    try:
+        record = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return record if isinstance(record, dict) and "event" in record else None
+
+
+def trial(robot: AgentRobot, scenario: Scenario, t0: float, ok: bool, why: str,
+          torn_allowed: int = 0, **extra) -> dict:
+    """One trial's verdict from the events since ``t0``."""
+    events = robot.events(t0)
+    may = allowed(robot.model, scenario.breaks)
+    wrong = [c for c in repairs(events) if c not in may]
+    torn = torn_lines(robot.log)
+    alive = robot.alive()
+    reasons = [why] if not ok else []
+    if wrong:
+        reasons.append(f"wrong repairs: {','.join(wrong)}")
+    if len(torn) > torn_allowed:
+        reasons.append(f"torn log lines: {torn}")
+    if not alive:
+        reasons.append("agent not running")
+    return {"handled": ok and not wrong and len(torn) <= torn_allowed and alive,
+            "wrong": wrong, "why": "; ".join(reasons), **extra}
+
+
+# -- the scenarios --------------------------------------------------------------------
+def run_stalls(robot: AgentRobot, scenario: Scenario, stalls: int) -> list[dict]:
+    seconds = STALLS_S[scenario.name]
+    out = []
+    for _ in range(stalls):
+        if not robot.wait_healthy(RECOVER_S):
+            out.append({"handled": False, "wrong": [], "why": "not healthy before the stall"})
+            continue
+        assert robot.agent is not None
+        t0 = time.monotonic()
+        robot.agent.send_signal(signal.SIGSTOP)
+        time.sleep(seconds)
+        robot.agent.send_signal(signal.SIGCONT)
+        time.sleep(STALL_WATCH_S)
+        healthy = robot.healthy()
+        named = [e["components"] for e in robot.events(t0)
+                 if e["event"] == "diagnosis" and e.get("components")]
+        ok = healthy and not named
+        why = (f"diagnoses after the stall: {named}" if named else "") + \
+            ("" if healthy else " not healthy after the stall")
+        out.append(trial(robot, scenario, t0, ok, why.strip(),
+                         stalled_events=sum(e["event"] == "stalled" for e in robot.events(t0))))
+    return out
+
+
+def transmit(bus, can_id: int, dlc: int, rate: float, span: int = 1) -> subprocess.Popen:
+    """A transmitter process of the benchmark's own on the robot's bus, for
+    DISTURB_S (:func:`child_transmit`)."""
+    spec = {"interface": bus.interface, "channel": bus.channel, "id": can_id, "span": span,
+            "dlc": dlc, "rate": rate, "seconds": DISTURB_S}
+    return subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--transmit",
+                             json.dumps(spec)], stdout=subprocess.PIPE, text=True)
+
+
+def child_transmit(spec: dict) -> int:
+    """Send frames at up to ``rate`` a second for ``seconds``; the ids
+    from ``id`` to ``id + span - 1`` in turn. Prints what it sent."""
+    import can
+
+    span = int(spec.get("span", 1))
+    bus = can.Bus(interface=spec["interface"], channel=spec["channel"], receive_own_messages=False)
+    frames = [can.Message(arbitration_id=spec["id"] + i, data=bytes(spec["dlc"]),
+                          is_extended_id=False) for i in range(span)]
+    period = 1.0 / spec["rate"]
+    sent = errors = 0
+    start = time.monotonic()
+    end = start + spec["seconds"]
+    try:
+        while True:
+            now = time.monotonic()
+            if now >= end:
+                break
+            due = start + sent * period
+            if due > now:
+                time.sleep(min(due - now, end - now))
+                continue
+            try:
+                bus.send(frames[sent % span])
+                sent += 1
+            except can.CanError:
+                errors += 1
+    finally:
+        bus.shutdown()
+    wall = time.monotonic() - start
+    print(json.dumps({"sent": sent, "errors": errors, "seconds": round(wall, 3),
+                      "rate": round(sent / wall, 1)}))
+    return 0
+
+
+def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
+    """A foreign transmitter or a flood for DISTURB_S."""
+    if scenario.name == "flood":
+        proc = transmit(robot.bus, 0x7F0, 8, FLOOD_RATE, span=16)
+    else:
+        can_id, dlc = (0x080, 0) if scenario.name == "foreign-sync" else (0x182, 8)
+        proc = transmit(robot.bus, can_id, dlc, FOREIGN_HZ)
+    t0 = time.monotonic()
+    out, _ = proc.communicate(timeout=DISTURB_S + 60)
+    sent = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    seen = any(e["event"] == "violated" for e in robot.events(t0))
+    healthy = robot.wait_healthy(RECOVER_S)
+    why = " ".join(w for w, bad in (("nothing noticed;", not seen),
+                                    (f"not healthy {RECOVER_S:g} s after;", not healthy)) if bad)
+    return trial(robot, scenario, t0, seen and healthy, why, sent=sent)
+
+
+def run_mqtt(robot: AgentRobot, scenario: Scenario) -> dict:
+    t0 = time.monotonic()
+    big = b"x" * (2 * 2**20)
+    if scenario.name == "mqtt-oversized":
+        for _ in range(5):
+            robot.publish(WATCHED_EVENTS[0], big)
+            time.sleep(DISTURB_S / 5)
+    elif scenario.name == "mqtt-retained":
+        robot.publish(WATCHED_EVENTS[2], big, retain=True)
+        robot.publish(WATCHED_EVENTS[3], MALFORMED[0], retain=True)
+        time.sleep(DISTURB_S)
+        for topic in (WATCHED_EVENTS[2], WATCHED_EVENTS[3]):
+            robot.publish(topic, b"", retain=True)  # an empty retained message clears it
+    else:
+        end = time.monotonic() + DISTURB_S
+        i = 0
+        while time.monotonic() < end:
+            for topic in WATCHED_EVENTS:
+                robot.publisher().publish(topic, MALFORMED[i % len(MALFORMED)], qos=0)
+            i += 1
+            time.sleep(0.05)
+    time.sleep(1.0)
+    lost = [e for e in robot.events(t0) if e["event"] == "channel lost"]
+    healthy = robot.wait_healthy(RECOVER_S)
+    report = robot.status() or {}
+    why = " ".join(w for w, bad in ((f"channel lost {len(lost)} times;", lost),
+                                    ("not healthy;", not healthy)) if bad)
+    return trial(robot, scenario, t0, healthy and not lost, why,
+                 malformed=(report.get("channel") or {}).get("mqtt", {}).get("malformed"))
+
+
+def _broker_pid(robot: AgentRobot) -> int | None:
+    import psutil
+
+    for proc in psutil.process_iter(["cmdline"]):
+        if (proc.info["cmdline"] or []) == robot.broker_argv:
+            return proc.pid
+    return None
+
+
+def run_broker_kill(robot: AgentRobot, scenario: Scenario) -> dict:
+    pid = _broker_pid(robot)
+    if pid is None:
+        return {"handled": False, "wrong": [], "why": "no broker process found"}
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGKILL)
+    healthy = robot.wait_healthy(RECOVER_S)
+    up = any(e["event"] == "channel up" for e in robot.events(t0))
+    why = " ".join(w for w, bad in (("channel never up again;", not up),
+                                    ("not healthy;", not healthy)) if bad)
+    return trial(robot, scenario, t0, healthy and up, why)
+
+
+def _kill(robot: AgentRobot, component: str) -> bool:
+    pid = robot.pid(component)
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def run_disk_full(robot: AgentRobot, scenario: Scenario, fs: Path) -> dict:
+    fill = fs / "fill"
+    with open(fill, "ab", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"x" * 4096)
+        except OSError:
+            pass
+    t0 = time.monotonic()
+    if not _kill(robot, "WorldModel"):
+        return {"handled": False, "wrong": [], "why": "WorldModel not running"}
+
+    def repaired_while_full() -> bool:
+        agent = (robot.status() or {}).get("agent", {})
+        return agent.get("event_log", {}).get("ok") is False and \
+            (agent.get("last_repair") or {}).get("components") == ["WorldModel"]
+
+    during = bool(wait(repaired_while_full, RECOVER_S, 0.2))
+    robot.wait_healthy(RECOVER_S)
+    fill.unlink()
+    written = bool(wait(lambda: ((robot.status() or {}).get("agent", {}).get("event_log", {})
+                                 .get("pending") == 0), RECOVER_S, 0.2))
+    events = robot.events(t0)
+    verbs = [e["event"] for e in events]
+    lines = robot.log.read_bytes().splitlines()
+    kept = "plan" in verbs and "recovered" in verbs and "event log recovered" in verbs and \
+        verbs.index("plan") < verbs.index("event log recovered")
+    walls = [e["wall"] for e in events if e["event"] != "event log recovered"]
+    once = len(set(lines)) == len(lines) and walls == sorted(walls)
+    why = " ".join(w for w, bad in (("not repaired while full;", not during),
+                                    ("ring never written;", not written),
+                                    ("full period's events missing;", not kept),
+                                    ("events twice or out of order;", not once)) if bad)
+    return trial(robot, scenario, t0, during and written and kept and once, why)
+
+
+def run_safe_state(robot: AgentRobot, scenario: Scenario) -> dict:
+    t0 = time.monotonic()
+    if not _kill(robot, "WorldModel"):
+        return {"handled": False, "wrong": [], "why": "WorldModel not running"}
+    wait(lambda: any(e["event"] == "recovered" for e in robot.events(t0)), RECOVER_S, 0.2)
+    wait(lambda: robot.pid("WorldModel"), 10, 0.2)
+    _kill(robot, "WorldModel")
+    gave_up = bool(wait(lambda: any(e["event"] == "permanent fault" for e in robot.events(t0)),
+                        RECOVER_S, 0.2))
+    if scenario.name == "safe-state-hangs":
+        def reported() -> bool:
+            state = (robot.status() or {}).get("agent", {}).get("safe_state", {})
+            return state.get("WorldModel", {}).get("state") == "running"
+    else:
+        def reported() -> bool:
+            return any(e["event"] == "safe state failed" for e in robot.events(t0))
+    told = bool(wait(reported, 40, 0.2))
+    time.sleep(1.0)
+    answers = robot.status() is not None
+    why = " ".join(w for w, bad in (("never gave up;", not gave_up),
+                                    ("safe state not reported;", not told),
+                                    ("status does not answer;", not answers)) if bad)
+    return trial(robot, scenario, t0, gave_up and told and answers, why)
+
+
+def run_sigkill(robot: AgentRobot, scenario: Scenario) -> dict:
+    t0 = time.monotonic()
+    robot.publish("candiag/inject/Motion", json.dumps({"fault": "deadlock"}).encode())
+    planned = wait(lambda: any(e["event"] == "plan" for e in robot.events(t0)), RECOVER_S, 0.02)
+    if not planned:
+        return trial(robot, scenario, t0, False, "no repair planned")
+    robot.kill_agent()
+    robot.start_agent()
+    healthy = robot.wait_healthy(RECOVER_S + START_S)
+    return trial(robot, scenario, t0, healthy, "not healthy after the restart", torn_allowed=1)
+
+
+# -- a run of one scenario, inside its namespace -----------------------------------------
+def child_run(name: str, stalls: int) -> int:
+    scenario = BY_NAME[name]
+    bus = recovery._bus()
+    workdir = Path(tempfile.mkdtemp(prefix="candiag-faults-"))
+    log_dir = None
+    if name == "disk-full":
+        log_dir = workdir / "fs"
+        log_dir.mkdir()
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k,mode=0755", "tmpfs",
+                        str(log_dir)], check=True)  # this namespace's own mount table
+    repair = None
+    if name in SAFE_STATES:
+        repair = {"rate_limit": {"burst": 1, "interval_s": 300}, "safe_state": SAFE_STATES[name]}
+    robot = AgentRobot(bus, workdir, log_dir=log_dir, repair=repair)
+    stop = threading.Event()
+    reaper = threading.Thread(target=reap_orphans, daemon=True, args=(
+        lambda: {p.pid for p in (robot.agent, robot.emulator) if p is not None}, stop))
+    reaper.start()
+    trials: list[dict] = []
+    try:
+        robot.start()
+        if not robot.wait_healthy(START_S):
+            print(json.dumps({"scenario": name, "error": "the robot did not come up healthy",
+                              "crashes": robot.crashes}))
+            return 0
+        if name in STALLS_S:
+            trials = run_stalls(robot, scenario, stalls)
+        elif name in ("foreign-sync", "foreign-tpdo", "flood"):
+            trials = [run_disturbance(robot, scenario)]
+        elif name.startswith("mqtt-"):
+            trials = [run_mqtt(robot, scenario)]
+        elif name == "broker-kill":
+            trials = [run_broker_kill(robot, scenario)]
+        elif name == "disk-full":
+            assert log_dir is not None
+            trials = [run_disk_full(robot, scenario, log_dir)]
+        elif name in SAFE_STATES:
+            trials = [run_safe_state(robot, scenario)]
+        elif name == "sigkill-repair":
+            trials = [run_sigkill(robot, scenario)]
+    finally:
+        robot.close()
+        stop.set()
+        if log_dir is not None:
+            subprocess.run(["umount", "-l", str(log_dir)], check=False)
+        shutil.rmtree(workdir, ignore_errors=True)
+    if robot.crashes:
+        for t in trials:
+            t["handled"] = False
+        if trials:
+            trials[-1]["why"] = "; ".join(filter(None, [trials[-1]["why"], *robot.crashes]))
+    print(json.dumps({"scenario": name, "trials": trials, "crashes": robot.crashes}))
+    return 0
+
+
+# -- outside --------------------------------------------------------------------------
+def summarize(name: str, answers: list[dict]) -> dict:
+    trials = [t for a in answers for t in a.get("trials", [])]
+    out = {"scenario": name, "breaks": list(BY_NAME[name].breaks), "tried": len(trials),
+           "handled": sum(t["handled"] for t in trials),
+           "wrong_repairs": sum(len(t["wrong"]) for t in trials),
+           "wrongly_repaired": sorted({c for t in trials for c in t["wrong"]}),
+           "crashes": sum(len(a.get("crashes", [])) for a in answers),
+           "errors": [a["error"] for a in answers if "error" in a],
+           "why": sorted({t["why"] for t in trials if t["why"]})}
+    rates = [t["sent"]["rate"] for t in trials if t.get("sent", {}).get("rate")]
+    if rates:
+        out["frames_per_s"] = {"min": min(rates), "max": max(rates)}
+    return out
+
+
+def print_table(summaries: list[dict], failures: list[str]) -> None:
+    head = ("scenario", "tried", "handled", "wrong repairs", "crashes", "note")
+    lines = [head]
+    for s in summaries:
+        note = ", ".join(s["wrongly_repaired"])
+        if "frames_per_s" in s:
+            note = f"{s['frames_per_s']['min']:,.0f}-{s['frames_per_s']['max']:,.0f} frames/s" + \
+                (f"; {note}" if note else "")
+        if s["errors"]:
+            note = "; ".join(s["errors"])
+        lines.append((s["scenario"], str(s["tried"]), str(s["handled"]), str(s["wrong_repairs"]),
+                      str(s["crashes"]), note or "-"))
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    for i, line in enumerate(lines):
+        print("  ".join(v.ljust(w) for v, w in zip(line, widths)).rstrip())
+        if i == 0:
+            print("  ".join("-" * w for w in widths))
+    total = {k: sum(s[k] for s in summaries) for k in ("tried", "handled", "wrong_repairs", "crashes")}
+    print(f"\n{total['handled']} of {total['tried']} trials handled; {total['wrong_repairs']} wrong "
+          f"repairs, {total['crashes']} agent crashes (goals: 0 and 0); note: what was wrongly "
+          f"repaired, the flood's rate reached (goal {FLOOD_RATE:,})")
+    for s in summaries:
+        for why in s["why"]:
+            print(f"  {s['scenario']}: {why}")
+    for failure in failures:
+        print(f"run failed: {failure}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=1, help="runs of each scenario (default 1)")
+    parser.add_argument("--stalls", type=int, default=10, help="stalls a run (default 10)")
+    parser.add_argument("--quick", action="store_true",
+                        help="one run a scenario, two stalls each: the matrix in a few minutes")
+    parser.add_argument("--scenarios", type=lambda s: [x for x in s.split(",") if x],
+                        help="only these (comma separated)")
+    parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    parser.add_argument("--child-run", help=argparse.SUPPRESS)
+    parser.add_argument("--transmit", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.transmit:
+        return child_transmit(json.loads(args.transmit))
+    if args.child_run:
+        from candiag.demo import environment
+
+        environment.end_with_parent()
+        return child_run(args.child_run, args.stalls)
+
+    names = args.scenarios or [s.name for s in SCENARIOS]
+    unknown = [n for n in names if n not in BY_NAME]
+    if unknown:
+        print(f"error: unknown scenario {', '.join(unknown)}; known scenarios: "
+              f"{', '.join(BY_NAME)}", file=sys.stderr)
+        return 2
+    if args.runs < 1 or args.stalls < 1:
+        print("error: --runs and --stalls must be at least 1", file=sys.stderr)
+        return 2
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        print("error: needs root and unshare (private network, PID and mount namespaces)",
+              file=sys.stderr)
+        return 2
+    runs, stalls = (1, 2) if args.quick else (args.runs, args.stalls)
+    summaries, failures = [], []
+    for name in names:
+        answers = []
+        for i in range(runs):
+            answer, err = recovery.in_namespace(
+                ["--child-run", name, "--stalls", str(stalls)], RUN_TIMEOUT_S, script=Path(__file__))
+            if answer is None:
+                failures.append(f"{name} run {i + 1}: "
+                                f"{err.strip().splitlines()[-1] if err.strip() else '?'}")
+                continue
+            answers.append(answer)
+        summary = summarize(name, answers)
+        summaries.append(summary)
+        if not args.json:
+            print(f"{name}: {summary['handled']}/{summary['tried']} handled, "
+                  f"{summary['wrong_repairs']} wrong repairs, {summary['crashes']} crashes",
+                  file=sys.stderr)
+    if args.json:
+        for s in summaries:
+            print(json.dumps(s))
+        for failure in failures:
+            print(json.dumps({"failure": failure}))
+    else:
+        print_table(summaries, failures)
+    return 0 if not failures else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
