@@ -52,8 +52,9 @@ The scenarios and when a trial is **handled**:
   retained malformed one on watched topics, kept for :data:`DISTURB_S`
   then cleared. Handled: as ``mqtt-oversized``.
 - ``mqtt-malformed`` (breaks nothing): payloads no observer can take
-  (not JSON, not an object, bytes that are no UTF-8) on every watched
-  event topic, 20 a second each for :data:`DISTURB_S`. Handled: as
+  (not JSON, not an object, bytes that are no UTF-8, empty) on every
+  topic the tap watches (events, calls' requests and responses), 20 a
+  second each for :data:`DISTURB_S`. Handled: as
   ``mqtt-oversized``.
 - ``broker-kill`` (breaks mqtt): the broker killed with SIGKILL (the agent
   launched it, so it is the agent's to restart). Handled: the channel up
@@ -108,6 +109,9 @@ import recovery  # noqa: E402  (the namespaces and the bus inside them)
 DISTURB_S = 5.0
 #: How long after a disturbance the robot may take to be healthy again.
 RECOVER_S = 20.0
+#: How long after a disturbance its effects are awaited (a diagnosis due
+#: after the settle time, the repair it brings) before the robot is judged.
+AFTER_S = 2.0
 #: How long a stall is watched after the agent is let go.
 STALL_WATCH_S = 6.0
 #: How long the robot may take to come up.
@@ -122,8 +126,6 @@ SAFE_STATES = {
     "safe-state-hangs": [sys.executable, "-c", "import time; time.sleep(3600)"],
     "safe-state-missing": ["/nonexistent/candiag-safe-state"],
 }
-WATCHED_EVENTS = ("robot/event/MotionDelta", "robot/event/ObjectMeasurement",
-                  "robot/event/WorldState", "robot/event/Plan", "robot/event/Behavior")
 MALFORMED = (b"not json", b"[1, 2]", b"\xff\xfe\x00", b"{\"truncated\": ", b"")
 
 
@@ -287,11 +289,27 @@ class AgentRobot:
                                  client_id=f"candiag-faults-{os.getpid()}")
             client.connect("127.0.0.1", self.port)
             client.loop_start()
+            if not wait(client.is_connected, 10):
+                raise SystemExit("error: the benchmark's publisher could not connect")
             self._publisher = client
         return self._publisher
 
     def publish(self, topic: str, payload: bytes, retain: bool = False) -> None:
         self.publisher().publish(topic, payload, qos=1, retain=retain).wait_for_publish(timeout=10)
+
+    def topics(self) -> list[str]:
+        """Every topic the agent's tap watches: events, calls' requests and
+        responses."""
+        from candiag.model import load_model
+        from candiag.sources.channel import call_pair, watched_topics
+
+        events, calls = watched_topics(load_model(self.model), "mqtt")
+        return [*events, *(t for call in calls for t in call_pair(call))]
+
+    def unwell(self) -> dict:
+        """What the last status names violated or unknown."""
+        report = self.status() or {}
+        return {"violated": report.get("violated"), "unknown": report.get("unknown")}
 
 
 def _free_port() -> int:
@@ -378,8 +396,11 @@ def trial(robot: AgentRobot, scenario: Scenario, t0: float, ok: bool, why: str,
         reasons.append(f"torn log lines: {torn}")
     if not alive:
         reasons.append("agent not running")
+    verbs: dict[str, int] = {}
+    for e in events:
+        verbs[e["event"]] = verbs.get(e["event"], 0) + 1
     return {"handled": ok and not wrong and len(torn) <= torn_allowed and alive,
-            "wrong": wrong, "why": "; ".join(reasons), **extra}
+            "wrong": wrong, "why": "; ".join(reasons), "events": verbs, **extra}
 
 
 # -- the scenarios --------------------------------------------------------------------
@@ -401,7 +422,7 @@ def run_stalls(robot: AgentRobot, scenario: Scenario, stalls: int) -> list[dict]
                  if e["event"] == "diagnosis" and e.get("components")]
         ok = healthy and not named
         why = (f"diagnoses after the stall: {named}" if named else "") + \
-            ("" if healthy else " not healthy after the stall")
+            ("" if healthy else f" not healthy after the stall: {robot.unwell()}")
         out.append(trial(robot, scenario, t0, ok, why.strip(),
                          stalled_events=sum(e["event"] == "stalled" for e in robot.events(t0))))
     return out
@@ -461,6 +482,7 @@ def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
     t0 = time.monotonic()
     out, _ = proc.communicate(timeout=DISTURB_S + 60)
     sent = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    time.sleep(AFTER_S)  # a diagnosis still due comes, and counts
     seen = any(e["event"] == "violated" for e in robot.events(t0))
     healthy = robot.wait_healthy(RECOVER_S)
     why = " ".join(w for w, bad in (("nothing noticed;", not seen),
@@ -471,25 +493,27 @@ def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
 def run_mqtt(robot: AgentRobot, scenario: Scenario) -> dict:
     t0 = time.monotonic()
     big = b"x" * (2 * 2**20)
+    topics = robot.topics()
     if scenario.name == "mqtt-oversized":
         for _ in range(5):
-            robot.publish(WATCHED_EVENTS[0], big)
+            robot.publish(topics[0], big)
             time.sleep(DISTURB_S / 5)
     elif scenario.name == "mqtt-retained":
-        robot.publish(WATCHED_EVENTS[2], big, retain=True)
-        robot.publish(WATCHED_EVENTS[3], MALFORMED[0], retain=True)
+        retained = (topics[1], topics[-1])  # an event, a call's response
+        robot.publish(retained[0], big, retain=True)
+        robot.publish(retained[1], MALFORMED[0], retain=True)
         time.sleep(DISTURB_S)
-        for topic in (WATCHED_EVENTS[2], WATCHED_EVENTS[3]):
+        for topic in retained:
             robot.publish(topic, b"", retain=True)  # an empty retained message clears it
     else:
         end = time.monotonic() + DISTURB_S
         i = 0
         while time.monotonic() < end:
-            for topic in WATCHED_EVENTS:
+            for topic in topics:
                 robot.publisher().publish(topic, MALFORMED[i % len(MALFORMED)], qos=0)
             i += 1
             time.sleep(0.05)
-    time.sleep(1.0)
+    time.sleep(AFTER_S)
     lost = [e for e in robot.events(t0) if e["event"] == "channel lost"]
     healthy = robot.wait_healthy(RECOVER_S)
     report = robot.status() or {}
@@ -514,11 +538,15 @@ def run_broker_kill(robot: AgentRobot, scenario: Scenario) -> dict:
         return {"handled": False, "wrong": [], "why": "no broker process found"}
     t0 = time.monotonic()
     os.kill(pid, signal.SIGKILL)
+    lost = bool(wait(lambda: any(e["event"] == "channel lost" for e in robot.events(t0)),
+                     RECOVER_S, 0.1))
+    up = bool(wait(lambda: any(e["event"] == "channel up" for e in robot.events(t0)),
+                   RECOVER_S, 0.1))
     healthy = robot.wait_healthy(RECOVER_S)
-    up = any(e["event"] == "channel up" for e in robot.events(t0))
-    why = " ".join(w for w, bad in (("channel never up again;", not up),
+    why = " ".join(w for w, bad in (("the loss never noticed;", not lost),
+                                    ("channel never up again;", not up),
                                     ("not healthy;", not healthy)) if bad)
-    return trial(robot, scenario, t0, healthy and up, why)
+    return trial(robot, scenario, t0, lost and healthy and up, why, **robot.unwell())
 
 
 def _kill(robot: AgentRobot, component: str) -> bool:
@@ -670,7 +698,7 @@ def summarize(name: str, answers: list[dict]) -> dict:
            "wrongly_repaired": sorted({c for t in trials for c in t["wrong"]}),
            "crashes": sum(len(a.get("crashes", [])) for a in answers),
            "errors": [a["error"] for a in answers if "error" in a],
-           "why": sorted({t["why"] for t in trials if t["why"]})}
+           "why": sorted({t["why"] for t in trials if t["why"]}), "trials": trials}
     rates = [t["sent"]["rate"] for t in trials if t.get("sent", {}).get("rate")]
     if rates:
         out["frames_per_s"] = {"min": min(rates), "max": max(rates)}
