@@ -42,9 +42,9 @@ The scenarios and when a trial is **handled**:
   seen), and the robot healthy within :data:`RECOVER_S` after it stops.
 - ``foreign-tpdo``: the same on the drive's TPDO1 id (0x182, DLC 8).
 - ``flood`` (breaks the bus can0: a restart of the bus is no wrong
-  repair): unknown ids (0x7F0-0x7FF) sent as fast as the transmitter can
-  up to 50,000 frames/s for :data:`DISTURB_S`; the rate reached is
-  printed. Handled: as for the foreign transmitters.
+  repair): unknown ids (0x7F0-0x7FF) from :data:`FLOOD_SENDERS`
+  transmitters, together up to 50,000 frames/s for :data:`DISTURB_S`; the
+  rate reached is printed. Handled: as for the foreign transmitters.
 - ``mqtt-oversized`` (breaks nothing): five 2 MiB messages on a watched
   event topic. Handled: the tap's connection kept (no ``channel lost``),
   the robot healthy at the end.
@@ -117,6 +117,10 @@ STALL_WATCH_S = 6.0
 #: How long the robot may take to come up.
 START_S = 60.0
 FLOOD_RATE = 50_000
+#: The flood's transmitter processes (one reaches about 22,000 frames/s
+#: here beside the robot: python-can's udp_multicast costs the sender a
+#: copy per receiving socket)
+FLOOD_SENDERS = 2
 FOREIGN_HZ = 100.0
 STALLS_S = {"stall-1s": 1.0, "stall-3s": 3.0, "stall-10s": 10.0}
 #: A run's time limit (the 10 s stalls, ten of them, and the robot's start).
@@ -473,20 +477,26 @@ def child_transmit(spec: dict) -> int:
 
 
 def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
-    """A foreign transmitter or a flood for DISTURB_S."""
+    """A foreign transmitter, or a flood from FLOOD_SENDERS, for DISTURB_S."""
+    t0 = time.monotonic()
     if scenario.name == "flood":
-        proc = transmit(robot.bus, 0x7F0, 8, FLOOD_RATE, span=16)
+        span = 16 // FLOOD_SENDERS
+        procs = [transmit(robot.bus, 0x7F0 + i * span, 8, FLOOD_RATE / FLOOD_SENDERS, span=span)
+                 for i in range(FLOOD_SENDERS)]
     else:
         can_id, dlc = (0x080, 0) if scenario.name == "foreign-sync" else (0x182, 8)
-        proc = transmit(robot.bus, can_id, dlc, FOREIGN_HZ)
-    t0 = time.monotonic()
-    out, _ = proc.communicate(timeout=DISTURB_S + 60)
-    sent = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        procs = [transmit(robot.bus, can_id, dlc, FOREIGN_HZ)]
+    answers = [proc.communicate(timeout=DISTURB_S + 60)[0].strip() for proc in procs]
+    each = [json.loads(out.splitlines()[-1]) for out in answers if out]
+    sent = {"senders": len(procs), "sent": sum(a["sent"] for a in each),
+            "errors": sum(a["errors"] for a in each), "rate": sum(a["rate"] for a in each)}
     time.sleep(AFTER_S)  # a diagnosis still due comes, and counts
     seen = any(e["event"] == "violated" for e in robot.events(t0))
     healthy = robot.wait_healthy(RECOVER_S)
     why = " ".join(w for w, bad in (("nothing noticed;", not seen),
-                                    (f"not healthy {RECOVER_S:g} s after;", not healthy)) if bad)
+                                    (f"not healthy {RECOVER_S:g} s after;", not healthy),
+                                    (f"{len(procs) - len(each)} transmitters said nothing;",
+                                     len(each) < len(procs))) if bad)
     return trial(robot, scenario, t0, seen and healthy, why, sent=sent)
 
 
