@@ -94,16 +94,16 @@ import sys
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import recovery  # noqa: E402  (the namespaces and the bus inside them)
+from candiag.demo.robot import wait_for  # noqa: E402
 
 #: How long a disturbance lasts (foreign transmitters, floods, MQTT junk).
 DISTURB_S = 5.0
@@ -180,10 +180,10 @@ class AgentRobot:
 
     def __init__(self, bus, workdir: Path, *, log_dir: Path | None = None,
                  repair: dict | None = None) -> None:
-        from candiag.sources.broker import make_broker
+        from candiag.sources.broker import free_port, make_broker
 
         self.bus, self.workdir = bus, workdir
-        self.port = _free_port()
+        self.port = free_port()
         broker = make_broker(self.port, workdir / "broker")
         broker.write_config()
         self.broker_argv = broker.argv()
@@ -272,7 +272,7 @@ class AgentRobot:
         return bool(report and report.get("healthy"))
 
     def wait_healthy(self, timeout_s: float) -> bool:
-        return wait(lambda: self.alive() and self.healthy(), timeout_s, 0.2)
+        return wait_for(lambda: self.alive() and self.healthy(), timeout_s, 0.2)
 
     def events(self, since: float = float("-inf")) -> list[dict]:
         from candiag.agent.eventlog import read_events
@@ -293,7 +293,7 @@ class AgentRobot:
                                  client_id=f"candiag-faults-{os.getpid()}")
             client.connect("127.0.0.1", self.port)
             client.loop_start()
-            if not wait(client.is_connected, 10):
+            if not wait_for(client.is_connected, 10):
                 raise SystemExit("error: the benchmark's publisher could not connect")
             self._publisher = client
         return self._publisher
@@ -314,21 +314,6 @@ class AgentRobot:
         """What the last status names violated or unknown."""
         report = self.status() or {}
         return {"violated": report.get("violated"), "unknown": report.get("unknown")}
-
-
-def _free_port() -> int:
-    from candiag.sources.broker import free_port
-
-    return free_port()
-
-
-def wait(predicate: Callable[[], object], timeout_s: float, poll_s: float = 0.05) -> object:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value or time.monotonic() >= deadline:
-            return value
-        time.sleep(poll_s)
 
 
 def reap_orphans(keep: Callable[[], set[int]], stop: threading.Event) -> None:
@@ -548,9 +533,9 @@ def run_broker_kill(robot: AgentRobot, scenario: Scenario) -> dict:
         return {"handled": False, "wrong": [], "why": "no broker process found"}
     t0 = time.monotonic()
     os.kill(pid, signal.SIGKILL)
-    lost = bool(wait(lambda: any(e["event"] == "channel lost" for e in robot.events(t0)),
+    lost = bool(wait_for(lambda: any(e["event"] == "channel lost" for e in robot.events(t0)),
                      RECOVER_S, 0.1))
-    up = bool(wait(lambda: any(e["event"] == "channel up" for e in robot.events(t0)),
+    up = bool(wait_for(lambda: any(e["event"] == "channel up" for e in robot.events(t0)),
                    RECOVER_S, 0.1))
     healthy = robot.wait_healthy(RECOVER_S)
     why = " ".join(w for w, bad in (("the loss never noticed;", not lost),
@@ -587,10 +572,10 @@ def run_disk_full(robot: AgentRobot, scenario: Scenario, fs: Path) -> dict:
         return agent.get("event_log", {}).get("ok") is False and \
             (agent.get("last_repair") or {}).get("components") == ["WorldModel"]
 
-    during = bool(wait(repaired_while_full, RECOVER_S, 0.2))
+    during = bool(wait_for(repaired_while_full, RECOVER_S, 0.2))
     robot.wait_healthy(RECOVER_S)
     fill.unlink()
-    written = bool(wait(lambda: ((robot.status() or {}).get("agent", {}).get("event_log", {})
+    written = bool(wait_for(lambda: ((robot.status() or {}).get("agent", {}).get("event_log", {})
                                  .get("pending") == 0), RECOVER_S, 0.2))
     events = robot.events(t0)
     verbs = [e["event"] for e in events]
@@ -610,10 +595,10 @@ def run_safe_state(robot: AgentRobot, scenario: Scenario) -> dict:
     t0 = time.monotonic()
     if not _kill(robot, "WorldModel"):
         return {"handled": False, "wrong": [], "why": "WorldModel not running"}
-    wait(lambda: any(e["event"] == "recovered" for e in robot.events(t0)), RECOVER_S, 0.2)
-    wait(lambda: robot.pid("WorldModel"), 10, 0.2)
+    wait_for(lambda: any(e["event"] == "recovered" for e in robot.events(t0)), RECOVER_S, 0.2)
+    wait_for(lambda: robot.pid("WorldModel"), 10, 0.2)
     _kill(robot, "WorldModel")
-    gave_up = bool(wait(lambda: any(e["event"] == "permanent fault" for e in robot.events(t0)),
+    gave_up = bool(wait_for(lambda: any(e["event"] == "permanent fault" for e in robot.events(t0)),
                         RECOVER_S, 0.2))
     if scenario.name == "safe-state-hangs":
         def reported() -> bool:
@@ -622,7 +607,7 @@ def run_safe_state(robot: AgentRobot, scenario: Scenario) -> dict:
     else:
         def reported() -> bool:
             return any(e["event"] == "safe state failed" for e in robot.events(t0))
-    told = bool(wait(reported, 40, 0.2))
+    told = bool(wait_for(reported, 40, 0.2))
     time.sleep(1.0)
     answers = robot.status() is not None
     why = " ".join(w for w, bad in (("never gave up;", not gave_up),
@@ -634,7 +619,7 @@ def run_safe_state(robot: AgentRobot, scenario: Scenario) -> dict:
 def run_sigkill(robot: AgentRobot, scenario: Scenario) -> dict:
     t0 = time.monotonic()
     robot.publish("candiag/inject/Motion", json.dumps({"fault": "deadlock"}).encode())
-    planned = wait(lambda: any(e["event"] == "plan" for e in robot.events(t0)), RECOVER_S, 0.02)
+    planned = wait_for(lambda: any(e["event"] == "plan" for e in robot.events(t0)), RECOVER_S, 0.02)
     if not planned:
         return trial(robot, scenario, t0, False, "no repair planned")
     robot.kill_agent()
@@ -732,8 +717,10 @@ def print_table(summaries: list[dict], failures: list[str]) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(line, widths)).rstrip())
         if i == 0:
             print("  ".join("-" * w for w in widths))
-    total = {k: sum(s[k] for s in summaries) for k in ("tried", "handled", "wrong_repairs", "crashes")}
-    print(f"\n{total['handled']} of {total['tried']} trials handled; {total['wrong_repairs']} wrong "
+    total = {k: sum(s[k] for s in summaries)
+             for k in ("tried", "handled", "wrong_repairs", "crashes")}
+    print(f"\n{total['handled']} of {total['tried']} trials handled; "
+          f"{total['wrong_repairs']} wrong "
           f"repairs, {total['crashes']} agent crashes (goals: 0 and 0); note: what was wrongly "
           f"repaired, the flood's rate reached (goal {FLOOD_RATE:,})")
     for s in summaries:
@@ -783,7 +770,8 @@ def main() -> int:
         answers = []
         for i in range(runs):
             answer, err = recovery.in_namespace(
-                ["--child-run", name, "--stalls", str(stalls)], RUN_TIMEOUT_S, script=Path(__file__))
+                ["--child-run", name, "--stalls", str(stalls)], RUN_TIMEOUT_S,
+                script=Path(__file__))
             if answer is None:
                 failures.append(f"{name} run {i + 1}: "
                                 f"{err.strip().splitlines()[-1] if err.strip() else '?'}")

@@ -24,7 +24,8 @@ def test_frames_benchmark_runs():
 def _faults_module():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("faults_benchmark", ROOT / "benchmarks" / "faults.py")
+    spec = importlib.util.spec_from_file_location("faults_benchmark",
+                                                  ROOT / "benchmarks" / "faults.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
