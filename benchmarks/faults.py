@@ -49,8 +49,12 @@ The scenarios and when a trial is **handled**:
   event topic. Handled: the tap's connection kept (no ``channel lost``),
   the robot healthy at the end.
 - ``mqtt-retained`` (breaks nothing): a retained 2 MiB message and a
-  retained malformed one on watched topics, kept for :data:`DISTURB_S`
-  then cleared. Handled: as ``mqtt-oversized``.
+  retained malformed one on watched topics; then a client connects with
+  the tap's client id (taken from the broker's log), so that the broker
+  closes the tap's connection and the tap, connecting again, is sent both
+  as retained messages; cleared after :data:`DISTURB_S`. Handled: that one
+  loss of the channel and one ``channel up`` after it, no other, and the
+  robot healthy at the end.
 - ``mqtt-malformed`` (breaks nothing): payloads no observer can take
   (not JSON, not an object, bytes that are no UTF-8, empty) on every
   topic the tap watches (events, calls' requests and responses), 20 a
@@ -72,12 +76,14 @@ The scenarios and when a trial is **handled**:
   in ``status``), and keeps watching (``status`` answers, the agent alive).
 - ``sigkill-repair`` (breaks Motion: BehaviorEngine and Motion may be
   restarted): Motion deadlocked; the agent killed with SIGKILL as soon as
-  its repair plan is logged, and started again. Handled: the second agent
-  brings the robot back healthy within :data:`RECOVER_S`; the log may hold
-  one torn line, where the first agent died, and no other.
+  its repair plan is logged, and started again. Handled: the kill came
+  inside the repair (the log of the first agent has the plan, not its
+  end), the second agent brings the robot back healthy within
+  :data:`RECOVER_S` + :data:`START_S`; the log may hold one torn line,
+  where the first agent died, and no other.
 
 Usage: sudo python benchmarks/faults.py [--quick] [--runs N] [--stalls N]
-[--scenarios a,b] [--json]
+[--scenarios a,b] [--json] [--keep DIR]
 (``--json``: one object per line, one per scenario, then one with the
 flood's rate).
 """
@@ -125,6 +131,12 @@ FOREIGN_HZ = 100.0
 STALLS_S = {"stall-1s": 1.0, "stall-3s": 3.0, "stall-10s": 10.0}
 #: A run's time limit (the 10 s stalls, ten of them, and the robot's start).
 RUN_TIMEOUT_S = 600
+#: An interpreter option (``-X``, ignored) in the services' command lines:
+#: an agent finds a service by command line, and one running the robot's
+#: model in the host's PID namespace sees the processes of every namespace
+#: below it; without the tag it takes the matrix's services for its own
+#: and stops them when it exits (seen here while others ran tests).
+ADOPT_TAG = "candiag-fault-matrix"
 SAFE_STATES = {
     "safe-state-fails": [sys.executable, "-c", "raise SystemExit(3)"],
     "safe-state-hangs": [sys.executable, "-c", "import time; time.sleep(3600)"],
@@ -154,9 +166,10 @@ BY_NAME = {s.name: s for s in SCENARIOS}
 def write_model(bus, broker_argv: list[str], port: int, path: Path,
                 repair: dict | None = None) -> Path:
     """models/robot.yaml for ``candiag run``: on ``bus``, the broker run
-    by the agent, the services started with this Python (the services'
-    environment comes from the agent's: :meth:`AgentRobot.env`), and
-    ``repair`` added to WorldModel's repair settings."""
+    by the agent, the services started with this Python and
+    :data:`ADOPT_TAG` (the services' environment comes from the agent's:
+    :meth:`AgentRobot.env`), and ``repair`` added to WorldModel's repair
+    settings."""
     import yaml
 
     from candiag.demo.robot import ROBOT_YAML
@@ -168,7 +181,7 @@ def write_model(bus, broker_argv: list[str], port: int, path: Path,
         node["eds"] = str(ROBOT_YAML.parent / node["eds"])
     for service in doc["services"].values():
         if service["run"][0] in ("python3", "python"):
-            service["run"][0] = sys.executable
+            service["run"][:1] = [sys.executable, "-X", ADOPT_TAG]
     if repair:
         doc["services"]["WorldModel"]["repair"] = repair
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
@@ -309,6 +322,24 @@ class AgentRobot:
 
         events, calls = watched_topics(load_model(self.model), "mqtt")
         return [*events, *(t for call in calls for t in call_pair(call))]
+
+    def take_over_tap(self) -> None:
+        """Connect with the agent's tap's client id (from the broker's log):
+        the broker closes the tap's connection (MQTT 3.1.1, 3.1.4), and
+        the tap connects again."""
+        import re
+        import socket
+
+        from candiag.sources import mqttwire
+
+        log = (self.workdir / "logs" / "mqtt.log").read_text(errors="replace")
+        ids = re.findall(r" as (candiag-tap-[0-9a-f-]+)", log)
+        if not ids:
+            raise SystemExit("error: no tap client id in the broker's log")
+        with socket.create_connection(("127.0.0.1", self.port), timeout=5) as sock:
+            sock.sendall(mqttwire.connect(ids[-1], 10))
+            sock.recv(4)  # CONNACK
+            sock.sendall(mqttwire.disconnect())
 
     def unwell(self) -> dict:
         """What the last status names violated or unknown."""
@@ -497,6 +528,8 @@ def run_mqtt(robot: AgentRobot, scenario: Scenario) -> dict:
         retained = (topics[1], topics[-1])  # an event, a call's response
         robot.publish(retained[0], big, retain=True)
         robot.publish(retained[1], MALFORMED[0], retain=True)
+        time.sleep(1.0)
+        robot.take_over_tap()  # its reconnect gets both again, as retained messages
         time.sleep(DISTURB_S)
         for topic in retained:
             robot.publish(topic, b"", retain=True)  # an empty retained message clears it
@@ -509,12 +542,16 @@ def run_mqtt(robot: AgentRobot, scenario: Scenario) -> dict:
             i += 1
             time.sleep(0.05)
     time.sleep(AFTER_S)
-    lost = [e for e in robot.events(t0) if e["event"] == "channel lost"]
+    events = robot.events(t0)
+    lost = sum(e["event"] == "channel lost" for e in events)
+    up = sum(e["event"] == "channel up" for e in events)
     healthy = robot.wait_healthy(RECOVER_S)
     report = robot.status() or {}
-    why = " ".join(w for w, bad in ((f"channel lost {len(lost)} times;", lost),
+    losses = 1 if scenario.name == "mqtt-retained" else 0  # the take-over's
+    why = " ".join(w for w, bad in ((f"channel lost {lost} times;", lost != losses),
+                                    (f"channel up {up} times;", up != losses),
                                     ("not healthy;", not healthy)) if bad)
-    return trial(robot, scenario, t0, healthy and not lost, why,
+    return trial(robot, scenario, t0, healthy and lost == up == losses, why,
                  malformed=(report.get("channel") or {}).get("mqtt", {}).get("malformed"))
 
 
@@ -623,13 +660,17 @@ def run_sigkill(robot: AgentRobot, scenario: Scenario) -> dict:
     if not planned:
         return trial(robot, scenario, t0, False, "no repair planned")
     robot.kill_agent()
+    verbs = [e["event"] for e in robot.events(t0)]
+    in_repair = "repaired" not in verbs and "repair failed" not in verbs
     robot.start_agent()
     healthy = robot.wait_healthy(RECOVER_S + START_S)
-    return trial(robot, scenario, t0, healthy, "not healthy after the restart", torn_allowed=1)
+    why = " ".join(w for w, bad in (("killed after the repair had ended;", not in_repair),
+                                    ("not healthy after the restart;", not healthy)) if bad)
+    return trial(robot, scenario, t0, in_repair and healthy, why, torn_allowed=1)
 
 
 # -- a run of one scenario, inside its namespace -----------------------------------------
-def child_run(name: str, stalls: int) -> int:
+def child_run(name: str, stalls: int, keep: Path | None) -> int:
     scenario = BY_NAME[name]
     bus = recovery._bus()
     workdir = Path(tempfile.mkdtemp(prefix="candiag-faults-"))
@@ -672,6 +713,9 @@ def child_run(name: str, stalls: int) -> int:
     finally:
         robot.close()
         stop.set()
+        if keep is not None:  # the event log, the agent's log, the services' logs
+            shutil.copytree(workdir, keep / f"{name}-{os.getpid()}-{int(time.time())}",
+                            ignore=shutil.ignore_patterns("*.sock", "fill"))
         if log_dir is not None:
             subprocess.run(["umount", "-l", str(log_dir)], check=False)
         shutil.rmtree(workdir, ignore_errors=True)
@@ -739,6 +783,8 @@ def main() -> int:
     parser.add_argument("--scenarios", type=lambda s: [x for x in s.split(",") if x],
                         help="only these (comma separated)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    parser.add_argument("--keep", type=Path, metavar="DIR",
+                        help="keep each run's event log and logs in DIR")
     parser.add_argument("--child-run", help=argparse.SUPPRESS)
     parser.add_argument("--transmit", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -749,7 +795,7 @@ def main() -> int:
         from candiag.demo import environment
 
         environment.end_with_parent()
-        return child_run(args.child_run, args.stalls)
+        return child_run(args.child_run, args.stalls, args.keep)
 
     names = args.scenarios or [s.name for s in SCENARIOS]
     unknown = [n for n in names if n not in BY_NAME]
@@ -764,13 +810,16 @@ def main() -> int:
         print("error: needs root and unshare (private network, PID and mount namespaces)",
               file=sys.stderr)
         return 2
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
     runs, stalls = (1, 2) if args.quick else (args.runs, args.stalls)
     summaries, failures = [], []
     for name in names:
         answers = []
         for i in range(runs):
+            keep = ["--keep", str(args.keep.resolve())] if args.keep else []
             answer, err = recovery.in_namespace(
-                ["--child-run", name, "--stalls", str(stalls)], RUN_TIMEOUT_S,
+                ["--child-run", name, "--stalls", str(stalls), *keep], RUN_TIMEOUT_S,
                 script=Path(__file__))
             if answer is None:
                 failures.append(f"{name} run {i + 1}: "
