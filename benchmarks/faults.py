@@ -39,7 +39,8 @@ The scenarios and when a trial is **handled**:
   is nobody's in the model): a transmitter of its own sends frames with
   SYNC's id (0x080, DLC 0) at 100 Hz for :data:`DISTURB_S`; the real SYNC
   goes on. Handled: an observer violated while it lasts (the fault is
-  seen), and the robot healthy within :data:`RECOVER_S` after it stops.
+  seen), and the robot healthy again after it stops (within
+  :data:`AFTER_S` + :data:`RECOVER_S`).
 - ``foreign-tpdo``: the same on the drive's TPDO1 id (0x182, DLC 8).
 - ``flood`` (breaks the bus can0: a restart of the bus is no wrong
   repair): unknown ids (0x7F0-0x7FF) from :data:`FLOOD_SENDERS`
@@ -84,8 +85,10 @@ The scenarios and when a trial is **handled**:
 
 Usage: sudo python benchmarks/faults.py [--quick] [--runs N] [--stalls N]
 [--scenarios a,b] [--json] [--keep DIR]
-(``--json``: one object per line, one per scenario, then one with the
-flood's rate).
+(``--quick``: one run of each scenario and two stalls, a few minutes;
+``--json``: one object per line, one per scenario with its trials, the
+flood's with ``frames_per_s``, then one per run that failed; ``--keep``:
+each run's event log, agent log and services' logs in DIR).
 """
 
 from __future__ import annotations
