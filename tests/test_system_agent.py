@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -49,10 +50,10 @@ SERVICES = ["CAN", "Laser", "Vision", "Motion", "Sonar", "WorldModel", "GoalLoca
             "BehaviorEngine", "Planner"]
 
 
-def candiag(*args: str, timeout: float = CLI_TIMEOUT_S,
-            prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+def candiag(*args: str, timeout: float = CLI_TIMEOUT_S, prefix: tuple[str, ...] = (),
+            env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([*prefix, sys.executable, "-m", "candiag", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05):
@@ -80,7 +81,7 @@ class RunningDemo:
         with open(self.out_path, "w") as out:
             self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out,
                                          stderr=subprocess.STDOUT, text=True)
-        self.control_socket = self.tmpdir / "candiag-demo.sock"
+        self.control_socket = self.tmpdir / f"candiag-{os.geteuid()}" / "demo.sock"
         self.agent_socket: Path | None = None
         self.workdir: Path | None = None
         self.port: int | None = None
@@ -148,11 +149,18 @@ def status(demo: RunningDemo, *args: str) -> tuple[int, dict]:
 
 def status_until(demo: RunningDemo, code: int, *, timeout_s: float, poll_s: float,
                  also=lambda report: True) -> dict | None:
-    """The first report whose ``status`` exits ``code`` (and that passes
-    ``also``), or None after ``timeout_s``."""
+    """The first report for which ``candiag status`` exits ``code`` (and
+    that passes ``also``), or None after ``timeout_s``. Asked over the control
+    socket in this process, as ``status`` asks it: a new ``candiag status``
+    takes 0.3 s to start on a quiet machine and over a second on a loaded one,
+    longer than a repaired fault lasts. (The command's own exit statuses are
+    checked by the other tests here.)"""
+    from candiag.agent.control import query
+
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        got, report = status(demo)
+        report = query(demo.agent_socket, {"cmd": "status"})
+        got = 0 if report.get("healthy") else 1  # _do_status's exit status
         if got == code and also(report):
             return report
         time.sleep(poll_s)
@@ -222,7 +230,7 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert (proc.returncode, proc.stdout.strip()) == (0, "injected: kill-worldmodel"), proc.stderr
 
     # the agent diagnoses after its settle time (~1 s) and repairs: poll quickly
-    broken = status_until(demo, 1, timeout_s=10, poll_s=0.0)
+    broken = status_until(demo, 1, timeout_s=10, poll_s=0.02)
     assert broken is not None, "no status showed the killed WorldModel"
     assert broken["healthy"] is False
     assert {"worldmodel_alive", "world_state"} & set(broken["violated"]), broken["violated"]
@@ -239,6 +247,148 @@ def test_status_while_a_fault_is_present_exits_1_and_0_once_repaired(demo):
     assert repair["recovered_at"] is not None
     new_pid = next(s["pid"] for s in report["services"] if s["id"] == "WorldModel")
     assert new_pid != old_pid
+
+
+@needs_netns
+def test_status_and_inject_find_the_demo_without_options(demo, tmp_path):
+    """The demo's control socket is in a private directory (0700) under its
+    TMPDIR; with no agent's socket at the default, status asks the demo."""
+    assert stat.S_IMODE(os.stat(demo.control_socket.parent).st_mode) == 0o700
+    env = {k: v for k, v in os.environ.items() if k != "CANDIAG_SOCKET"}
+    env.update(TMPDIR=str(demo.tmpdir), XDG_RUNTIME_DIR=str(tmp_path))  # no agent's socket there
+    proc = candiag("status", "--json", env=env)
+    assert proc.returncode in (0, 1), proc.stderr
+    assert json.loads(proc.stdout)["model"] == "robot"
+    proc = candiag("inject", "preop-sonar", env=env)
+    assert (proc.returncode, proc.stdout) == (0, "injected: preop-sonar\n"), proc.stderr
+    # the fault reached the robot: the agent repaired the sonar (and the
+    # next tests want the robot whole again)
+    repaired = status_until(demo, 0, timeout_s=30, poll_s=0.2, also=lambda r: (
+        (r["agent"]["last_repair"] or {}).get("components") == ["sonar"]
+        and all(o["state"] == "ok" for o in r["observers"])))
+    assert repaired is not None, "no repair of the sonar within 30 s"
+
+
+STALL_S = 5.0  # without the stall detection: {can0, mqtt} restarted (3 s: not always)
+
+
+@needs_netns
+def test_a_stalled_agent_diagnoses_nothing_from_the_time_it_was_stopped(demo):
+    """SIGSTOP the agent (the demo's process; the robot's services, nodes
+    and broker run on) for STALL_S, then SIGCONT: a paused VM or a debugger
+    must not look like the whole robot gone silent."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    (agent,) = [p for p in psutil.Process(demo.init_pid()).children()
+                if "demo" in p.cmdline()]
+    agent.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(STALL_S)
+    finally:
+        agent.send_signal(signal.SIGCONT)
+
+    def stalled() -> list[dict]:
+        return [e for e in _events(log)[seen:] if e["event"] == "stalled"]
+
+    assert wait_until(stalled, 10), "no stalled event"
+    time.sleep(4.0)  # settle time, verification: what the agent would have done by now
+    after = _events(log)[seen:]
+    first = stalled()[0]
+    assert first["source"] == "agent" and first["ms"] >= (STALL_S - 0.5) * 1e3, first
+    wrong = [e for e in after if e["event"] in ("plan", "step", "bus restart", "node reinit")
+             or (e["event"] == "diagnosis" and e.get("components"))]
+    assert wrong == [], wrong
+    report = status_until(demo, 0, timeout_s=10, poll_s=0.2)
+    assert report is not None and report["agent"]["phase"] == "watching"
+
+
+FLOOD_PY = """\
+import sys, time
+import can
+can_id, per_s, seconds, dlc = int(sys.argv[1], 0), int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[5], receive_own_messages=False)
+msg = can.Message(arbitration_id=can_id, data=bytes(dlc), is_extended_id=False)
+burst, t, end = max(1, per_s // 100), time.monotonic(), time.monotonic() + seconds
+while t < end:
+    for _ in range(burst):
+        bus.send(msg)
+    t += 0.01
+    time.sleep(max(0.0, t - time.monotonic()))
+bus.shutdown()
+"""
+
+
+def flood(demo: RunningDemo, can_id: int, per_s: int, seconds: float, dlc: int) -> subprocess.Popen:
+    """A transmitter the model does not name, on the demo's bus (inside its
+    network namespace)."""
+    return subprocess.Popen([*demo.nsenter(), sys.executable, "-c", FLOOD_PY, hex(can_id), str(per_s),
+                             str(seconds), str(dlc), MULTICAST_GROUP], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+@needs_netns
+def test_a_flood_of_unknown_ids_is_a_bus_fault_in_status_and_no_repair(demo):
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x123, 8000, 6.0, 8)  # 8-byte frames of 123 bits: 197 % of 500 kbit/s
+    seen_frames: list[tuple[float, int]] = []  # (uptime_s, frames of 0x123) as status saw them
+    try:
+        def over(report: dict) -> bool:
+            ids = {e["id"]: e["frames"] for e in report["buses"][0].get("ids", [])}
+            seen_frames.append((report["uptime_s"], ids.get("0x123", 0)))
+            return "can0_state" in report["violated"]
+
+        report = status_until(demo, 1, timeout_s=12, poll_s=0.2, also=over)
+    finally:
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode == 0, err
+    if report is None:  # what the agent received: a starved machine may not carry the flood
+        need = 0.95 * 500_000 / 123
+        got = max([(n1 - n0) / (t1 - t0) for (t0, n0) in seen_frames for (t1, n1) in seen_frames
+                   if t1 - t0 >= 1.0], default=0.0)
+        if got < need:
+            pytest.skip(f"the flood reached the agent at {got:.0f} frames/s here, not {need:.0f}")
+    assert report is not None, "status never showed the flood"
+    (bus,) = report["buses"]
+    assert bus["state"] == "violated" and bus["detail"].startswith("bus load "), bus
+    assert report["healthy"] is False
+    assert status_until(demo, 0, timeout_s=15, poll_s=0.2) is not None, "no recovery after the flood"
+    after = _events(log)[seen:]
+    assert [e for e in after if e["event"] in ("plan", "step", "bus restart")] == []
+
+
+@needs_netns
+def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_fault(demo):
+    """2,000 SYNC frames/s from a node the model does not know: the CAN
+    service (SYNC's producer) is restarted once; when that changed
+    nothing, can0.foreign (next-ranked) is reported, not restarted."""
+    assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
+    log = demo.workdir / "events.jsonl"
+    seen = len(_events(log))
+    sender = flood(demo, 0x080, 2000, 20.0, 0)
+    try:
+        def reported() -> bool:
+            return any(e["event"] == "permanent fault" for e in _events(log)[seen:]) or \
+                sender.poll() is not None
+
+        assert wait_until(reported, 19), "no permanent fault while the flood went on"
+        time.sleep(2.0)  # the flood goes on: nothing more is restarted
+        after = _events(log)[seen:]
+    finally:
+        # (ended early: the robot's own services do not stand such a flood for long here)
+        sender.terminate()
+        _, err = sender.communicate(timeout=30)
+    assert sender.returncode in (0, -signal.SIGTERM), err
+    plans = [e for e in after if e["event"] == "plan"]
+    assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
+    assert [e for e in after if e["event"] == "stalled"] == []  # (a stall re-arms: not this test)
+    faults = [e for e in after if e["event"] == "permanent fault"]
+    assert [(f["component"], f["reason"]) for f in faults] == [("can0.foreign", "not restartable")]
+    report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
+    assert report is not None, "no recovery after the flood"
+    assert "can0.foreign" in report["agent"]["given_up"]
 
 
 def test_status_without_an_agent_exits_2_with_a_clear_error():
@@ -322,18 +472,24 @@ while True:                                   # ... then hangs
     time.sleep(3600)
 """
 BURST, INTERVAL_S, SIGINT_WAIT_S = 2, 300, 3.0
+#: The first agent's stop waits this long for Flaky to take SIGINT: the test asks
+#: the agent's status and kills it inside that wait, however slow the machine
+#: (a loaded one took over 3 s to start `candiag status`); the second agent's
+#: model, the same components, waits SIGINT_WAIT_S.
+FIRST_SIGINT_WAIT_S = 60.0
 
 
-def flaky_model(tmp_path: Path) -> Path:
+def flaky_model(tmp_path: Path, sigint_wait_s: float = SIGINT_WAIT_S,
+                name: str = "flaky.yaml") -> Path:
     script = tmp_path / "flaky.py"
     script.write_text(FLAKY_PY)
-    model = tmp_path / "flaky.yaml"
+    model = tmp_path / name
     model.write_text(f"""\
 name: flaky
 settle_ms: 200
 defaults:
   repair:
-    stop_delays_s: [{SIGINT_WAIT_S}, 1]
+    stop_delays_s: [{sigint_wait_s}, 1]
     start_timeout_s: 5
     rate_limit: {{burst: {BURST}, interval_s: {INTERVAL_S}}}
 services:
@@ -366,23 +522,22 @@ def _kill_flaky(script: Path) -> None:
 
 
 def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_path):
-    model = flaky_model(tmp_path)
     log, sock = tmp_path / "events.jsonl", tmp_path / "agent.sock"
-    argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log", str(log),
-            "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
 
-    def agent(*extra: str) -> subprocess.Popen:
+    def agent(model: Path, *extra: str) -> subprocess.Popen:
+        argv = [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log",
+                str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs")]
         return subprocess.Popen([*argv, *extra], cwd=tmp_path, stdout=subprocess.DEVNULL,
                                 stderr=open(tmp_path / "agent.err", "a"))
 
-    first = agent()
+    first = agent(flaky_model(tmp_path, FIRST_SIGINT_WAIT_S, "flaky-first.yaml"))
     try:
         def planned() -> bool:
             return any(e["event"] == "plan" for e in _events(log)) or first.poll() is not None
 
         assert wait_until(planned, 20), "no repair planned within 20 s"
         assert first.poll() is None, (tmp_path / "agent.err").read_text()
-        # the stop waits SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
+        # the stop waits FIRST_SIGINT_WAIT_S for a service deaf to SIGINT: ask while it repairs
         proc = candiag("status", "--json", "--socket", str(sock))
         assert proc.returncode == 1, proc.stderr
         assert json.loads(proc.stdout)["agent"]["phase"] == "repairing"
@@ -391,7 +546,7 @@ def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_pa
         first.wait(timeout=10)
         size_at_kill = log.stat().st_size
 
-        second = agent("--stop-on-exit")
+        second = agent(flaky_model(tmp_path), "--stop-on-exit")
         try:
             def gave_up() -> bool:
                 return any(e["event"] == "gave up" for e in _events(log)) or \

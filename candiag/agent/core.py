@@ -6,7 +6,10 @@
               --a stable violation--> diagnose again (same diagnosis: the
                 next-ranked one), or after the verify bound: WATCHING
 
-No diagnosis runs during a repair. Repairs are rate-limited per component
+No diagnosis runs during a repair. A stall (the agent's loop, or a
+reader, not looking for longer than a bound: CPU starvation, a paused VM,
+a debugger) is no evidence: :meth:`stalled` re-arms the observers and only
+what is seen after it is diagnosed. Repairs are rate-limited per component
 (like systemd's StartLimitBurst/StartLimitIntervalSec): past the limit the
 component is given up, its safe-state action is requested and a permanent
 fault is reported; it is never repaired again by this agent.
@@ -25,7 +28,7 @@ from typing import Callable
 
 from ..diagnosis import DiagnosisResult, Kernel
 from ..model.types import Model, ObserverState
-from ..monitor import Monitor
+from ..monitor import Monitor, Stall
 from ..repair import RepairPlan, plan_repair
 from ..repair.planner import restart_set
 
@@ -60,6 +63,15 @@ class RepairRecord:
     done: float | None = None
     ok: bool | None = None
     recovered_at: float | None = None
+    #: the top-ranked diagnosis when it was chosen (``diagnosis`` is the
+    #: one of ``rank``)
+    top: tuple[str, ...] = ()
+    #: one of the violations it was for was seen ok after it: the repair
+    #: changed what was seen
+    changed: bool = False
+    #: a fault reported, not repaired (nothing restartable): the last word
+    #: on its violations until they clear, however long they last
+    reported: bool = False
 
 
 class AgentCore:
@@ -89,6 +101,9 @@ class AgentCore:
         #: reconnect) before a violation is diagnosed again
         self.grace_s = grace_s if grace_s is not None else max(2 * monitor.settle_s, 1.5)
         self._announced_given_up: tuple[str, ...] = ()
+        #: per top-ranked diagnosis, the last repair for it that changed
+        #: nothing seen, or the fault reported for it instead
+        self._futile: dict[tuple[str, ...], RepairRecord] = {}
 
     # -- the loop ---------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -96,8 +111,25 @@ class AgentCore:
         self.emit("started", {"settle_ms": round(self.monitor.settle_s * 1e3, 1),
                               "verify_ms": round(self.verify_s * 1e3, 1), "dry_run": self.dry_run})
 
+    def stalled(self, stall: Stall) -> None:
+        """Nothing was looked at from ``stall.since`` to ``stall.until``:
+        report it, re-arm the observers (all, for the agent's own stall;
+        a reader's were re-armed by the monitor) and forget the violations
+        seen so far, so that a diagnosis rests only on what comes after."""
+        self.emit("stalled", {"source": stall.source, "at": round(stall.since, 6),
+                              "ms": round((stall.until - stall.since) * 1e3, 1)})
+        if stall.source == "agent":
+            self.monitor.reset(stall.until)
+        self._first_violation_at = None
+        if self.phase is Phase.VERIFYING:  # the stall was no time to recover in
+            length = stall.until - stall.since
+            self._verify_deadline += length
+            self._grace_until = max(self._grace_until + length, stall.until)
+
     def tick(self, now: float) -> Decision | None:
         changes = self.monitor.tick(now)
+        for stall in self.monitor.stalls():
+            self.stalled(stall)
         for change in changes:
             self.emit(change.state.value, {"observer": change.observer, "at": round(change.at, 6),
                                            "detail": change.detail})
@@ -112,8 +144,12 @@ class AgentCore:
         if self.phase is Phase.VERIFYING:
             return self._verify(now, violated)
         if not violated:
-            if self._diagnosed_violations:
+            # (after a stall the observers are unknown: not yet a recovery)
+            if self._diagnosed_violations and all(
+                    self.monitor.logics[o].state is ObserverState.OK for o in self._diagnosed_violations):
                 self._diagnosed_violations = ()
+                if self.last is not None and self.last.reported:
+                    self.last.reported, self.last.done = False, now
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
             self._first_violation_at = None
             return None
@@ -125,6 +161,8 @@ class AgentCore:
         record = self.current
         assert record is not None
         states = self.monitor.states()
+        if not record.changed and any(states[o] is ObserverState.OK for o in record.violated):
+            record.changed = True
         if not violated and all(states[o] is ObserverState.OK for o in record.violated):
             record.recovered_at = now
             self.emit("recovered", {"components": list(record.diagnosis),
@@ -165,12 +203,30 @@ class AgentCore:
         if not ranked:
             return None
         rank = 0
+        top = ranked[0].components
         previous = self.current or self.last
-        if previous is not None and ranked[0].components == previous.diagnosis and \
-                now - (previous.done or now) <= self.verify_s:
-            rank = previous.rank + 1  # the same fault persisted after its repair
+        persisted = previous is not None and top == previous.top and (
+            previous.reported or now - (previous.done or now) <= self.verify_s)
+        if not persisted:  # it came back: what did not help it before will not now
+            previous = self._futile.get(top)
+            persisted = previous is not None and now - (previous.done or now) <= \
+                self._memory_s(top)
+        if persisted:
+            assert previous is not None
+            if previous.plan.steps and not previous.changed:
+                self._futile[top] = previous  # its repair changed nothing
+            # the same fault persisted after its repair: the next-ranked
+            # diagnosis; past the last, the last again only where the repair
+            # changed what was seen (a crash loop: the rate limit bounds it)
+            # or where it was reported, not repaired
+            rank = previous.rank + 1
             if rank >= len(ranked):
-                rank = 0
+                if not previous.plan.steps and previous.diagnosis in [d.components for d in ranked]:
+                    rank = [d.components for d in ranked].index(previous.diagnosis)
+                elif not previous.changed:
+                    return self._unchanged(now, previous)
+                else:
+                    rank = len(ranked) - 1
             self.emit("persisted", {"components": list(previous.diagnosis), "next_rank": rank,
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
@@ -178,7 +234,13 @@ class AgentCore:
         members = restart_set(self.model, chosen)
         blocked = self._rate_limit(now, chosen)
         if blocked:
+            if persisted and previous is not None:
+                previous.done = now  # still the last word on these violations
             return self._give_up(now, blocked)
+        if not plan.steps:  # nothing candiag may restart: a fault to report, not to repair
+            return self._cannot_repair(now, RepairRecord(
+                now, chosen, rank, violated, plan, fault_at=now, detect_at=now, diagnosis_at=now,
+                done=now, ok=False, top=top, reported=True))
         if self.dry_run:
             self.emit("plan", {**plan.to_json(), "dry_run": True})
             return Decision(plan=plan, dry_run=True)
@@ -187,9 +249,46 @@ class AgentCore:
         self.emit("plan", plan.to_json())
         fault_at = self._first_violation_at if self._first_violation_at is not None else now
         self.current = RepairRecord(now, chosen, rank, violated, plan, fault_at=fault_at,
-                                    detect_at=fault_at, diagnosis_at=now)
+                                    detect_at=fault_at, diagnosis_at=now, top=top)
         self.phase = Phase.REPAIRING
         return Decision(plan=plan)
+
+    def _cannot_repair(self, now: float, record: RepairRecord) -> Decision | None:
+        """The chosen diagnosis has nothing candiag may restart (an observe
+        service, a CAN node, a bus's foreign transmitter): a permanent fault,
+        with its safe state. Kept as the last repair, so that while the same
+        fault persists the innocent top-ranked one is not restarted again."""
+        if self.phase is Phase.VERIFYING:
+            self._finish_verify()
+        self.last = self._futile[record.top] = record
+        new = [c for c in record.diagnosis if c not in self.given_up]
+        self.given_up.update(record.diagnosis)
+        safe = []
+        for comp in new:
+            component = self.model.components[comp]
+            self.emit("permanent fault", {
+                "component": comp, "reason": "not restartable",
+                "description": component.params.get("description"), "rank": record.rank,
+                "violated": list(record.violated)})
+            if component.repair.safe_state:
+                safe.append((comp, component.repair.safe_state))
+        if not new:
+            return None
+        return Decision(safe_state=tuple(safe), dry_run=self.dry_run)
+
+    def _memory_s(self, diagnosis: tuple[str, ...]) -> float:
+        """How long a repair that did not help is remembered: the longest
+        rate-limit interval of the components (the time a repair counts)."""
+        return max((self.model.components[c].repair.rate_limit.interval_s for c in diagnosis),
+                   default=0.0)
+
+    def _unchanged(self, now: float, previous: RepairRecord) -> Decision | None:
+        """Every ranked diagnosis was tried and the last repair did not
+        change what was seen: not repeated as it was."""
+        previous.done = now  # still the last word on these violations
+        self.emit("not repaired", {"components": list(previous.diagnosis),
+                                   "reason": "its repair did not change what was seen"})
+        return None
 
     def _rate_limit(self, now: float, diagnosis: tuple[str, ...]) -> list[str]:
         blocked = []

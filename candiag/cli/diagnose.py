@@ -12,6 +12,7 @@ from ..errors import ObservationError
 from ..model import Model, load_model
 from ..repair import RepairPlan, plan_repair
 from ..simulate import FailureMode, observations as simulated
+from .args import integer
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,8 +31,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--simulate", type=_ids, default=[], metavar="COMP[:MODE][,...]",
                         help="derive the observations from failing components "
                              "(MODE crash, hang or silent; default crash)")
-    parser.add_argument("--limit", type=int, default=20, help="diagnoses to list (default 20)")
-    parser.add_argument("--all-minimal", type=int, metavar="SIZE",
+    parser.add_argument("--limit", type=integer(0), default=20,
+                        help="diagnoses to list (default 20)")
+    parser.add_argument("--all-minimal", type=integer(1), metavar="SIZE",
                         help="also list every subset-minimal diagnosis up to SIZE components")
     parser.add_argument("--json", action="store_true", help="print a JSON object")
     parser.set_defaults(func=_do_diagnose)
@@ -42,6 +44,9 @@ def _ids(text: str) -> list[str]:
 
 
 def gather_observations(model: Model, args: argparse.Namespace) -> dict[str, ObserverState]:
+    both = sorted(set(args.violated) & set(args.ok))
+    if both:
+        raise ObservationError(f"observer {', '.join(both)} given both --violated and --ok")
     obs: dict[str, ObserverState] = {}
     if args.simulate:
         faults = {}

@@ -66,6 +66,10 @@ class ObserverType(str, enum.Enum):
     ALIVE = "alive"
     PROGRESS = "progress"
     MEMORY = "memory"
+    SIGNAL_RANGE = "signal_range"
+    SIGNAL_CHANGE = "signal_change"
+    MESSAGE_COUNTER = "message_counter"
+    NODE_GUARD = "node_guard"
 
 
 #: Observers that watch a connection (their violation is not ok(y)).
@@ -77,8 +81,16 @@ CONNECTION_OBSERVERS = frozenset(
         ObserverType.PERIODIC_FRAME,
         ObserverType.CONDITIONAL_FRAME,
         ObserverType.HEARTBEAT,
+        ObserverType.SIGNAL_RANGE,
+        ObserverType.SIGNAL_CHANGE,
+        ObserverType.MESSAGE_COUNTER,
+        ObserverType.NODE_GUARD,
     }
 )
+
+#: Observers of a DBC message's decoded signal (observers/signals.py).
+SIGNAL_OBSERVERS = frozenset(
+    {ObserverType.SIGNAL_RANGE, ObserverType.SIGNAL_CHANGE, ObserverType.MESSAGE_COUNTER})
 
 
 class ObserverState(str, enum.Enum):
@@ -128,6 +140,19 @@ DEFAULT_PRIORS: Mapping[Kind, float] = MappingProxyType(
     }
 )
 
+#: Each bus's implicit component for a transmitter the model does not name
+#: (a foreign node, a tool left on the bus): a CAN node of this prior that
+#: is never restarted. Frames on a model id faster than its producer sends
+#: them, or with a DLC it never sends, may be its (DESIGN.md).
+FOREIGN_PRIOR = 0.001
+FOREIGN_DESCRIPTION = "a transmitter the model does not name"
+
+
+def foreign_id(bus: str) -> str:
+    """The id of bus ``bus``'s implicit foreign transmitter."""
+    return f"{bus}.foreign"
+
+
 DEFAULT_FAULT_MODES: Mapping[Kind, FaultMode] = MappingProxyType(
     {
         Kind.SERVICE: FaultMode.WEAK,
@@ -170,6 +195,27 @@ class SdoWrite:
 
 
 @dataclass(frozen=True)
+class PdoParameters:
+    """A PDO's communication parameters (CiA 301: 0x1400+n-1 for an RPDO,
+    0x1800+n-1 for a TPDO), as the node's EDS or DCF gives them, with the
+    model's own SDO writes to them on top. ``valid`` is bit 31 of the COB-ID
+    entry clear; ``inhibit_ms`` (sub 3, 100 us units) and ``event_ms``
+    (sub 5) are a TPDO's, None where the file has no such entry."""
+
+    cob_id: int
+    extended: bool
+    valid: bool
+    transmission_type: int | None = None
+    inhibit_ms: float | None = None
+    event_ms: int | None = None
+
+    @property
+    def event_driven(self) -> bool:
+        """Sent on an event or its timer (types 254, 255), not on SYNC."""
+        return self.transmission_type in (254, 255)
+
+
+@dataclass(frozen=True)
 class Component:
     """A thing that can be abnormal. Kind-specific settings live in
     ``params`` (read-only), e.g. ``run``/``backend`` for a service,
@@ -191,6 +237,12 @@ class Component:
     @property
     def restartable(self) -> bool:
         return self.backend is not Backend.OBSERVE
+
+    @property
+    def implicit(self) -> bool:
+        """Added by the loader, not named in the model file (a bus's
+        foreign transmitter)."""
+        return bool(self.params.get("implicit"))
 
 
 @dataclass(frozen=True)
@@ -217,8 +269,10 @@ class Connection:
 class Observer:
     """Watches a connection (``connection``) or a component itself
     (``component``). ``extra`` are components the observation also needs
-    (a periodic call observer needs its client). Type-specific settings in
-    ``params``."""
+    (a periodic call observer needs its client). ``suspects`` may break
+    the connection too as far as this observer sees it (a bus's foreign
+    transmitter, for a rate or DLC bound): its violation blames the
+    connection's cone and them. Type-specific settings in ``params``."""
 
     id: str
     type: ObserverType
@@ -226,11 +280,12 @@ class Observer:
     component: str | None = None
     extra: tuple[str, ...] = ()
     params: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))
+    suspects: tuple[str, ...] = ()
 
     @property
     def window_ms(self) -> float:
         """The longest time this observer needs to notice a fault."""
-        for key in ("max_gap_ms", "within_ms", "consumer_ms", "silent_ms"):
+        for key in ("max_gap_ms", "within_ms", "consumer_ms", "silent_ms", "life_ms"):
             value = self.params.get(key)
             if isinstance(value, (int, float)):
                 return float(value)
@@ -248,6 +303,9 @@ class Model:
     observers: Mapping[str, Observer]
     settle_ms: float | None = None
     source: str = "<model>"
+    #: ``FILE:LINE:COL: warning: ...`` lines: not errors, but likely to fail
+    #: when used (a program that is not found)
+    warnings: tuple[str, ...] = ()
 
     # -- derived views (cheap; the kernel compiles its own index) --------
     def outputs(self, component: str) -> list[Connection]:

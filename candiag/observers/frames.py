@@ -15,14 +15,18 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from ..model import canopen_ids
-from ..model.types import Kind, Model, ObserverType
+from ..model.types import SIGNAL_OBSERVERS, Kind, Model, ObserverType
 from .base import ObserverLogic
 from .busstate import BusState, decode_error_frame
-from .canopen import Emcy, Heartbeat
+from .canopen import Emcy, Heartbeat, NodeGuard
+from .signals import SignalObserver
 from .timing import Conditional, Periodic
 
 Handler = Callable[[float, Any], None]
 
+#: CAN ids counted one by one at most (a bus or a log with ever new 29-bit
+#: ids must not grow memory); frames of further ids count in ``other_ids``
+MAX_IDS = 4096
 #: bit-stuffing estimate: half of the worst case (one stuff bit per 4 bits
 #: of the stuffed fields), see FrameStats.bits
 STUFF_FACTOR = 0.5
@@ -45,6 +49,7 @@ class FrameStats:
         self.remote_frames = 0
         self.fd_frames = 0
         self.unwatched = 0
+        self.other_ids = 0  # frames of ids past MAX_IDS
 
     @staticmethod
     def bits_of(dlc: int, extended: bool) -> float:
@@ -59,6 +64,10 @@ class FrameStats:
         return 100.0 * self.bits / (bitrate * seconds) if seconds > 0 else 0.0
 
 
+#: FrameStats.bits_of by [extended][dlc] (a lookup on the hot path, not a call)
+_BITS = tuple(tuple(FrameStats.bits_of(dlc, ext) for dlc in range(65)) for ext in (False, True))
+
+
 class FrameRouter:
     """Routes one bus's frames to the observers of ``logics``."""
 
@@ -69,6 +78,8 @@ class FrameRouter:
         self._exact: dict[tuple[int, bool], list[Handler]] = {}
         self._masked: list[tuple[int, int, bool, Handler]] = []
         self._cache: dict[tuple[int, bool], list[Handler]] = {}
+        #: remote frames (RTR) that an observer wants: node guard requests
+        self._remote: dict[tuple[int, bool], list[Handler]] = {}
         self.bus_observers: list[BusState] = []
         self._build(logics)
         self.watched_ids = sorted({key for key in self._exact} | {(i, e) for i, _, e, _ in self._masked})
@@ -88,6 +99,7 @@ class FrameRouter:
                 continue
             if spec.type is ObserverType.BUS_STATE and spec.component == self.bus:
                 assert isinstance(logic, BusState)
+                logic.bitrate = float(model.components[self.bus].params.get("bitrate") or 0) or None
                 self.bus_observers.append(logic)
                 continue
             if spec.type is ObserverType.EMCY:
@@ -106,6 +118,15 @@ class FrameRouter:
                 assert isinstance(logic, Periodic)
                 self._add(conn.cob_id, conn.mask, conn.extended,
                           lambda now, msg, f=logic.feed: f(now, msg.dlc))
+            elif spec.type in SIGNAL_OBSERVERS:  # decodes its signal: only its frames reach it
+                assert isinstance(logic, SignalObserver)
+                self._add(conn.cob_id, conn.mask, conn.extended,
+                          lambda now, msg, f=logic.feed: f(now, msg.data))
+            elif spec.type is ObserverType.NODE_GUARD:
+                assert isinstance(logic, NodeGuard)
+                self._add(conn.cob_id, None, False, lambda now, msg, f=logic.reply: f(now, msg.data))
+                self._remote.setdefault((conn.cob_id, False), []).append(
+                    lambda now, msg, f=logic.request: f(now))
             elif spec.type is ObserverType.HEARTBEAT:
                 assert isinstance(logic, Heartbeat)
                 self._add(conn.cob_id, None, False, lambda now, msg, f=logic.feed: f(now, msg.data))
@@ -143,20 +164,30 @@ class FrameRouter:
             return
         stats.frames += 1
         extended = msg.is_extended_id
-        stats.bits += FrameStats.bits_of(msg.dlc, extended)
+        try:
+            bits = _BITS[extended][msg.dlc]
+        except IndexError:  # a DLC over 64 from a broken log
+            bits = FrameStats.bits_of(msg.dlc, extended)
+        stats.bits += bits
         for bus in self.bus_observers:
             bus.last_frame = now
+            bus.bits += bits
             if bus.bus_off_at is not None:
                 bus.frame(now)
         key = (msg.arbitration_id, extended)
         entry = stats.per_id.get(msg.arbitration_id)
         if entry is None:
-            stats.per_id[msg.arbitration_id] = [1, now, now]
+            if len(stats.per_id) < MAX_IDS:
+                stats.per_id[msg.arbitration_id] = [1, now, now]
+            else:
+                stats.other_ids += 1
         else:
             entry[0] += 1
             entry[2] = now
         if msg.is_remote_frame:
             stats.remote_frames += 1
+            for handler in self._remote.get(key, ()):
+                handler(now, msg)
             return
         if msg.is_fd:
             stats.fd_frames += 1
