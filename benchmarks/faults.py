@@ -137,8 +137,10 @@ RUN_TIMEOUT_S = 600
 #: An interpreter option (``-X``, ignored) in the services' command lines:
 #: an agent finds a service by command line, and one running the robot's
 #: model in the host's PID namespace sees the processes of every namespace
-#: below it; without the tag it takes the matrix's services for its own
-#: and stops them when it exits (seen here while others ran tests).
+#: below it. Before adoption went by the program's path, an agent of
+#: another checkout took the matrix's services for its own and stopped all
+#: nine at its exit (seen here while others ran tests); an agent of this
+#: checkout (``make demo``) still would, but for the tag.
 ADOPT_TAG = "candiag-fault-matrix"
 SAFE_STATES = {
     "safe-state-fails": [sys.executable, "-c", "raise SystemExit(3)"],
