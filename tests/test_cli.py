@@ -219,7 +219,8 @@ def test_unexpected_error_exits_2_with_one_line(capsys, tmp_path):
 
 def test_times_on_the_command_line_are_finite_and_positive(capsys):
     for argv in (["check", ROBOT, "--duration", "nan"], ["check", ROBOT, "--duration", "-1"],
-                 ["run", ROBOT, "--settle-ms", "inf"], ["demo", "--settle-ms", "0"]):
+                 ["run", ROBOT, "--settle-ms", "inf"], ["demo", "--settle-ms", "0"],
+                 ["replay", ROBOT, "some.log", "--settle-ms", "nan"]):
         try:
             main(argv)
         except SystemExit as exc:

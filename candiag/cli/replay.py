@@ -9,6 +9,7 @@ import math
 import sys
 
 from ..model import load_model
+from .args import positive
 from ..model.types import Kind
 from ..replay import LogError, ReplayEngine, TimelineEvent, read_log, replay
 
@@ -26,7 +27,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("model", help="model file (YAML)")
     parser.add_argument("log", help="recorded bus log ('-': standard input)")
     parser.add_argument("--bus", help="model bus the log was recorded on (default: the first)")
-    parser.add_argument("--settle-ms", type=float, help="settle time (default: the model's)")
+    parser.add_argument("--settle-ms", type=positive, help="settle time (default: the model's)")
     parser.add_argument("--end", type=float, metavar="SECONDS",
                         help="the recording went on to SECONDS (the clock of 't'): judge the "
                              "silence after the last frame up to there (default: the end the "
