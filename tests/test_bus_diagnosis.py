@@ -27,6 +27,7 @@ from candiag.model.types import Model, ObserverState, ObserverType
 from candiag.monitor import Monitor
 from candiag.observers import build_observer
 from candiag.observers.frames import routers_for
+from candiag.repair import plan_repair
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
@@ -75,6 +76,7 @@ class Outcome:
     states: dict[str, ObserverState]
     after_s: float  # from the fault to the diagnosis
     ranked: list[tuple[str, ...]] = field(default_factory=list)
+    modes: tuple[str, ...] = ()  # of the top-ranked diagnosis
 
 
 class Robot:
@@ -143,9 +145,10 @@ class Robot:
                       if logic.state is not ObserverState.UNKNOWN}
             violated = self.monitor.violated()
         result = self.kernel.diagnose(states)
-        top = result.first().components if result.conflicts else ()
+        first = result.first()
+        top = first.components if result.conflicts else ()
         ranked = [d.components for d in result.diagnoses(5)] if result.conflicts else []
-        return Outcome(top, violated, states, now - t0, ranked)
+        return Outcome(top, violated, states, now - t0, ranked, first.modes if top else ())
 
 
 @pytest.fixture(autouse=True)
@@ -255,4 +258,8 @@ def test_a_flood_of_unknown_ids_is_a_bus_load_violation_and_no_repair(live: Robo
         flood.close()
     assert "can0_state" in outcome.violated, outcome
     assert detail.startswith("bus load "), detail
-    assert outcome.diagnosis == ()  # reported (unexplained), nothing to restart
+    # frames still pass: the bus is degraded, not dead, and that is
+    # reported, not restarted
+    assert outcome.diagnosis == ("can0",) and outcome.modes == ("degraded",), outcome
+    plan = plan_repair(live.model, outcome.diagnosis, dict(zip(outcome.diagnosis, outcome.modes)))
+    assert plan.report == ("can0",) and not plan.steps, plan

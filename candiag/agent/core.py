@@ -30,7 +30,6 @@ from ..diagnosis import DiagnosisResult, Kernel
 from ..model.types import Model, ObserverState
 from ..monitor import Monitor, Stall
 from ..repair import RepairPlan, plan_repair
-from ..repair.planner import restart_set
 
 Emit = Callable[[str, dict], None]
 
@@ -196,6 +195,7 @@ class AgentCore:
         ranked = result.diagnoses(20)
         self.emit("diagnosis", {
             "components": list(ranked[0].components) if ranked else [],
+            "modes": dict(zip(ranked[0].components, ranked[0].modes)) if ranked else {},
             "count": result.count, "violated": list(violated),
             "conflicts": [list(c.components) for c in result.conflicts],
             "unexplained": list(result.unexplained),
@@ -230,8 +230,8 @@ class AgentCore:
             self.emit("persisted", {"components": list(previous.diagnosis), "next_rank": rank,
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
-        plan = plan_repair(self.model, chosen)
-        members = restart_set(self.model, chosen)
+        plan = plan_repair(self.model, chosen, dict(zip(chosen, ranked[rank].modes)))
+        members = plan.restart
         blocked = self._rate_limit(now, chosen)
         if blocked:
             if persisted and previous is not None:
@@ -266,8 +266,11 @@ class AgentCore:
         safe = []
         for comp in new:
             component = self.model.components[comp]
+            mode = record.plan.modes.get(comp)
             self.emit("permanent fault", {
-                "component": comp, "reason": "not restartable",
+                "component": comp, "mode": mode,
+                "reason": (f"{mode}: not fixed by a restart" if comp in record.plan.report
+                           else "not restartable"),
                 "description": component.params.get("description"), "rank": record.rank,
                 "violated": list(record.violated)})
             if component.repair.safe_state:
@@ -350,6 +353,9 @@ class AgentCore:
                 "at": self.last_diagnosis_at,
                 "components": list(self.last_result.first().components)
                 if self.last_result.conflicts else [],
+                "modes": dict(zip(self.last_result.first().components,
+                                  self.last_result.first().modes))
+                if self.last_result.conflicts else {},
                 "count": self.last_result.count},
             "last_repair": None if last is None else {
                 "components": list(last.diagnosis), "rank": last.rank, "started": last.started,

@@ -88,9 +88,10 @@ def _do_offline(args: argparse.Namespace) -> int:
         obs = scenario.observations(model)
         t0 = time.perf_counter()
         result = kernel.diagnose(obs)
-        top = result.first().components if result.conflicts else ()
+        first = result.first()
+        top = first.components if result.conflicts else ()
         diagnosis_ms = (time.perf_counter() - t0) * 1e3
-        plan = plan_repair(model, top)
+        plan = plan_repair(model, top, dict(zip(first.components, first.modes)))
         correct = (scenario.expected is None or tuple(scenario.expected) == top) and (
             scenario.expected_restart is None or scenario.expected_restart == plan.restart)
         rows.append({

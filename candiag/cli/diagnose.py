@@ -10,6 +10,7 @@ import sys
 from ..diagnosis import DiagnosisResult, Kernel, ObserverState
 from ..errors import ObservationError
 from ..model import Model, load_model
+from ..model.types import PLAIN_MODE
 from ..repair import RepairPlan, plan_repair
 from ..simulate import FailureMode, observations as simulated
 from .args import integer
@@ -74,7 +75,8 @@ def result_json(result: DiagnosisResult, plan: RepairPlan, limit: int | None) ->
         "fault": result.fault,
         "cardinality": result.cardinality,
         "count": result.count,
-        "diagnoses": [{"components": list(d.components), "size": len(d), "log_odds": round(d.log_odds, 6)}
+        "diagnoses": [{"components": list(d.components), "size": len(d), "log_odds": round(d.log_odds, 6),
+                       "modes": dict(zip(d.components, d.modes))}
                       for d in result.diagnoses(limit)] if result.conflicts else [],
         "groups": [[list(cls) for cls in group] for group in result.groups] if result.conflicts else [],
         "conflicts": [{"components": list(c.components), "observers": list(c.observers)}
@@ -91,8 +93,9 @@ def _do_diagnose(args: argparse.Namespace) -> int:
     obs = gather_observations(model, args)
     kernel = Kernel(model)
     result = kernel.diagnose(obs)
-    top = result.first().components if result.conflicts else ()
-    plan = plan_repair(model, top)
+    first = result.first()
+    top = first.components if result.conflicts else ()
+    plan = plan_repair(model, top, dict(zip(first.components, first.modes)))
     minimal = kernel.subset_minimal(obs, args.all_minimal) if args.all_minimal else None
     if args.json:
         out = {"model": model.name,
@@ -123,7 +126,9 @@ def render(result: DiagnosisResult, plan: RepairPlan, limit: int | None = 20) ->
         lines.append(f"{result.count} minimal diagnos{'is' if result.count == 1 else 'es'} "
                      f"of size {result.cardinality}:")
         for rank, d in enumerate(shown, 1):
-            lines.append(f"  {rank}. AB({'), AB('.join(d.components)})")
+            moded = [f"{c}: {m}" for c, m in zip(d.components, d.modes) if m != PLAIN_MODE]
+            lines.append(f"  {rank}. AB({'), AB('.join(d.components)})"
+                         + (f"  ({'; '.join(moded)})" if moded else ""))
         if result.count > len(shown):
             lines.append(f"  ... and {result.count - len(shown)} more")
         lines.append("conflicts:")

@@ -7,11 +7,15 @@ from __future__ import annotations
 
 import math
 
-from ..model.types import FaultMode, Model, ObserverType
+from ..model.types import Model, ObserverType
 
 #: Scores are integer log-odds (units of 1e-9) so sums are exact and ties
 #: are ties.
 SCORE_SCALE = 1_000_000_000
+
+
+def _score(p: float) -> int:
+    return round(math.log(p / (1.0 - p)) * SCORE_SCALE)
 
 
 class CompiledModel:
@@ -44,15 +48,36 @@ class CompiledModel:
 
         #: the cone of a connection whose inputs are all observed ok
         self.conn_cone0: list[frozenset[int]] = [frozenset(c) for c in self.conn_comps]
+        modes = [model.components[cid].fault_modes for cid in self.comp_ids]
+        #: components whose one mode fails every output (one ok output exonerates)
         self.strong_fault: list[bool] = [
-            model.components[cid].fault_mode is FaultMode.ALL_OUTPUTS_FAIL
-            for cid in self.comp_ids
-        ]
+            len(m) == 1 and m[0].outputs_fail and not m[0].seen_by for m in modes]
         self.strong_fault_comps: list[int] = [c for c, s in enumerate(self.strong_fault) if s]
+        #: per component: its best mode's score and name (the ranking where
+        #: no observation refutes a mode)
         self.score: list[int] = []
-        for cid in self.comp_ids:
-            p = model.components[cid].prior
-            self.score.append(round(math.log(p / (1.0 - p)) * SCORE_SCALE))
+        self.mode_name: list[str] = []
+        #: components with several modes or one seen by an observer: per
+        #: mode (score, name, outputs_fail, the observers it shows on or
+        #: None where it is not seen by any),
+        #: best first; which of them the observations leave decides the
+        #: component's score and mode in a diagnosis
+        self.moded: list[tuple[int, tuple[tuple[int, str, bool, tuple[int, ...] | None], ...]]] = []
+        seen_obs: dict[str, list[tuple[int, ObserverType]]] = {}
+        for i, oid in enumerate(model.observers):
+            obs = model.observers[oid]
+            if obs.connection is None and obs.component is not None:
+                seen_obs.setdefault(obs.component, []).append((i, obs.type))
+        for c, (cid, comp_modes) in enumerate(zip(self.comp_ids, modes)):
+            scored = sorted(((_score(m.prior), m) for m in comp_modes), key=lambda sm: -sm[0])
+            self.score.append(scored[0][0])
+            self.mode_name.append(scored[0][1].name)
+            if len(comp_modes) > 1 or comp_modes[0].seen_by:
+                self.moded.append((c, tuple(
+                    (sc, m.name, m.outputs_fail,
+                     tuple(o for o, t in seen_obs.get(cid, ()) if t in m.seen_by) if m.seen_by else None)
+                    for sc, m in scored)))
+        self.mode_by_id: dict[str, str] = dict(zip(self.comp_ids, self.mode_name))
 
         self.obs_ids: list[str] = list(model.observers)
         self.obs_index = {oid: i for i, oid in enumerate(self.obs_ids)}

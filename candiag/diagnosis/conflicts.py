@@ -19,7 +19,12 @@ violated, and ok only if none is violated and one is satisfied.
 
 Fault modes exonerate: a component with ``all_outputs_fail`` whose direct
 output is observed ok is not abnormal, so it leaves every conflict; a
-conflict left empty is an observation no diagnosis can explain.
+conflict left empty is an observation no diagnosis can explain. A component
+with several modes (GDE+) leaves only when the observations refute every
+one: a mode that fails every output is refuted by an ok output, a mode seen
+by the component's own observers is a candidate only while one of them is
+violated (a degraded bus, on its bus-state observer). The best mode left
+gives the component's score and its name in the diagnosis.
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ class Propagation:
     conflicts: list[ConflictSet]
     unexplained: list[int]  # observer indices
     exonerated: list[int]  # component indices
+    #: component index -> (score, mode name), where the observations
+    #: refuted its best mode but not all
+    modes: dict[int, tuple[int, str]] | None = None
 
 
 def _cone(cm: CompiledModel, start: int, status: list[int], extra: tuple[int, ...]) -> frozenset[int] | None:
@@ -116,6 +124,22 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
                 exonerated.add(c)
                 break
 
+    modes: dict[int, tuple[int, str]] | None = None
+    direct_outputs = cm.direct_outputs
+    for c, comp_modes in cm.moded:
+        for rank, (score, name, outputs_fail, seen) in enumerate(comp_modes):
+            if outputs_fail and any(status[j] == OK for j in direct_outputs[c]):
+                continue
+            if seen is not None and not any(states.get(o) == VIOLATED for o in seen):
+                continue
+            if rank:
+                if modes is None:
+                    modes = {}
+                modes[c] = (score, name)
+            break
+        else:
+            exonerated.add(c)
+
     # raw conflicts as (components, observers) pairs, equal ones merged
     raw: dict[frozenset[int], list[int]] = {}
     for c, observers in comp_violated.items():
@@ -161,7 +185,7 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
             else:
                 pruned[rest] = observers
         raw = pruned
-    return Propagation(_minimal(raw), sorted(set(unexplained)), sorted(exonerated))
+    return Propagation(_minimal(raw), sorted(set(unexplained)), sorted(exonerated), modes)
 
 
 def _minimal(raw: dict[frozenset[int], list[int]]) -> list[ConflictSet]:

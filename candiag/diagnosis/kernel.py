@@ -25,10 +25,16 @@ _CODES: dict[object, int] = {"ok": cf.OK, "violated": cf.VIOLATED, "unknown": cf
 
 @dataclass(frozen=True)
 class Diagnosis:
-    """A set of abnormal components, with the log-odds of its prior."""
+    """A set of abnormal components, with the log-odds of its prior and,
+    per component, the mode it is abnormal in (its best mode that the
+    observations leave)."""
 
     components: tuple[str, ...]
     log_odds: float
+    modes: tuple[str, ...] = ()
+
+    def mode_of(self, component: str) -> str:
+        return self.modes[self.components.index(component)]
 
     def __len__(self) -> int:
         return len(self.components)
@@ -60,6 +66,17 @@ class DiagnosisResult:
     best: Diagnosis | None = None
     _make_stream: Callable[[], Stream] | None = field(default=None, repr=False, compare=False)
     _streams: list[Stream] = field(default_factory=list, repr=False, compare=False)
+    #: component -> its best mode (the compiled model's), and where the
+    #: observations refuted that one, the mode they left
+    _mode_names: Mapping[str, str] = field(default_factory=dict, repr=False, compare=False)
+    mode_overrides: Mapping[str, str] = field(default_factory=dict)
+
+    def mode_of(self, component: str) -> str:
+        """The mode ``component`` is abnormal in, in these diagnoses."""
+        return self.mode_overrides.get(component) or self._mode_names[component]
+
+    def _named(self, components: tuple[str, ...], score: float) -> Diagnosis:
+        return Diagnosis(components, score, tuple(self.mode_of(c) for c in components))
 
     @property
     def groups(self) -> tuple[tuple[tuple[str, ...], ...], ...]:
@@ -92,14 +109,14 @@ class DiagnosisResult:
             item = stream.get(i)
             if item is None:
                 break
-            out.append(Diagnosis(item[1], -item[0] / SCORE_SCALE))
+            out.append(self._named(item[1], -item[0] / SCORE_SCALE))
             i += 1
         return out
 
     def first(self) -> Diagnosis:
         """The top-ranked diagnosis (computed with the result)."""
         if self.best is not None:
-            return self.best
+            return self._named(self.best.components, self.best.log_odds)
         found = self.diagnoses(1)
         return found[0] if found else Diagnosis((), 0.0)
 
@@ -161,21 +178,29 @@ class Kernel:
                           for _, comps, observers in named)
         unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
         exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
+        score = cm.score
+        names: dict[str, object] = {"_mode_names": cm.mode_by_id}
+        if prop.modes:  # some best modes refuted: the components rank by the modes left
+            score = list(score)
+            for c, (mode_score, _) in prop.modes.items():
+                score[c] = mode_score
+            names["mode_overrides"] = {ids[c]: name for c, (_, name) in prop.modes.items()}
         if not prop.conflicts:  # no fault (one diagnosis: the empty one), or none explains
-            return (DiagnosisResult(0, 0, (), (), unexplained, exonerated, None) if unexplained
-                    else DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None))
+            return (DiagnosisResult(0, 0, (), (), unexplained, exonerated, None, **names)
+                    if unexplained
+                    else DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None, **names))
 
         sets = [k.comps for k in prop.conflicts]
         common = frozenset.intersection(*sets) if len(sets) > 1 else sets[0]
         if common:
             # single faults: the components in every conflict, one class
-            members = self._sorted_members(tuple(common))
+            members = self._sorted_members(tuple(common), score)
             top = cm.comp_index[members[0]]
-            best = Diagnosis((members[0],), cm.score[top] / SCORE_SCALE)
-            score = cm.score
+            best = Diagnosis((members[0],), score[top] / SCORE_SCALE)
             return DiagnosisResult(1, len(common), ((members,),), conflicts, unexplained,
                                    exonerated, best,
-                                   lambda: ListStream([(-score[c], (ids[c],)) for c in common]))
+                                   lambda: ListStream([(-score[c], (ids[c],)) for c in common]),
+                                   **names)
         classes = classes_of(sets)
         class_conflicts = classes.conflicts
         per_part: list[list[tuple[int, ...]]] = []
@@ -186,8 +211,8 @@ class Kernel:
         cardinality = sum(len(sols[0]) for sols in per_part)
         count = prod(sum(prod(sizes[c] for c in sol) for sol in sols) for sols in per_part)
         used = sorted({c for sols in per_part for sol in sols for c in sol})
-        members = {c: self._sorted_members(classes.members[c]) for c in used}
-        score, index = cm.score, cm.comp_index
+        members = {c: self._sorted_members(classes.members[c], score) for c in used}
+        index = cm.comp_index
         best_names: list[str] = []
         best_score = 0
         for sols in per_part:  # the best of a product is the product of the bests
@@ -207,11 +232,11 @@ class Kernel:
             return part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
 
         return DiagnosisResult(cardinality, count, lambda: _group_list(per_part, members),
-                               conflicts, unexplained, exonerated, best, make_stream)
+                               conflicts, unexplained, exonerated, best, make_stream, **names)
 
-    def _sorted_members(self, comps: tuple[int, ...]) -> tuple[str, ...]:
-        cm = self.compiled
-        return tuple(cm.comp_ids[c] for c in sorted(comps, key=lambda c: (-cm.score[c], cm.comp_ids[c])))
+    def _sorted_members(self, comps: tuple[int, ...], score: list[int]) -> tuple[str, ...]:
+        ids = self.compiled.comp_ids
+        return tuple(ids[c] for c in sorted(comps, key=lambda c: (-score[c], ids[c])))
 
     def subset_minimal(self, observations: Mapping[str, ObserverState | str],
                        max_size: int) -> list[tuple[str, ...]]:

@@ -23,9 +23,9 @@ from .frames import check_cob_ids
 from .located import MAX_BYTES, LMap, LoadProblem, Mark, decode, load as load_located
 from .types import (
     CONNECTION_OBSERVERS, DEFAULT_FAULT_MODES, DEFAULT_PRIORS, FOREIGN_DESCRIPTION, FOREIGN_PRIOR,
-    SIGNAL_OBSERVERS, Backend, Component, Connection, ConnectionType, FaultMode, Kind, Model,
+    SIGNAL_OBSERVERS, Backend, Component, Connection, ConnectionType, FaultMode, Kind, Mode, Model,
     NMTState, Observer, ObserverType, PdoParameters, RateLimit, RepairSettings, SdoWrite,
-    foreign_id,
+    default_modes, foreign_id,
 )
 
 SECTIONS = ("name", "settle_ms", "defaults", "buses", "brokers", "services",
@@ -34,7 +34,8 @@ KIND_SECTION = {
     "buses": Kind.BUS, "brokers": Kind.BROKER, "services": Kind.SERVICE,
     "nodes": Kind.CANOPEN_NODE, "can_nodes": Kind.CAN_NODE,
 }
-COMMON_KEYS = ("prior", "fault_mode", "repair", "description")
+COMMON_KEYS = ("prior", "fault_mode", "modes", "repair", "description")
+MODE_KEYS = ("prior", "outputs", "seen_by", "restart")
 KIND_KEYS = {
     Kind.SERVICE: ("run", "backend", "cwd", "env", "unit", "pid_file", "match", "ready_event",
                    "on_agent_exit", "user"),
@@ -274,14 +275,53 @@ class _Builder:
             prior = f.get("prior", PROB, default=self.priors[kind])
             fault_mode = FaultMode(f.get("fault_mode", choice([m.value for m in FaultMode]),
                                          default=DEFAULT_FAULT_MODES[kind].value))
+            modes = self._modes(f, kind, prior)
+            if f.has("modes") and modes:
+                prior = max(m.prior for m in modes)
             repair_map = f.mapping("repair")
             repair = (self._repair(repair_map, f.sub("repair"), self.repair_default)
                       if repair_map is not None else self.repair_default)
             params = self._params(kind, f)
             params["description"] = f.get("description", TEXT)
             self.components[cid] = Component(cid, kind, prior, fault_mode, repair,
-                                             MappingProxyType(params))
+                                             MappingProxyType(params), modes)
             self.component_marks[cid] = key_mark
+
+    def _modes(self, f: Fields, kind: Kind, prior: float) -> tuple[Mode, ...]:
+        """A component's ``modes`` (name -> prior, outputs, seen_by,
+        restart); the old ``fault_mode`` alone gives its one mode (empty
+        here); neither: the kind's defaults."""
+        mapping = f.mapping("modes")
+        if mapping is None:
+            if f.has("fault_mode") or f.has("modes"):
+                return ()
+            return default_modes(kind, prior)
+        if f.has("fault_mode"):
+            self.p.add(f.mark("fault_mode"), f.sub("fault_mode"),
+                       "fault_mode or modes, not both", f.raw("fault_mode"))
+        if f.has("prior"):
+            self.p.add(f.mark("prior"), f.sub("prior"),
+                       "prior per mode where modes are given", f.raw("prior"))
+        types = [t.value for t in ObserverType]
+        modes: list[Mode] = []
+        for name, body, _, mark in _items(mapping):
+            path = f"{f.sub('modes')}.{name}"
+            body = as_map(self.p, body, mark, path)
+            if body is None:
+                continue
+            mf = Fields(self.p, body, path, MODE_KEYS)
+            seen = mf.get("seen_by", NAMES, default=())
+            bad = [t for t in seen if t not in types]
+            if bad:
+                self.p.add(mf.mark("seen_by"), mf.sub("seen_by"),
+                           f"observer types ({', '.join(types)})", bad[0])
+            modes.append(Mode(str(name), mf.get("prior", PROB, required=True, default=prior),
+                              mf.get("outputs", choice(["fail", "free"]), default="free") == "fail",
+                              frozenset(ObserverType(t) for t in seen if t in types),
+                              mf.get("restart", FLAG, default=True)))
+        if not modes:
+            self.p.add(f.mark("modes"), f.sub("modes"), "at least one mode", "an empty mapping")
+        return tuple(modes)
 
     def _params(self, kind: Kind, f: Fields) -> dict[str, Any]:
         if kind in (Kind.SERVICE, Kind.BROKER):

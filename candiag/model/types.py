@@ -153,6 +153,54 @@ def foreign_id(bus: str) -> str:
     return f"{bus}.foreign"
 
 
+@dataclass(frozen=True)
+class Mode:
+    """One way a component fails (GDE+): AB_name(c) with its own prior.
+    ``outputs_fail``: every direct output fails, so one observed ok output
+    refutes the mode (FaultMode.ALL_OUTPUTS_FAIL). ``seen_by``: the mode
+    shows on the component's own observers of these types (a degraded bus
+    on its bus-state observer): it is a candidate only while one of them is
+    violated. ``restart``: a restart repairs it; else the mode is reported,
+    not restarted."""
+
+    name: str
+    prior: float
+    outputs_fail: bool = False
+    seen_by: frozenset[ObserverType] = frozenset()
+    restart: bool = True
+
+    @property
+    def free(self) -> bool:
+        """The paper's weak model: nothing observed can refute it."""
+        return not self.outputs_fail and not self.seen_by
+
+
+#: The name of the paper's weak mode: abnormal, in no particular way.
+PLAIN_MODE = "abnormal"
+
+#: The single mode of the old syntax (``fault_mode`` and ``prior``).
+SINGLE_MODE_NAMES: Mapping[FaultMode, str] = MappingProxyType(
+    {FaultMode.WEAK: PLAIN_MODE, FaultMode.ALL_OUTPUTS_FAIL: "dead"})
+
+#: A bus's modes where its model names none: ``dead`` (every frame on it
+#: stops; restarted) at the bus's prior, and ``degraded`` (error frames,
+#: error-passive, bus-off: frames may still pass; seen by the bus-state
+#: observer; reported, not restarted) at this fraction of it, so that a bus
+#: whose frames all stopped is taken for dead.
+DEGRADED_PRIOR_FACTOR = 0.5
+
+
+def default_modes(kind: Kind, prior: float) -> tuple[Mode, ...]:
+    """The modes of a component of ``kind`` whose model gives neither
+    ``fault_mode`` nor ``modes``."""
+    mode = DEFAULT_FAULT_MODES[kind]
+    single = Mode(SINGLE_MODE_NAMES[mode], prior, mode is FaultMode.ALL_OUTPUTS_FAIL)
+    if kind is not Kind.BUS:
+        return (single,)
+    return (single, Mode("degraded", prior * DEGRADED_PRIOR_FACTOR,
+                         seen_by=frozenset({ObserverType.BUS_STATE}), restart=False))
+
+
 DEFAULT_FAULT_MODES: Mapping[Kind, FaultMode] = MappingProxyType(
     {
         Kind.SERVICE: FaultMode.WEAK,
@@ -228,6 +276,28 @@ class Component:
     fault_mode: FaultMode
     repair: RepairSettings = RepairSettings()
     params: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))
+    #: the ways it fails; empty: the one mode ``fault_mode`` at ``prior``
+    modes: tuple[Mode, ...] = ()
+
+    @property
+    def fault_modes(self) -> tuple[Mode, ...]:
+        """Its modes, at least one (the old syntax gives exactly one)."""
+        if self.modes:
+            return self.modes
+        return (Mode(SINGLE_MODE_NAMES[self.fault_mode], self.prior,
+                     self.fault_mode is FaultMode.ALL_OUTPUTS_FAIL),)
+
+    @property
+    def best_mode(self) -> Mode:
+        """The most likely mode (the first of equals)."""
+        return max(self.fault_modes, key=lambda m: m.prior)
+
+    def mode(self, name: str) -> Mode:
+        for mode in self.fault_modes:
+            if mode.name == name:
+                return mode
+        raise KeyError(f"{self.id} has no mode {name!r}; its modes: "
+                       f"{', '.join(m.name for m in self.fault_modes)}")
 
     @property
     def backend(self) -> Backend | None:

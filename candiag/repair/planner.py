@@ -11,13 +11,16 @@ configuration, NMT start); a bus is taken down in its place in the stop
 order and reopened in its place in the start order. Carriers are ordered
 like servers: a bus or broker in R is stopped after and started before every
 member of R that sends over it, and a node's bus before the node.
+
+A component diagnosed in a mode that a restart does not fix (a degraded
+bus: its wiring, not its software) is reported, not put into R.
 """
 
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
-from typing import Iterable
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
 
 from ..model.types import Kind, Model
 
@@ -42,7 +45,10 @@ class RepairPlan:
     ``start``: its reinitialisation is one step); ``stages`` are the stop
     levels of the paper (all of a level can be stopped together);
     ``cannot_restart`` are members of R that candiag must not or cannot
-    restart (observe-only services, plain CAN devices)."""
+    restart (observe-only services, plain CAN devices); ``report`` are
+    members of the diagnosis whose mode a restart does not fix (reported,
+    not restarted); ``modes`` the mode of each member of the diagnosis
+    where it was given."""
 
     diagnosis: tuple[str, ...]
     restart: tuple[str, ...]
@@ -51,18 +57,22 @@ class RepairPlan:
     stages: tuple[tuple[str, ...], ...]
     steps: tuple[Step, ...]
     cannot_restart: tuple[str, ...]
+    report: tuple[str, ...] = ()
+    modes: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def complete(self) -> bool:
-        return not self.cannot_restart
+        return not self.cannot_restart and not self.report
 
     def describe(self) -> str:
+        reported = "; ".join(f"report {c} ({self.modes[c]}: not fixed by a restart)"
+                             for c in self.report)
         if not self.restart:
-            return "nothing to repair"
+            return reported or "nothing to repair"
         text = "; ".join(f"{s.action.value} {s.component}" for s in self.steps)
         if self.cannot_restart:
             text += f"; cannot restart {', '.join(self.cannot_restart)} (observe only)"
-        return text
+        return text + (f"; {reported}" if reported else "")
 
     def to_json(self) -> dict:
         return {
@@ -75,6 +85,8 @@ class RepairPlan:
                       for s in self.steps],
             "cannot_restart": list(self.cannot_restart),
             "complete": self.complete,
+            "report": list(self.report),
+            "modes": dict(self.modes),
         }
 
 
@@ -131,9 +143,15 @@ def _stages(members: set[str], after: dict[str, set[str]]) -> list[list[str]]:
     return stages
 
 
-def plan_repair(model: Model, diagnosis: Iterable[str]) -> RepairPlan:
+def plan_repair(model: Model, diagnosis: Iterable[str],
+                modes: Mapping[str, str] | None = None) -> RepairPlan:
+    """``modes``: the mode of each member of the diagnosis (a
+    :class:`~candiag.diagnosis.Diagnosis`'s); a member without one is in
+    its component's best mode."""
     diagnosis = tuple(sorted(set(diagnosis)))
-    members = restart_set(model, diagnosis)
+    named = {c: (modes or {}).get(c) or model.components[c].best_mode.name for c in diagnosis}
+    report = tuple(c for c in diagnosis if not _restart_fixes(model, c, named[c]))
+    members = restart_set(model, [c for c in diagnosis if c not in report])
     stages = _stages(members, _order_edges(model, members))
     order = [m for level in stages for m in level]
     cannot = sorted(m for m in members if not _repairable(model, m))
@@ -158,7 +176,13 @@ def plan_repair(model: Model, diagnosis: Iterable[str]) -> RepairPlan:
         stages=tuple(tuple(level) for level in stages),
         steps=tuple(stop_steps + start_steps),
         cannot_restart=tuple(cannot),
+        report=report,
+        modes=named,
     )
+
+
+def _restart_fixes(model: Model, component: str, mode: str) -> bool:
+    return model.components[component].mode(mode).restart
 
 
 def _repairable(model: Model, component: str) -> bool:
