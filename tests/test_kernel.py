@@ -292,3 +292,59 @@ def test_kernel_agrees_with_brute_force(seed):
     assert got == sorted(expected)
     assert result.first() == listed[0]  # the eager best is the stream's first
     assert result.count == len(expected)
+
+
+# -- fault modes (GDE+): a bus is dead or degraded -------------------------------
+WATCHED_HUB = HUB + "  bs: {type: bus_state, bus: can0, max_error_rate: 20}\n"
+
+
+def test_a_degraded_bus_is_found_from_its_bus_state_while_frames_flow():
+    kernel = Kernel(model_of(WATCHED_HUB))
+    result = kernel.diagnose({"hb1": "ok", "hb2": "ok", "bs": "violated"})
+    assert [(d.components, d.modes) for d in result.diagnoses()] == [(("can0",), ("degraded",))]
+    assert result.first().modes == ("degraded",) and result.mode_of("can0") == "degraded"
+    assert result.exonerated == () and result.unexplained == ()
+    # the old single mode: flowing frames exonerate the bus, the bus state is unexplained
+    old = Kernel(model_of(WATCHED_HUB.replace("channel: hub}", "channel: hub, fault_mode: all_outputs_fail}")))
+    result = old.diagnose({"hb1": "ok", "hb2": "ok", "bs": "violated"})
+    assert result.unexplained == ("bs",) and result.exonerated == ("can0",)
+
+
+def test_a_silent_node_is_the_one_diagnosis_while_the_bus_state_is_not_violated():
+    kernel = Kernel(model_of(WATCHED_HUB))
+    for bus_state in ("ok", "unknown"):
+        result = kernel.diagnose({"hb1": "violated", "hb2": "ok", "bs": bus_state})
+        assert [(d.components, d.modes) for d in result.diagnoses()] == [(("n1",), ("abnormal",))]
+        assert result.exonerated == ("can0",)
+    # with errors on the bus, the degraded bus explains the lost heartbeat too
+    result = kernel.diagnose({"hb1": "violated", "hb2": "ok", "bs": "violated"})
+    assert [(d.components, d.modes) for d in result.diagnoses()] == [(("can0",), ("degraded",))]
+
+
+def test_a_bus_whose_frames_all_stopped_is_dead():
+    kernel = Kernel(model_of(WATCHED_HUB))
+    for bus_state in ("ok", "violated"):  # silent_ms or bus-off violate it too
+        result = kernel.diagnose({"hb1": "violated", "hb2": "violated", "bs": bus_state})
+        assert [(d.components, d.modes) for d in result.diagnoses()] == [(("can0",), ("dead",))]
+
+
+def test_the_modes_left_by_the_observations_rank_the_component():
+    kernel = Kernel(model_of(HUB.replace("channel: hub}", """channel: hub,
+        modes: {dead: {prior: 0.3, outputs: fail}, flaky: {prior: 0.001}}}""")))
+    # nothing refutes dead (0.3): the bus before the node (0.02)
+    result = kernel.diagnose({"hb1": "violated"})
+    assert [(d.components, d.modes) for d in result.diagnoses()] == [
+        (("can0",), ("dead",)), (("n1",), ("abnormal",))]
+    # n2's heartbeat refutes dead: the bus only as flaky (0.001), after the node
+    result = kernel.diagnose({"hb1": "violated", "hb2": "ok"})
+    assert [(d.components, d.modes) for d in result.diagnoses()] == [
+        (("n1",), ("abnormal",)), (("can0",), ("flaky",))]
+    assert result.diagnoses()[1].log_odds == pytest.approx(-6.906755)  # log(0.001 / 0.999)
+    assert result.mode_overrides == {"can0": "flaky"}
+
+
+def test_a_mode_seen_by_an_observer_the_model_lacks_is_never_a_candidate():
+    kernel = Kernel(model_of(HUB))  # a bus without a bus-state observer: dead only, as before
+    result = kernel.diagnose({"hb1": "violated", "hb2": "ok"})
+    assert [d.components for d in result.diagnoses()] == [("n1",)]
+    assert result.exonerated == ("can0",)

@@ -561,3 +561,56 @@ def test_an_eds_path_too_long_for_the_os_is_a_problem_not_a_crash():
         nodes: {{drive: {{node_id: 2, bus: can0, eds: {"d" * 5000}.eds}}}}
         """)
     assert len(got) == 1 and got[0].startswith("m.yaml:2:45: nodes.drive.eds: expected an EDS file (relative to .), got ")
+
+
+def test_a_bus_has_a_dead_and_a_degraded_mode_unless_its_model_says_otherwise():
+    model = parse_model(textwrap.dedent("""\
+        buses:
+          can0: {interface: virtual, channel: a, prior: 0.04}
+          can1: {interface: virtual, channel: b, fault_mode: all_outputs_fail}
+          can2:
+            interface: virtual
+            channel: c
+            modes:
+              dead: {prior: 0.01, outputs: fail}
+              degraded: {prior: 0.03, seen_by: [bus_state, emcy], restart: false}
+        services: {A: {run: [a]}}
+        """), "m.yaml")
+    can0, can1, can2 = (model.components[b] for b in ("can0", "can1", "can2"))
+    assert [(m.name, m.prior, m.outputs_fail, m.restart) for m in can0.fault_modes] == [
+        ("dead", 0.04, True, True), ("degraded", 0.02, False, False)]
+    assert can0.mode("degraded").seen_by == {ObserverType.BUS_STATE}
+    assert [m.name for m in can1.fault_modes] == ["dead"]  # the old syntax: its one mode
+    assert can2.prior == 0.03 and can2.best_mode.name == "degraded"
+    assert can2.mode("degraded").seen_by == {ObserverType.BUS_STATE, ObserverType.EMCY}
+    assert [(m.name, m.free) for m in model.components["A"].fault_modes] == [("abnormal", True)]
+    with pytest.raises(KeyError, match="can1 has no mode 'degraded'; its modes: dead"):
+        can1.mode("degraded")
+
+
+def test_bad_modes_are_problems_at_their_lines():
+    got = problems("""\
+        buses:
+          can0:
+            interface: virtual
+            channel: x
+            prior: 0.1
+            fault_mode: weak
+            modes:
+              dead: {outputs: die, seen_by: [nope], restart: 1}
+              x: 3
+          can1: {interface: virtual, channel: y, modes: {}}
+        """)
+    assert got == [
+        "m.yaml:5:12: buses.can0.prior: expected prior per mode where modes are given, got 0.1",
+        "m.yaml:6:17: buses.can0.fault_mode: expected fault_mode or modes, not both, got 'weak'",
+        "m.yaml:8:13: buses.can0.modes.dead.prior: expected a probability in (0, 1), got nothing",
+        "m.yaml:8:23: buses.can0.modes.dead.outputs: expected one of fail, free, got 'die'",
+        "m.yaml:8:37: buses.can0.modes.dead.seen_by: expected observer types (periodic_event, "
+        "conditional_event, periodic_call, threads, periodic_frame, conditional_frame, heartbeat, "
+        "emcy, bus_state, alive, progress, memory, signal_range, signal_change, message_counter, "
+        "node_guard), got 'nope'",
+        "m.yaml:8:54: buses.can0.modes.dead.restart: expected true or false, got 1",
+        "m.yaml:9:10: buses.can0.modes.x: expected a mapping, got 3",
+        "m.yaml:10:49: buses.can1.modes: expected at least one mode, got an empty mapping",
+    ]

@@ -70,3 +70,28 @@ def test_node_is_reinitialised_and_bus_reopened_in_place():
 def test_empty_diagnosis_plans_nothing(robot):
     plan = plan_repair(robot, [])
     assert plan.steps == () and plan.describe() == "nothing to repair"
+
+
+def test_a_mode_a_restart_does_not_fix_is_reported_not_restarted():
+    model = parse_model(textwrap.dedent("""\
+        buses: {can0: {interface: virtual, channel: c}}
+        nodes: {drive: {node_id: 2, bus: can0, heartbeat_ms: 100}}
+        services: {CAN: {run: [can]}}
+        connections:
+          tpdo: {type: frame, from: drive, to: [CAN], cob_id: tpdo1}
+        """))
+    degraded = plan_repair(model, ["can0"], {"can0": "degraded"})
+    assert degraded.report == ("can0",) and degraded.restart == () and degraded.steps == ()
+    assert not degraded.complete
+    assert degraded.describe() == "report can0 (degraded: not fixed by a restart)"
+    assert degraded.to_json()["report"] == ["can0"]
+    assert degraded.to_json()["modes"] == {"can0": "degraded"}
+    # with a node: the node is reinitialised, the bus beside it reported
+    both = plan_repair(model, ["can0", "drive"], {"can0": "degraded", "drive": "abnormal"})
+    assert both.restart == ("drive",) and both.report == ("can0",)
+    assert both.describe() == "reinit drive; report can0 (degraded: not fixed by a restart)"
+    # dead (the bus's best mode where none is given) is restarted
+    for dead in (plan_repair(model, ["can0"], {"can0": "dead"}), plan_repair(model, ["can0"])):
+        assert dead.restart == ("can0",) and dead.report == () and dead.modes == {"can0": "dead"}
+        assert [(s.action, s.component) for s in dead.steps] == [
+            (Action.STOP, "can0"), (Action.START, "can0")]

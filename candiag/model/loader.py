@@ -320,7 +320,7 @@ class _Builder:
                               frozenset(ObserverType(t) for t in seen if t in types),
                               mf.get("restart", FLAG, default=True)))
         if not modes:
-            self.p.add(f.mark("modes"), f.sub("modes"), "at least one mode", "an empty mapping")
+            self.p.add_text(f.mark("modes"), f.sub("modes"), "at least one mode", "an empty mapping")
         return tuple(modes)
 
     def _params(self, kind: Kind, f: Fields) -> dict[str, Any]:
