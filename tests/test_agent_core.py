@@ -272,3 +272,27 @@ def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):
     assert h.verbs("not repaired")[-1][1] == {
         "components": ["WorldModel"], "reason": "its repair did not change what was seen"}
     assert len(h.verbs("plan")) == 1
+
+
+def test_a_degraded_bus_is_a_permanent_fault_reported_and_nothing_restarted(robot):
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"can0_state": VIOLATED})  # error frames at 100/s, every frame still gets through
+    decisions = h.run(1.0)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    (diagnosis,) = h.verbs("diagnosis")
+    assert diagnosis[1]["components"] == ["can0"] and diagnosis[1]["modes"] == {"can0": "degraded"}
+    (fault,) = h.verbs("permanent fault")
+    assert fault[1]["component"] == "can0" and fault[1]["mode"] == "degraded"
+    assert fault[1]["reason"] == "degraded: not fixed by a restart"
+    assert h.verbs("plan") == [] and h.core.status()["last_diagnosis"]["modes"] == {"can0": "degraded"}
+    assert "can0" not in h.core.status()["given_up"]  # a restart may still fix it in another mode
+    # the frames stop too: now the bus is dead, and a dead bus is restarted
+    h.set_all(OK)
+    h.run(h.core.verify_s * 3)
+    h.set({o: VIOLATED for o in robot.observers
+           if robot.observers[o].connection is not None
+           and robot.connections[robot.observers[o].connection].via == "can0"})
+    decisions = [d for _, d in h.run(1.0) if d.plan is not None]
+    assert decisions and "can0" in decisions[0].plan.restart, decisions
+    assert h.verbs("diagnosis")[-1][1]["modes"]["can0"] == "dead"

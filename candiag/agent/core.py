@@ -103,6 +103,9 @@ class AgentCore:
         #: per top-ranked diagnosis, the last repair for it that changed
         #: nothing seen, or the fault reported for it instead
         self._futile: dict[tuple[str, ...], RepairRecord] = {}
+        #: (component, mode) reported as a permanent fault in a mode that a
+        #: restart does not fix, until every observer is ok again
+        self._reported: set[tuple[str, str | None]] = set()
 
     # -- the loop ---------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -149,6 +152,7 @@ class AgentCore:
                 self._diagnosed_violations = ()
                 if self.last is not None and self.last.reported:
                     self.last.reported, self.last.done = False, now
+                self._reported.clear()
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
             self._first_violation_at = None
             return None
@@ -261,8 +265,11 @@ class AgentCore:
         if self.phase is Phase.VERIFYING:
             self._finish_verify()
         self.last = self._futile[record.top] = record
-        new = [c for c in record.diagnosis if c not in self.given_up]
-        self.given_up.update(record.diagnosis)
+        report = record.plan.report  # not given up: in another mode, a restart may fix it
+        new = [c for c in record.diagnosis if c not in self.given_up
+               and (c, record.plan.modes.get(c)) not in self._reported]
+        self.given_up.update(c for c in record.diagnosis if c not in report)
+        self._reported.update((c, record.plan.modes.get(c)) for c in report)
         safe = []
         for comp in new:
             component = self.model.components[comp]
