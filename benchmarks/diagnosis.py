@@ -26,6 +26,9 @@ observer with extras and per component observer):
 
     AB(p) ∨ AB(via) ∨ ⋁ ¬ok(x), x ∈ I(y)  ∨ ok(y)    every connection y
     ¬AB(c) ∨ ¬ok(y)     c all_outputs_fail, y produced by or carried via c
+    ¬AB(c) ∨ ⋁ AB_M(c), ¬AB_M(c) ∨ AB(c)          c with several modes M
+    ¬AB_M(c) ∨ ¬ok(y)   M fails every output, y as above
+    ¬AB_M(c)            M seen by observers of c, none observed violated
     ¬ok(y) ∨ ⋁ AB(e) ∨ ok(o)                     observer o of y, extras e
     AB(c) ∨ ok(o)                                 component observer o of c
     observations: ok(y) for a satisfied connection observer, ¬ok(y) for a
@@ -57,7 +60,7 @@ from pysat.examples.rc2 import RC2  # noqa: E402
 from pysat.formula import WCNF  # noqa: E402
 
 from candiag.diagnosis.kernel import Kernel  # noqa: E402
-from candiag.model.types import FaultMode, Model  # noqa: E402
+from candiag.model.types import Model  # noqa: E402
 from generators import FAMILIES, MAX_FAULTS, SCENARIOS, SIZES, generate, problem  # noqa: E402
 
 #: goals (ms): p50 per size; at 10,000 also p99 and the speedup over RC2
@@ -84,6 +87,32 @@ class PeerEncoding:
             self.ok[cid] = nv
         hard: list[list[int]] = []
         ab, ok = self.ab, self.ok
+        # modes: AB(c) -> one of its modes AB_M(c) (a single mode is AB(c)
+        # itself); AB_M(c) -> not ok(y) for its direct outputs where M fails
+        # them; where M is seen by observers, AB_M(c) only while one of them
+        # is observed violated (a unit per observation, in wcnf())
+        fail_vars: dict[str, list[int]] = {}
+        seen_modes: list[tuple[int, tuple[str, ...]]] = []
+        own: dict[str, list[str]] = {}
+        for oid, obs in model.observers.items():
+            if obs.connection is None and obs.component is not None:
+                own.setdefault(obs.component, []).append(oid)
+        for cid, comp in model.components.items():
+            modes = comp.fault_modes
+            if len(modes) == 1:
+                mode_vars = [ab[cid]]
+            else:
+                mode_vars = list(range(nv + 1, nv + 1 + len(modes)))
+                nv += len(modes)
+                hard.append([-ab[cid]] + mode_vars)
+                hard.extend([-v, ab[cid]] for v in mode_vars)
+            for v, mode in zip(mode_vars, modes):
+                if mode.outputs_fail:
+                    fail_vars.setdefault(cid, []).append(v)
+                if mode.seen_by:
+                    seen_modes.append((v, tuple(
+                        o for o in own.get(cid, ()) if model.observers[o].type in mode.seen_by)))
+        self.seen_modes = seen_modes
         for conn in model.connections.values():
             clause = [ab[conn.producer]]
             if conn.via is not None:
@@ -92,8 +121,9 @@ class PeerEncoding:
             clause.append(ok[conn.id])
             hard.append(clause)
             for c in (conn.producer, conn.via):
-                if c is not None and model.components[c].fault_mode is FaultMode.ALL_OUTPUTS_FAIL:
-                    hard.append([-ab[c], -ok[conn.id]])
+                if c is not None:
+                    for v in fail_vars.get(c, ()):
+                        hard.append([-v, -ok[conn.id]])
         #: observer -> (unit literal if ok, unit literal if violated); None: no unit
         self.units: dict[str, tuple[int | None, int]] = {}
         for oid, obs in model.observers.items():
@@ -121,6 +151,9 @@ class PeerEncoding:
             lit = units[oid][0 if state == "ok" else 1] if state != "unknown" else None
             if lit is not None:
                 hard.append([lit])
+        for v, seen in self.seen_modes:
+            if not any(observations.get(o) == "violated" for o in seen):
+                hard.append([-v])
         f.hard = hard
         f.soft = [list(c) for c in self.soft]
         f.wght = [1] * len(self.soft)

@@ -69,6 +69,7 @@ from candiag.model.types import (
     Model,
     Observer,
     ObserverType,
+    default_modes,
 )
 from candiag.simulate import observations
 
@@ -96,7 +97,8 @@ class _Builder:
         assert cid not in self.components, cid
         prior = DEFAULT_PRIORS[kind] * self.rng.uniform(0.5, 2.0)
         self.components[cid] = Component(
-            cid, kind, prior, fault_mode if fault_mode is not None else DEFAULT_FAULT_MODES[kind])
+            cid, kind, prior, fault_mode if fault_mode is not None else DEFAULT_FAULT_MODES[kind],
+            modes=default_modes(kind, prior) if fault_mode is None else ())
         return cid
 
     def conn(self, cid: str, ctype: ConnectionType, producer: str, inputs: tuple[str, ...] = (),

@@ -170,18 +170,21 @@ def consistent(model: Model, obs: dict[str, str], abnormal: set[str]) -> bool:
             if state == "violated":
                 if conn.id in ok and not any(e in abnormal for e in o.extra):
                     return False
-            elif state == "ok":
-                for c in (conn.producer, conn.via):
-                    if c in abnormal and model.components[c].fault_mode is FaultMode.ALL_OUTPUTS_FAIL:
-                        return False
         elif state == "violated" and o.component not in abnormal:
             return False
-    # all_outputs_fail: no direct output of an abnormal such component is ok
-    for c in abnormal:
-        if model.components[c].fault_mode is FaultMode.ALL_OUTPUTS_FAIL:
-            for conn in model.connections.values():
-                if (conn.producer == c or conn.via == c) and conn.id in ok:
-                    return False
+    # each abnormal component in one of its modes that the observations leave
+    return all(any(_mode_left(model, obs, c, ok, m) for m in model.components[c].fault_modes)
+               for c in abnormal)
+
+
+def _mode_left(model: Model, obs: dict[str, str], c: str, ok: set[str], mode) -> bool:
+    if mode.outputs_fail and any((conn.producer == c or conn.via == c) and conn.id in ok
+                                 for conn in model.connections.values()):
+        return False  # it fails every direct output, and one is ok
+    if mode.seen_by and not any(
+            s == "violated" and model.observers[o].component == c and model.observers[o].connection is None
+            and model.observers[o].type in mode.seen_by for o, s in obs.items()):
+        return False  # it shows on those observers, and none is violated
     return True
 
 
@@ -252,3 +255,32 @@ def test_peer_matches_brute_force() -> None:
         assert problem is not None
         card, _ = brute_force(model, problem.observations)
         assert bench.PeerEncoding(model).solve(problem.observations, "g3") == card
+
+
+def _with_errors_on_the_buses(model: Model, obs: dict[str, str]) -> dict[str, str] | None:
+    """The problem's observations with every bus-state observer violated
+    (error frames while frames still pass): None where the model has none."""
+    states = [o for o, spec in model.observers.items() if spec.type.value == "bus_state"]
+    return {**obs, **{o: "violated" for o in states}} if states else None
+
+
+def test_kernel_and_peer_match_brute_force_with_degraded_buses() -> None:
+    pytest.importorskip("pysat")
+    import diagnosis as bench
+
+    checked = degraded = 0
+    for family, n, seed, k in SMALL:
+        model = gen.generate(family, n, seed)
+        problem = gen.problem(family, n, seed, k, model)
+        assert problem is not None
+        obs = _with_errors_on_the_buses(model, problem.observations)
+        if obs is None:
+            continue
+        card, expected = brute_force(model, obs)
+        r = Kernel(model).diagnose(obs)
+        assert (r.cardinality, r.count) == (card, len(expected)), (family, n, seed, k)
+        assert sorted(tuple(sorted(d.components)) for d in r.diagnoses(None)) == sorted(expected)
+        assert bench.PeerEncoding(model).solve(obs, "g3") == card
+        checked += 1
+        degraded += any(m == "degraded" for d in r.diagnoses(None) for m in d.modes)
+    assert checked >= 10 and degraded >= 5, (checked, degraded)
