@@ -164,6 +164,23 @@ def test_heartbeat_loss_state_and_unexpected_bootup():
     assert o.detail.startswith("heartbeat lost")
 
 
+def test_a_node_that_resets_itself_and_comes_straight_back_stays_violated_until_reset():
+    o = heartbeat()
+    o.reset(0.0)
+    o.feed(0.0, b"\x05")
+    assert o.tick(0.0).state is OK
+    o.feed(0.20, b"\x00")  # a brown-out: boot-up...
+    o.feed(0.21, b"\x05")  # ...and operational again at once
+    change = o.tick(0.3)
+    assert change.state is VIOLATED and change.at == pytest.approx(0.20)
+    assert o.detail == "unexpected boot-up: the node reset without being asked (its configuration is lost)"
+    o.feed(0.4, b"\x05")
+    assert o.tick(5.0) is None and o.state is VIOLATED  # heartbeats flow: still its fault
+    o.reset(6.0)  # after the repair (its SDO list applied again)
+    o.feed(6.1, b"\x05")
+    assert o.tick(6.1).state is OK and o.reset_at is None
+
+
 def test_heartbeat_malformed_frames_are_counted_and_skipped():
     o = heartbeat()
     o.reset(0.0)

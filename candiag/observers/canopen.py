@@ -23,8 +23,11 @@ class Heartbeat(ObserverLogic):
     """Heartbeat consumer. Monitoring starts at the first heartbeat, or at
     start-up for a mandatory node; a heartbeat older than the consumer time
     is a loss; the NMT state must be in the expected set. A boot-up in the
-    middle of operation is a reset nobody asked for: reported as a notice,
-    unless the agent announced it (:meth:`expect_bootup`)."""
+    middle of operation is a reset nobody asked for (a brown-out), unless
+    the agent announced it (:meth:`expect_bootup`): a notice, and a
+    violation until the observer is reset, even when the node comes straight
+    back to operational, since a reset node has lost the configuration the
+    agent gave it (its SDO list): the repair re-applies it."""
 
     makes_notices = True
 
@@ -41,6 +44,7 @@ class Heartbeat(ObserverLogic):
         self.nmt: NMTState | None = None
         self.bootups = 0
         self.unexpected_bootups = 0
+        self.reset_at: float | None = None  # the last unexpected boot-up
         self.malformed = 0
         self._expect_bootup_until = -1.0
 
@@ -55,8 +59,11 @@ class Heartbeat(ObserverLogic):
             return
         if state is NMTState.BOOTUP:
             self.bootups += 1
-            if self.last is not None and now > self._expect_bootup_until:
+            if self.last is not None and now <= self._expect_bootup_until:
+                self.reset_at = None  # the agent's reset: it configures the node again
+            elif self.last is not None:
                 self.unexpected_bootups += 1
+                self.reset_at = now
                 self.notices.append(Notice(self.id, now, "unexpected boot-up: the node reset "
                                                          "without being asked"))
         self.last = now
@@ -74,6 +81,9 @@ class Heartbeat(ObserverLogic):
             if self.mandatory:
                 self.due = deadline
             return UNKNOWN, "waiting for the first heartbeat", now
+        if self.reset_at is not None:
+            return VIOLATED, ("unexpected boot-up: the node reset without being asked "
+                              "(its configuration is lost)"), self.reset_at
         if now - last > self.consumer:
             return VIOLATED, f"heartbeat lost: none for {ms(now - last)} (consumer time " \
                              f"{ms(self.consumer)})", last + self.consumer
