@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterable
 
 from .buslog import BusLog, LogError
 from .diagnosis import Kernel
+from .repair import plan_repair
 from .model.types import SIGNAL_OBSERVERS, Model, ObserverState, ObserverType
 from .monitor import Monitor
 from .observers import Periodic, build_observer
@@ -273,8 +274,13 @@ class ReplayEngine:
         states = {oid: logic.state for oid, logic in self.monitor.logics.items()
                   if logic.state is not ObserverState.UNKNOWN}
         result = self.kernel.diagnose(states)
-        top = result.first().components if result.conflicts else ()
+        first = result.first()
+        top = first.components if result.conflicts else ()
         extra: dict[str, Any] = {"violated": list(violated), "count": result.count}
+        if top:  # what the agent would do: restart, reinitialise (its SDO list), or report
+            modes = dict(zip(first.components, first.modes))
+            extra["modes"] = modes
+            extra["repair"] = plan_repair(self.model, top, modes).describe()
         if result.unexplained:
             extra["unexplained"] = list(result.unexplained)
         detail = "all services work properly" if not result.fault else \

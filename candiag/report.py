@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from .model.types import Kind, Model, ObserverState, ObserverType
+from .model.types import PLAIN_MODE, Kind, Model, ObserverState, ObserverType
 from .observers import BusState, Emcy, Heartbeat, Periodic, ProcessSample
 from .observers.base import ObserverLogic
 from .observers.frames import FrameRouter
@@ -86,6 +86,7 @@ def _bus(model: Model, cid: str, logics, router: FrameRouter | None, now: float,
     if isinstance(state, BusState):
         out["error_frames_by_class"] = dict(sorted(state.by_class.items()))
         out["error_rate_per_s"] = state.rate(now)
+        out.update(state.controller_status())
     return out
 
 
@@ -167,7 +168,9 @@ def render_report(report: dict) -> str:
                          + (f", {log['dropped']} dropped" if log["dropped"] else ""))
         diag = agent.get("last_diagnosis")
         if diag:
-            lines.append(f"  last diagnosis: {{{', '.join(diag['components'])}}} ({diag.get('ago_s', '?')} s ago)")
+            moded = "".join(f"; {c}: {m}" for c, m in diag.get("modes", {}).items() if m != PLAIN_MODE)
+            lines.append(f"  last diagnosis: {{{', '.join(diag['components'])}}}{moded} "
+                         f"({diag.get('ago_s', '?')} s ago)")
         rep = agent.get("last_repair")
         if rep:
             lines.append(f"  last repair: {{{', '.join(rep['components'])}}} restart "
@@ -178,6 +181,14 @@ def render_report(report: dict) -> str:
         lines.append(f"  [{mark[b['state']]}] {b['id']:<8} {b['interface']}:{b['channel']}  "
                      f"load {b.get('load_percent', '-')} %  {b.get('frames_per_s', '-')} frames/s  "
                      f"error frames: {errors}  {b['detail']}")
+        if "controller" in b:
+            counters = f" TEC {b['tec']} REC {b['rec']}" if b.get("tec") is not None else ""
+            passed = f"; passed through {', '.join(b['controller_states'])}" if b["controller_states"] else ""
+            lines.append(f"      controller {b['controller']}{counters}{passed}")
+        kernel = b.get("kernel")
+        if kernel:
+            lines.append(f"      kernel: {kernel['state']} TEC {kernel['tec']} REC {kernel['rec']}"
+                         + "".join(f", {k.replace('_', ' ')} {v}" for k, v in kernel["counts"].items()))
     if report["nodes"]:
         lines.append("CANopen nodes:")
     for n in report["nodes"]:

@@ -216,3 +216,21 @@ def test_virtual_bus_reopened_under_a_live_frame_source(robot: Model) -> None:
     finally:
         source.stop()
         sender.shutdown()
+
+
+# -- the controller as the kernel has it -----------------------------------------------
+def test_the_kernels_controller_state_and_counters_are_read_from_ip() -> None:
+    import json
+    from pathlib import Path
+
+    from candiag.bus.linkstate import link_state, parse_link_state
+
+    sample = json.loads((Path(__file__).parent / "data" / "ip-link-can0-busoff.json").read_text())
+    assert parse_link_state(sample[0]) == {
+        "state": "bus-off", "tec": 248, "rec": 0, "restart_ms": 100,
+        "counts": {"error_warning": 4, "error_passive": 4, "bus_off": 3, "restarts": 3,
+                   "bus_error": 1520, "arbitration_lost": 0}}
+    # the real ip: loopback has no CAN controller, a missing interface no entry
+    assert link_state("lo") is None
+    assert link_state("nosuchcan9") is None
+    assert parse_link_state(None) is None and parse_link_state({"linkinfo": {"info_kind": "vcan"}}) is None

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from ..bus.linkstate import link_state
 from ..bus.source import FrameSource
 from ..errors import AdapterError, CandiagError
 from ..model.types import Kind, Model, ObserverType
@@ -382,6 +383,11 @@ class Agent:
         # during a repair and its verification the robot is not healthy yet,
         # even where the reset observers have nothing to say so far
         report["healthy"] = report["healthy"] and agent["phase"] == "watching"
+        for bus in report["buses"]:  # the controller as the kernel has it (outside the lock)
+            if bus["interface"] == "socketcan":
+                kernel = link_state(str(bus["channel"]))
+                if kernel is not None:
+                    bus["kernel"] = kernel
         return report
 
     def _handle(self, request: dict) -> dict:

@@ -21,7 +21,6 @@ taken down is always brought up again, even after a failed step.
 
 from __future__ import annotations
 
-import json
 import logging
 import subprocess
 import time
@@ -32,6 +31,7 @@ import can
 
 from ..errors import AdapterError
 from ..model.types import Component, Kind
+from .linkstate import ip_link
 
 logger = logging.getLogger(__name__)
 
@@ -175,14 +175,9 @@ class _Restart:
     def _kind(self) -> str | None:
         """``can``, ``vcan``, ... from ``ip -details -json link show``; None
         if it cannot be told."""
-        argv = ["ip", "-details", "-json", "link", "show", "dev", self.channel]
-        try:
-            proc = self.runner(argv, capture_output=True, text=True,
-                               timeout=self.command_timeout_s, check=False)
-            links = json.loads(proc.stdout) if proc.returncode == 0 else []
-            return str(links[0]["linkinfo"]["info_kind"])
-        except (OSError, subprocess.SubprocessError, ValueError, LookupError, TypeError):
-            return None
+        link = ip_link(self.channel, self.runner, self.command_timeout_s)
+        kind = ((link or {}).get("linkinfo") or {}).get("info_kind")
+        return str(kind) if kind is not None else None
 
     def _link(self) -> None:
         ch = self.channel

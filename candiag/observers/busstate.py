@@ -7,6 +7,11 @@ is only reported; error-passive and bus-off are violations, as is an error
 frame rate above the bound, a bus that is entirely silent when frames are
 expected, or a bus load above its bound (``max_load_percent`` of the
 bitrate over ``load_window_ms``; by default 90 % over 1 s).
+
+The controller's state is named as the error frames tell it, in the words
+of the field (error-active, error-warning, error-passive, bus-off, and
+restarted after a bus-off), with the transmit and receive error counters
+(TEC, REC: data[6] and data[7] with ``CAN_ERR_CNT``).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from ..model.types import Observer, ObserverState
-from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .base import INF, OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
 
 # error classes (CAN id of an error frame)
 CAN_ERR_TX_TIMEOUT = 0x001
@@ -35,6 +40,13 @@ ERROR_CLASSES = {
     CAN_ERR_ACK: "no_ack", CAN_ERR_BUSOFF: "bus_off", CAN_ERR_BUSERROR: "bus_error",
     CAN_ERR_RESTARTED: "restarted", CAN_ERR_CNT: "counters",
 }
+
+#: the controller's states (CAN 2.0: the error counters' thresholds)
+ERROR_ACTIVE, ERROR_WARNING, ERROR_PASSIVE, BUS_OFF = (
+    "error-active", "error-warning", "error-passive", "bus-off")
+RESTARTED = "restarted"
+#: the controller states passed through that are kept (the last ones)
+MAX_TRANSITIONS = 32
 
 # controller status, data[1] with CAN_ERR_CRTL
 CAN_ERR_CRTL_RX_OVERFLOW = 0x01
@@ -75,6 +87,25 @@ def decode_error_frame(can_id: int, data: bytes) -> ErrorFrame:
     )
 
 
+def controller_state(err: ErrorFrame) -> str | None:
+    """The controller state an error frame tells (None: it tells none):
+    its flags first, else its counters (96: warning, 128: passive)."""
+    if err.bus_off:
+        return BUS_OFF
+    if err.restarted:
+        return RESTARTED
+    if err.passive:
+        return ERROR_PASSIVE
+    if err.warning:
+        return ERROR_WARNING
+    if err.active:
+        return ERROR_ACTIVE
+    if err.tx_errors is not None and err.rx_errors is not None:
+        worst = max(err.tx_errors, err.rx_errors)
+        return ERROR_PASSIVE if worst >= 128 else ERROR_WARNING if worst >= 96 else ERROR_ACTIVE
+    return None
+
+
 #: error frames kept for the rate at most (a flood at one instant, as a log
 #: whose times are unreadable gives, must not grow memory; the rate it
 #: shows is then far over any bound anyway)
@@ -82,7 +113,10 @@ MAX_ERRORS = 65536
 
 
 class BusState(ObserverLogic):
-    """Bus-off, error-passive, error frames per second, silence."""
+    """Bus-off, error-passive, error frames per second, silence. Each state
+    the controller passes through is a notice (``controller bus-off``)."""
+
+    makes_notices = True
 
     WINDOW_S = 1.0
     #: how often the bus load is looked at
@@ -112,7 +146,12 @@ class BusState(ObserverLogic):
         self.error_frames = 0
         self.bus_off_at: float | None = None
         self.passive_at: float | None = None
-        self.warning = False
+        #: the controller's state as the error frames told it, the states
+        #: it passed through (oldest first), and its error counters
+        self.controller = ERROR_ACTIVE
+        self.transitions: deque[tuple[float, str]] = deque(maxlen=MAX_TRANSITIONS)
+        self.tec: int | None = None
+        self.rec: int | None = None
         self.down_since: float | None = None  # the interface is down (ENETDOWN)
 
     def frame(self, now: float) -> None:
@@ -120,6 +159,14 @@ class BusState(ObserverLogic):
         self.last_frame = now
         if self.bus_off_at is not None and now > self.bus_off_at:
             self.bus_off_at = None  # frames flow again: the controller recovered
+            self._enter(now, ERROR_ACTIVE)
+
+    def _enter(self, now: float, state: str) -> None:
+        if state != self.controller or state == RESTARTED:
+            self.transitions.append((now, state))
+            counters = f" (TEC {self.tec} REC {self.rec})" if self.tec is not None else ""
+            self.notices.append(Notice(self.id, now, f"controller {state}{counters}"))
+        self.controller = state
 
     def error_frame(self, now: float, err: ErrorFrame) -> None:
         self.error_frames += 1
@@ -127,17 +174,23 @@ class BusState(ObserverLogic):
         for name in err.classes:
             self.by_class[name] = self.by_class.get(name, 0) + 1
         self.errors.append(now)
-        if err.bus_off:
+        if err.tx_errors is not None:
+            self.tec, self.rec = err.tx_errors, err.rx_errors
+        state = controller_state(err)
+        if state == BUS_OFF:
             self.bus_off_at = now
-        if err.restarted:
-            self.bus_off_at = None
-        if err.passive:
+        elif state == RESTARTED:  # a restarted controller is error-active, its counters 0
+            self.bus_off_at = self.passive_at = None
+            self._enter(now, RESTARTED)
+            state = ERROR_ACTIVE
+            if err.tx_errors is None:
+                self.tec = self.rec = 0
+        elif state == ERROR_PASSIVE:
             self.passive_at = now
-        if err.active:
+        elif state is not None:
             self.passive_at = None
-            self.warning = False
-        elif err.warning:
-            self.warning = True
+        if state is not None:
+            self._enter(now, state)
 
     def interface_down(self, now: float, down: bool) -> None:
         """The frame source reports the interface down (ENETDOWN) or up."""
@@ -201,5 +254,11 @@ class BusState(ObserverLogic):
             self.due = INF if self.silent is None else self.last_frame + self.silent  # type: ignore[operator]
         if self.bitrate:
             self.due = min(self.due, now + self.LOAD_STEP_S)
-        detail = "error-warning" if self.warning else "error-active"
-        return OK, f"{detail}, {rate:.0f} error frames/s", now
+        counters = f", TEC {self.tec} REC {self.rec}" if self.tec is not None else ""
+        return OK, f"{self.controller}, {rate:.0f} error frames/s{counters}", now
+
+    def controller_status(self) -> dict:
+        """The controller's state, counters and the states it passed
+        through, for the report."""
+        return {"controller": self.controller, "tec": self.tec, "rec": self.rec,
+                "controller_states": [state for _, state in self.transitions]}
