@@ -484,3 +484,80 @@ def test_memory_stays_flat_in_the_number_of_events(tmp_path):
     code, out_big, _, rss_big = replay_rss(logs[100_000], "--json")
     assert out_big.count('"event": "notice"') == 50_000
     assert rss_big - rss_small < 8, (rss_small, rss_big)
+
+
+# -- a bus is not only dead or alive; a node that resets itself ----------------------------
+FORMATS = ["bus.log", "bus.asc", "bus.blf", "bus.csv", "bus.trc"]
+NO_ACK = (0x020, bytes(8))  # CAN_ERR_ACK: nobody acknowledged a frame (a bad termination)
+RESTARTED = (0x100, bytes(8))  # CAN_ERR_RESTARTED: the controller is back from bus-off
+
+
+def notices(lines, observer):
+    return [line["detail"] for line in lines if line["event"] == "notice" and line["observer"] == observer]
+
+
+@pytest.mark.parametrize("name", FORMATS)
+def test_error_frames_at_100_per_s_while_every_frame_passes_are_a_degraded_bus(tmp_path, capsys, name):
+    path = tmp_path / name
+    errors = [(T0 + 1.0 + 0.01 * i + 0.0007, NO_ACK) for i in range(300)]
+    write_with_errors(path, robot_bus(t0=T0, seconds=4.0), errors)
+    code, lines = run(capsys, path)
+    found = [line for line in lines if line["event"] == "diagnosis" and line["components"]]
+    assert found and all(d["components"] == ["can0"] for d in found), (name, found)
+    assert found[0]["modes"] == {"can0": "degraded"} and "unexplained" not in found[0]
+    assert found[0]["repair"] == "report can0 (degraded: not fixed by a restart)"
+    assert found[0]["violated"] == ["can0_state"]  # every frame's observer stayed ok
+    assert code == 1
+
+
+@pytest.mark.parametrize("name", FORMATS)
+def test_a_bus_off_then_restarted_then_error_active_reads_in_that_order(tmp_path, capsys, name):
+    path = tmp_path / name
+    frames = robot_bus(t0=T0, seconds=2.0) + robot_bus(t0=T0 + 3.0, seconds=3.0)
+    write_with_errors(path, frames, [(T0 + 2.0, BUS_OFF), (T0 + 3.0 - 0.0005, RESTARTED)])
+    code, lines = run(capsys, path)
+    assert notices(lines, "can0_state") == ["controller bus-off", "controller restarted",
+                                            "controller error-active (TEC 0 REC 0)"], name
+    state = [(line["event"], line["detail"]) for line in lines if line.get("observer") == "can0_state"
+             and line["event"] in ("violated", "ok")]
+    assert [e for e, _ in state].count("violated") >= 1
+    assert next(s for s in state if s[0] == "violated") == ("violated", "bus-off"), state
+    assert state[-1][0] == "ok" and state[-1][1].startswith("error-active, "), state
+    # while it was off the bus carried nothing: a dead bus, restarted; not the sonar
+    found = [line for line in lines if line["event"] == "diagnosis" and line["components"]]
+    assert found and found[0]["components"] == ["can0"] and found[0]["modes"] == {"can0": "dead"}
+    assert lines[-2]["event"] == "diagnosis" and lines[-2]["components"] == []  # recovered
+    bus = summary(lines)["bus"]
+    assert bus["controller"] == "error-active" and bus["tec"] == 0 and bus["rec"] == 0
+    assert bus["controller_states"] == ["bus-off", "restarted", "error-active"]
+    assert code == 1
+
+
+@pytest.mark.parametrize("name", FORMATS)
+def test_a_log_ending_in_bus_off_is_the_bus_not_a_node(tmp_path, capsys, name):
+    path = tmp_path / name
+    write_with_errors(path, robot_bus(t0=T0, seconds=2.0), [(T0 + 2.0, BUS_OFF)])
+    code, lines = run(capsys, path, "--end", 4.0)
+    last = [line for line in lines if line["event"] == "diagnosis"][-1]
+    assert last["components"] == ["can0"] and "unexplained" not in last, (name, last)
+    assert summary(lines)["bus"]["controller"] == "bus-off"
+    assert code == 1
+
+
+@pytest.mark.parametrize("name", FORMATS)
+def test_a_node_that_resets_itself_and_comes_straight_back_is_diagnosed(tmp_path, capsys, name):
+    path = tmp_path / name
+    frames = robot_bus(t0=T0, seconds=4.0)
+    frames.append(can.Message(timestamp=T0 + 2.0005, arbitration_id=0x703, data=b"\x00",
+                              is_extended_id=False))  # the sonar's boot-up: a brown-out
+    frames.sort(key=lambda m: m.timestamp)
+    write_with_errors(path, frames, [])
+    code, lines = run(capsys, path)
+    assert notices(lines, "sonar_heartbeat")[0].startswith("unexpected boot-up"), name
+    violated = [line for line in lines if line["event"] == "violated"]
+    assert [v["observer"] for v in violated] == ["sonar_heartbeat"], violated
+    assert violated[0]["detail"].startswith("unexpected boot-up") and violated[0]["t"] == pytest.approx(2.0, abs=0.001)
+    found = [line for line in lines if line["event"] == "diagnosis" and line["components"]]
+    assert found and found[0]["components"] == ["sonar"], found
+    assert found[0]["repair"] == "reinit sonar"  # its SDO list applied again
+    assert code == 1
