@@ -126,11 +126,20 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
 
     modes: dict[int, tuple[int, str]] | None = None
     direct_outputs = cm.direct_outputs
+    get = states.get
     for c, comp_modes in cm.moded:
-        for rank, (score, name, outputs_fail, seen) in enumerate(comp_modes):
-            if outputs_fail and any(status[j] == OK for j in direct_outputs[c]):
-                continue
-            if seen is not None and not any(states.get(o) == VIOLATED for o in seen):
+        rank = 0
+        for score, name, outputs_fail, seen in comp_modes:
+            refuted = False
+            if outputs_fail:  # an ok output refutes it
+                for j in direct_outputs[c]:
+                    if status[j] == OK:
+                        refuted = True
+                        break
+            if not refuted and seen is not None:  # it shows there, and none is violated
+                refuted = VIOLATED not in [get(o) for o in seen]
+            if refuted:
+                rank += 1
                 continue
             if rank:
                 if modes is None:

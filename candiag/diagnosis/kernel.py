@@ -9,6 +9,7 @@ from __future__ import annotations
 import gc
 from dataclasses import dataclass, field
 from math import prod
+from types import MappingProxyType
 from typing import Callable, Iterable, Mapping
 
 from ..errors import ObservationError
@@ -21,6 +22,9 @@ from .ranking import ListStream, MergeStream, ProductStream, Stream
 
 #: observer state (enum or its string) -> propagation code; unknown is 0
 _CODES: dict[object, int] = {"ok": cf.OK, "violated": cf.VIOLATED, "unknown": cf.UNKNOWN}
+
+
+_NONE: Mapping[str, str] = MappingProxyType({})
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,10 @@ class DiagnosisResult:
         return self.mode_overrides.get(component) or self._mode_names[component]
 
     def _named(self, components: tuple[str, ...], score: float) -> Diagnosis:
-        return Diagnosis(components, score, tuple(self.mode_of(c) for c in components))
+        names, overrides = self._mode_names, self.mode_overrides
+        if overrides:
+            return Diagnosis(components, score, tuple([overrides.get(c) or names[c] for c in components]))
+        return Diagnosis(components, score, tuple([names[c] for c in components]))
 
     @property
     def groups(self) -> tuple[tuple[tuple[str, ...], ...], ...]:
@@ -179,16 +186,17 @@ class Kernel:
         unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
         exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
         score = cm.score
-        names: dict[str, object] = {"_mode_names": cm.mode_by_id}
+        modes, overrides = cm.mode_by_id, _NONE
         if prop.modes:  # some best modes refuted: the components rank by the modes left
             score = list(score)
             for c, (mode_score, _) in prop.modes.items():
                 score[c] = mode_score
-            names["mode_overrides"] = {ids[c]: name for c, (_, name) in prop.modes.items()}
+            overrides = {ids[c]: name for c, (_, name) in prop.modes.items()}
         if not prop.conflicts:  # no fault (one diagnosis: the empty one), or none explains
-            return (DiagnosisResult(0, 0, (), (), unexplained, exonerated, None, **names)
-                    if unexplained
-                    else DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None, **names))
+            return (DiagnosisResult(0, 0, (), (), unexplained, exonerated, None, None, [],
+                                    modes, overrides) if unexplained
+                    else DiagnosisResult(0, 1, ((),), (), unexplained, exonerated, None, None, [],
+                                         modes, overrides))
 
         sets = [k.comps for k in prop.conflicts]
         common = frozenset.intersection(*sets) if len(sets) > 1 else sets[0]
@@ -200,7 +208,7 @@ class Kernel:
             return DiagnosisResult(1, len(common), ((members,),), conflicts, unexplained,
                                    exonerated, best,
                                    lambda: ListStream([(-score[c], (ids[c],)) for c in common]),
-                                   **names)
+                                   [], modes, overrides)
         classes = classes_of(sets)
         class_conflicts = classes.conflicts
         per_part: list[list[tuple[int, ...]]] = []
@@ -232,7 +240,8 @@ class Kernel:
             return part_streams[0] if len(part_streams) == 1 else ProductStream(part_streams)
 
         return DiagnosisResult(cardinality, count, lambda: _group_list(per_part, members),
-                               conflicts, unexplained, exonerated, best, make_stream, **names)
+                               conflicts, unexplained, exonerated, best, make_stream, [], modes,
+                               overrides)
 
     def _sorted_members(self, comps: tuple[int, ...], score: list[int]) -> tuple[str, ...]:
         ids = self.compiled.comp_ids
