@@ -39,11 +39,26 @@ def test_model_show_json_contract(capsys):
     assert comps["BehaviorEngine"]["depends_strong"] == ["GoalLocator", "Motion", "Sonar"]
     assert "WorldModel" in comps["BehaviorEngine"]["depends_weak"]
     assert comps["drive"]["kind"] == "canopen_node"
+    assert comps["can0"]["modes"] == [
+        {"name": "dead", "prior": 0.01, "outputs": "fail", "seen_by": [], "restart": True},
+        {"name": "degraded", "prior": 0.005, "outputs": "free", "seen_by": ["bus_state"], "restart": False}]
+    assert [m["name"] for m in comps["Motion"]["modes"]] == ["abnormal"]
     observers = {o["id"]: o for o in doc["observers"]}
     assert observers["motion_delta"] == {**observers["motion_delta"], "type": "periodic_event",
                                          "producer": "Motion"}
     assert observers["drive_heartbeat"]["producer"] == "drive"
     assert observers["motion_threads"]["producer"] == "Motion"
+
+
+def test_diagnose_names_a_degraded_bus_and_reports_it(capsys):
+    code, out, _ = run(capsys, "diagnose", ROBOT, "--violated", "can0_state", "--rest-ok")
+    assert code == 1
+    assert "  1. AB(can0)  (can0: degraded)" in out.splitlines(), out
+    assert "report can0 (degraded: not fixed by a restart)" in out
+    code, out, _ = run(capsys, "diagnose", ROBOT, "--violated", "can0_state", "--rest-ok", "--json")
+    doc = json.loads(out)
+    assert doc["diagnoses"][0]["components"] == ["can0"] and doc["diagnoses"][0]["modes"] == {"can0": "degraded"}
+    assert doc["plan"]["report"] == ["can0"] and doc["plan"]["restart"] == [] and not doc["plan"]["complete"]
 
 
 def test_model_show_text_and_dot(capsys):

@@ -67,6 +67,9 @@ def model_json(model: Model) -> dict:
             "depends_weak": model.weak_dependencies(cid),
             "prior": comp.prior,
             "fault_mode": comp.fault_mode.value,
+            "modes": [{"name": m.name, "prior": m.prior, "outputs": "fail" if m.outputs_fail else "free",
+                       "seen_by": sorted(t.value for t in m.seen_by), "restart": m.restart}
+                      for m in comp.fault_modes],
             "restartable": comp.restartable,
             "implicit": comp.implicit,
         })
