@@ -61,3 +61,31 @@ def test_healthy_once_every_observer_is_ok_and_not_while_one_is_unknown(robot):
     assert (report["healthy"], report["violated"], report["unknown"]) == \
         (False, ["motion_delta"], ["world_state"])
     assert render_report(report).splitlines()[0] == "candiag: model robot: FAULTS (motion_delta)"
+
+
+def test_the_controller_states_passed_through_are_in_the_report_and_its_text(robot):
+    from candiag.observers.busstate import decode_error_frame
+
+    logics = build_observers(robot)
+    monitor = Monitor(robot, 1.0, logics)
+    monitor.reset(0.0)
+    state = logics["can0_state"]
+    state.frame(0.1)
+    # error-passive with its counters (CAN_ERR_CRTL | CAN_ERR_CNT), bus-off, restarted
+    state.error_frame(0.2, decode_error_frame(0x204, bytes([0, 0x20, 0, 0, 0, 0, 130, 4])))
+    state.error_frame(0.3, decode_error_frame(0x040, bytes(8)))
+    monitor.tick(0.3)
+    bus = build_report(robot, logics, 0.3)["buses"][0]
+    assert (bus["controller"], bus["tec"], bus["rec"]) == ("bus-off", 130, 4)
+    assert bus["state"] == "violated" and bus["detail"] == "bus-off"
+    state.error_frame(0.5, decode_error_frame(0x100, bytes(8)))
+    state.frame(0.5)
+    monitor.tick(0.6)
+    report = build_report(robot, logics, 0.6)
+    bus = report["buses"][0]
+    assert bus["controller_states"] == ["error-passive", "bus-off", "restarted", "error-active"]
+    assert (bus["controller"], bus["tec"], bus["rec"]) == ("error-active", 0, 0)
+    assert bus["detail"].startswith("error-active, ") and bus["detail"].endswith(", TEC 0 REC 0")
+    assert "      controller error-active TEC 0 REC 0; passed through error-passive, bus-off, " \
+           "restarted, error-active" in render_report(report).splitlines()
+    assert "kernel" not in bus  # a virtual bus: no controller in the kernel
