@@ -385,10 +385,17 @@ def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_
     assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
     assert [e for e in after if e["event"] == "stalled"] == []  # (a stall re-arms: not this test)
     faults = [e for e in after if e["event"] == "permanent fault"]
-    assert [(f["component"], f["reason"]) for f in faults] == [("can0.foreign", "not restartable")]
+    # where the flood's bursts (a sender catching up: a virtual bus has no
+    # bitrate) pushed the load over its bound, the bus state is violated too,
+    # and a degraded bus explains all of it: reported as well, not restarted
+    overloaded = any(e["event"] == "violated" and e["observer"] == "can0_state"
+                     and e["detail"].startswith("bus load ") for e in after)
+    reported = [(f["component"], f["reason"]) for f in faults]
+    assert reported == [("can0.foreign", "not restartable")] or (
+        overloaded and reported == [("can0", "degraded: not fixed by a restart")]), after
     report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
     assert report is not None, "no recovery after the flood"
-    assert "can0.foreign" in report["agent"]["given_up"]
+    assert reported[0][0] != "can0.foreign" or "can0.foreign" in report["agent"]["given_up"]
 
 
 def test_status_without_an_agent_exits_2_with_a_clear_error():
