@@ -123,7 +123,7 @@ class DiagnosisResult:
     def first(self) -> Diagnosis:
         """The top-ranked diagnosis (computed with the result)."""
         if self.best is not None:
-            return self._named(self.best.components, self.best.log_odds)
+            return self.best
         found = self.diagnoses(1)
         return found[0] if found else Diagnosis((), 0.0)
 
@@ -204,7 +204,8 @@ class Kernel:
             # single faults: the components in every conflict, one class
             members = self._sorted_members(tuple(common), score)
             top = cm.comp_index[members[0]]
-            best = Diagnosis((members[0],), score[top] / SCORE_SCALE)
+            best = Diagnosis((members[0],), score[top] / SCORE_SCALE,
+                             (overrides.get(members[0]) or modes[members[0]],))
             return DiagnosisResult(1, len(common), ((members,),), conflicts, unexplained,
                                    exonerated, best,
                                    lambda: ListStream([(-score[c], (ids[c],)) for c in common]),
@@ -228,7 +229,9 @@ class Kernel:
                            tuple(sorted(members[c][0] for c in sol))) for sol in sols))
             best_score -= choice[0]
             best_names.extend(choice[1])
-        best = Diagnosis(tuple(sorted(best_names)), best_score / SCORE_SCALE)
+        best_names.sort()
+        best = Diagnosis(tuple(best_names), best_score / SCORE_SCALE,
+                         tuple([overrides.get(c) or modes[c] for c in best_names]))
         all_members = classes.members
 
         def make_stream() -> Stream:
