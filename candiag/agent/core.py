@@ -30,7 +30,6 @@ from ..diagnosis import DiagnosisResult, Kernel
 from ..model.types import Model, ObserverState
 from ..monitor import Monitor, Stall
 from ..repair import RepairPlan, plan_repair
-from ..repair.planner import restart_set
 
 Emit = Callable[[str, dict], None]
 
@@ -110,6 +109,9 @@ class AgentCore:
         self.diagnoses = 0
         self.repair_results: dict[str, dict[str, int]] = {}
         self.abnormal: tuple[str, ...] = ()
+        #: (component, mode) reported as a permanent fault in a mode that a
+        #: restart does not fix, until every observer is ok again
+        self._reported: set[tuple[str, str | None]] = set()
 
     # -- the loop ---------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -157,6 +159,7 @@ class AgentCore:
                 self._diagnosed_violations = ()
                 if self.last is not None and self.last.reported:
                     self.last.reported, self.last.done = False, now
+                self._reported.clear()
                 self.emit("diagnosis", {"components": [], "text": "all services work properly"})
             self._first_violation_at = None
             return None
@@ -205,6 +208,7 @@ class AgentCore:
         ranked = result.diagnoses(20)
         self.emit("diagnosis", {
             "components": list(ranked[0].components) if ranked else [],
+            "modes": dict(zip(ranked[0].components, ranked[0].modes)) if ranked else {},
             "count": result.count, "violated": list(violated),
             "conflicts": [list(c.components) for c in result.conflicts],
             "unexplained": list(result.unexplained),
@@ -240,8 +244,8 @@ class AgentCore:
                                     "next": list(ranked[rank].components)})
         chosen = ranked[rank].components
         self.abnormal = chosen
-        plan = plan_repair(self.model, chosen)
-        members = restart_set(self.model, chosen)
+        plan = plan_repair(self.model, chosen, dict(zip(chosen, ranked[rank].modes)))
+        members = plan.restart
         blocked = self._rate_limit(now, chosen)
         if blocked:
             if persisted and previous is not None:
@@ -271,13 +275,19 @@ class AgentCore:
         if self.phase is Phase.VERIFYING:
             self._finish_verify()
         self.last = self._futile[record.top] = record
-        new = [c for c in record.diagnosis if c not in self.given_up]
-        self.given_up.update(record.diagnosis)
+        report = record.plan.report  # not given up: in another mode, a restart may fix it
+        new = [c for c in record.diagnosis if c not in self.given_up
+               and (c, record.plan.modes.get(c)) not in self._reported]
+        self.given_up.update(c for c in record.diagnosis if c not in report)
+        self._reported.update((c, record.plan.modes.get(c)) for c in report)
         safe = []
         for comp in new:
             component = self.model.components[comp]
+            mode = record.plan.modes.get(comp)
             self.emit("permanent fault", {
-                "component": comp, "reason": "not restartable",
+                "component": comp, "mode": mode,
+                "reason": (f"{mode}: not fixed by a restart" if comp in record.plan.report
+                           else "not restartable"),
                 "description": component.params.get("description"), "rank": record.rank,
                 "violated": list(record.violated)})
             if component.repair.safe_state:
@@ -363,6 +373,9 @@ class AgentCore:
                 "at": self.last_diagnosis_at,
                 "components": list(self.last_result.first().components)
                 if self.last_result.conflicts else [],
+                "modes": dict(zip(self.last_result.first().components,
+                                  self.last_result.first().modes))
+                if self.last_result.conflicts else {},
                 "count": self.last_result.count},
             "last_repair": None if last is None else {
                 "components": list(last.diagnosis), "rank": last.rank, "started": last.started,
