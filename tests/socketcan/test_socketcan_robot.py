@@ -49,12 +49,14 @@ FAULT = "deadlock-can"
 # exonerated. Nothing in this model depends strongly on CAN: CAN alone restarts.
 RESTARTED = ["CAN"]
 #: The slowest guest (CANDIAG_GUEST_FACTOR, measured) this robot can be judged
-#: on. Measured fault-free (the test prints it): the robot takes 38 % of the
-#: guest's two CPUs at 36x, 43 % at 51x, 53 % at 72x (one host core kept busy),
-#: the emulated nodes most, then the CAN service, then the agent. Past 100x it
-#: would want over three quarters of them, and the periods it keeps in real time
-#: (SYNC every 50 ms, heartbeats every 100 ms) slip whatever the windows.
-ROBOT_MAX_FACTOR = 100.0
+#: on. Measured fault-free (the test prints it): the robot takes 40 % of the
+#: guest's two CPUs at 27-36x (a quiet host), 41 % at 88x and 53 % at 72x (other
+#: work on the host), 72 % at 97x (one host core kept busy by a busy loop: it
+#: passed, the whole test 159 s); the emulated nodes most, then the CAN service,
+#: then the agent. Past 150x it would want all of them, and the periods it keeps
+#: in real time (SYNC every 50 ms, heartbeats every 100 ms) slip whatever the
+#: windows. (With one core busy the factor measured 62-139x in five runs.)
+ROBOT_MAX_FACTOR = 150.0
 #: How long the fault-free robot's CPU load is measured before the fault.
 LOAD_S = 2.0
 
