@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from ..model.types import Observer, ObserverState
 from .base import INF, OK, UNKNOWN, VIOLATED, Notice, ObserverLogic, ms
@@ -140,9 +141,14 @@ class BusState(ObserverLogic):
         #: bit/s of the bus (the frame router sets it from the model); None:
         #: the load is not judged
         self.bitrate: float | None = None
-        #: bits on the wire so far (the frame router adds each frame's)
-        self.bits = 0.0
+        #: the bus's frame counts (the frame router's FrameStats: its ``bits``
+        #: on the wire so far give the load); None until a router sets it
+        self.stats: Any = None
         self._reset(0.0)
+
+    @property
+    def bits(self) -> float:
+        return self.stats.bits if self.stats is not None else 0.0
 
     def _reset(self, now: float) -> None:
         self.load_marks: deque[tuple[float, float]] = deque([(now, self.bits)])

@@ -135,6 +135,7 @@ class FrameRouter:
             if spec.type is ObserverType.BUS_STATE and spec.component == self.bus:
                 assert isinstance(logic, BusState)
                 logic.bitrate = float(model.components[self.bus].params.get("bitrate") or 0) or None
+                logic.stats = self.stats
                 self.bus_observers.append(logic)
                 continue
             if spec.type is ObserverType.EMCY:
@@ -209,7 +210,6 @@ class FrameRouter:
         stats.bits += bits
         for bus in self.bus_observers:
             bus.last_frame = now
-            bus.bits += bits
             if bus.bus_off_at is not None:
                 bus.frame(now)
         key = (msg.arbitration_id, extended)
