@@ -35,6 +35,10 @@ from .wiring import ObserverSink, fed_by, feed_samples, process_observers
 logger = logging.getLogger(__name__)
 
 
+#: how long the kernel's view of a socketcan interface is reused in reports
+LINK_STATE_S = 1.0
+
+
 class Agent:
     #: how long a flush waits for the readers at most
     FLUSH_WAIT_S = 0.008
@@ -110,6 +114,7 @@ class Agent:
         self._repair_buses: list[Any] = []
         #: how late the loop woke last time, past the wait it asked for (s)
         self.loop_lag_s = 0.0
+        self._link_states: dict[str, tuple[float, dict | None]] = {}  # channel -> (read at, state)
 
     # -- events ----------------------------------------------------------------
     def emit(self, verb: str, fields: dict) -> None:
@@ -432,10 +437,20 @@ class Agent:
         report["healthy"] = report["healthy"] and agent["phase"] == "watching"
         for bus in report["buses"]:  # the controller as the kernel has it (outside the lock)
             if bus["interface"] == "socketcan":
-                kernel = link_state(str(bus["channel"]))
+                kernel = self._link_state(str(bus["channel"]))
                 if kernel is not None:
                     bus["kernel"] = kernel
         return report
+
+    def _link_state(self, channel: str) -> dict | None:
+        """The kernel's view of a socketcan interface (an `ip` run), at most
+        one run per LINK_STATE_S: status, metrics scrapes and health
+        publishing each build a report, a poller many a second."""
+        now = time.monotonic()
+        cached = self._link_states.get(channel)
+        if cached is None or now - cached[0] >= LINK_STATE_S:
+            cached = self._link_states[channel] = (now, link_state(channel))
+        return cached[1]
 
     def _handle(self, request: dict) -> dict:
         cmd = request.get("cmd")
