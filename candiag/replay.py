@@ -35,7 +35,7 @@ from .diagnosis import Kernel
 from .repair import plan_repair
 from .model.types import SIGNAL_OBSERVERS, Model, ObserverState, ObserverType
 from .monitor import Monitor
-from .observers import Periodic, build_observer
+from .observers import ForeignFrames, Periodic, build_observer
 from .observers.frames import routers_for
 from .report import build_report
 
@@ -44,7 +44,7 @@ __all__ = ["BusLog", "LogError", "ReplayEngine", "TimelineEvent", "read_log", "r
 #: observer types fed from frames
 BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
                        ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE,
-                       ObserverType.NODE_GUARD, *SIGNAL_OBSERVERS})
+                       ObserverType.NODE_GUARD, ObserverType.FOREIGN_FRAMES, *SIGNAL_OBSERVERS})
 TICK_S = 0.01
 #: a forward step over this between two frames is checked against the next frame
 JUMP_S = 0.05
@@ -122,7 +122,7 @@ class ReplayEngine:
             bus = buses[0] if buses else None
         self.bus = bus
         self.router = routers[bus] if bus is not None else None
-        self._periodic = [logic for logic in logics.values() if isinstance(logic, Periodic)]
+        self._periodic = [logic for logic in logics.values() if isinstance(logic, (Periodic, ForeignFrames))]
         self.horizon = max((o.window_ms for o in model.observers.values()), default=0.0) / 1e3 \
             + self.monitor.settle_s + 2 * TICK_S
         #: the log's time minus this is ``now`` (None before the first frame with a time)

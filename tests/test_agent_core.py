@@ -259,6 +259,20 @@ def test_a_foreign_sync_flood_restarts_the_producer_once_then_is_a_permanent_fau
     assert h.verbs("persisted")[-1][1]["next"] == ["can0.foreign"]
 
 
+def test_frames_beside_an_intact_cadence_are_reported_with_no_restart_at_all(robot):
+    """The foreign transmitter's own evidence (observers/cadence.py): the
+    healthy producer is never restarted, not even once (issue 11)."""
+    h = Harness(robot, settle_s=0.2)
+    h.run(0.3)
+    h.set({"sync": VIOLATED, "sync.foreign": VIOLATED})
+    decisions = h.run(3.0)
+    assert [d for _, d in decisions if d.plan is not None] == []
+    assert h.verbs("plan") == []
+    (fault,) = h.verbs("permanent fault")
+    assert fault[1]["component"] == "can0.foreign" and fault[1]["reason"] == "not restartable"
+    assert h.verbs("diagnosis")[-1][1]["ranked"][0] == ["can0.foreign"]
+
+
 def test_a_repair_that_changed_nothing_is_not_repeated_as_is(robot):
     h = Harness(robot, settle_s=0.2)
     h.run(0.3)

@@ -31,7 +31,8 @@ from candiag.repair import plan_repair
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 BUS_LEVEL = frozenset({ObserverType.PERIODIC_FRAME, ObserverType.CONDITIONAL_FRAME,
-                       ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE})
+                       ObserverType.HEARTBEAT, ObserverType.EMCY, ObserverType.BUS_STATE,
+                       ObserverType.FOREIGN_FRAMES})
 SYNC_PERIOD_S = 0.020
 TICK_S = 0.010
 HEALTHY_WITHIN_S = 1.0
@@ -247,6 +248,23 @@ def test_a_foreign_sync_flood_ranks_the_foreign_transmitter_next(live: Robot) ->
     # the CAN service (SYNC's producer) first; after its restart did not
     # help, the agent takes the next: a transmitter the model does not name
     assert outcome.ranked[:2] == [("CAN",), ("can0.foreign",)], outcome
+
+
+@pytest.mark.parametrize("can_id, data, observer", [(0x080, b"", "sync"),
+                                                     (0x182, bytes(8), "drive_tpdo1_rate")])
+def test_another_transmitter_beside_an_intact_cadence_is_the_foreign_one_first(
+        live: Robot, can_id: int, data: bytes, observer: str) -> None:
+    """100 frames/s on a model id from a node the model does not know,
+    while the id's producer goes on at its period (issue 11): its twin
+    sees frames beside the producer's cadence, and the one diagnosis is
+    the foreign transmitter; the producer is not blamed."""
+    flood = Flood(live.channel, can_id, 100, data)
+    try:
+        outcome = live.diagnose_after(flood.start)
+    finally:
+        flood.close()
+    assert f"{observer}.foreign" in outcome.violated, outcome
+    assert outcome.diagnosis == ("can0.foreign",), outcome
 
 
 def test_a_flood_of_unknown_ids_is_a_bus_load_violation_and_no_repair(live: Robot) -> None:

@@ -124,8 +124,9 @@ class ObserverSink:
 
 def fed_by(model: Model, source: str) -> list[str]:
     """The observers that a bus's or a broker's reader feeds: those of the
-    connections it carries, a bus's own bus-state observer and the EMCY
-    observers of its nodes."""
+    connections it carries, a bus's own bus-state observer, the EMCY
+    observers of its nodes and the foreign-frames twins of its periodic
+    frames' observers."""
     out = []
     for oid, spec in model.observers.items():
         if spec.connection is not None:
@@ -135,6 +136,9 @@ def fed_by(model: Model, source: str) -> list[str]:
             out.append(oid)
         elif spec.type is ObserverType.EMCY and spec.component is not None and \
                 model.components[spec.component].params.get("bus") == source:
+            out.append(oid)
+        elif spec.type is ObserverType.FOREIGN_FRAMES and \
+                model.connections[str(spec.params["frame"])].via == source:
             out.append(oid)
     return out
 

@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 
 from ..model import Model, load_model
-from ..model.types import CONNECTION_OBSERVERS
+from ..model.types import CONNECTION_OBSERVERS, ObserverType
 from .args import positive
 
 
@@ -80,8 +80,9 @@ def _do_check(args: argparse.Namespace) -> int:
     print_warnings(model)
     warned = len(model.warnings)
     named = sum(not c.implicit for c in model.components.values())  # the file's
+    watching = sum(not o.params.get("implicit") for o in model.observers.values())
     print(f"{args.model}: ok ({named} components, "
-          f"{len(model.connections)} connections, {len(model.observers)} observers"
+          f"{len(model.connections)} connections, {watching} observers"
           + (f", {warned} warning{'s' if warned != 1 else ''})" if warned else ")"))
     return 0
 
@@ -159,6 +160,8 @@ def _text(model: Model) -> str:
     width = max((len(o) for o in model.observers), default=4)
     for oid, obs in model.observers.items():
         target = obs.connection if obs.type in CONNECTION_OBSERVERS else obs.component
+        if obs.type is ObserverType.FOREIGN_FRAMES:
+            target = f"{obs.params['frame']} for frames beside its cadence"
         lines.append(f"  {oid:<{width}}  {obs.type.value:<17}  watches {target} "
                      f"(produced by {model.observer_producer(obs)})")
     return "\n".join(lines)

@@ -98,6 +98,8 @@ OBSERVER_SPECS: dict[ObserverType, tuple[str, bool, tuple, dict[str, Check], dic
     ObserverType.NODE_GUARD: ("node", False, (Kind.CANOPEN_NODE,), {},
                               {"states": NAMES, "answer_ms": POS_MS}),
 }
+#: the observer types a model file may name (not the loader's implicit ones)
+_USER_TYPES = [t.value for t in ObserverType if t in OBSERVER_SPECS]
 
 
 def load_model(path: str | Path) -> Model:
@@ -302,7 +304,7 @@ class _Builder:
         if f.has("prior"):
             self.p.add(f.mark("prior"), f.sub("prior"),
                        "prior per mode where modes are given", f.raw("prior"))
-        types = [t.value for t in ObserverType]
+        types = _USER_TYPES
         modes: list[Mode] = []
         for name, body, _, mark in _items(mapping):
             path = f"{f.sub('modes')}.{name}"
@@ -512,20 +514,32 @@ class _Builder:
         """Each bus gets its implicit foreign transmitter (after everything
         the file names: the file cannot refer to it). A periodic frame
         observer with a rate or DLC bound suspects it too: frames faster, or
-        of a DLC, than the producer ever sends may be another's."""
+        of a DLC, than the producer ever sends may be another's. One with a
+        rate bound gets a twin on the foreign transmitter, ``OID.foreign``,
+        that is violated by frames beside the producer's intact cadence
+        (observers/cadence.py): evidence against the foreign transmitter
+        alone."""
         for cid, comp in list(self.components.items()):
             if comp.kind is Kind.BUS and foreign_id(cid) not in self.components:
                 self.components[foreign_id(cid)] = Component(
                     foreign_id(cid), Kind.CAN_NODE, FOREIGN_PRIOR, FaultMode.WEAK, self.repair_default,
                     MappingProxyType({"bus": cid, "backend": Backend.OBSERVE.value, "implicit": True,
                                       "description": FOREIGN_DESCRIPTION}))
-        for oid, obs in self.observers.items():
+        for oid, obs in list(self.observers.items()):
             if obs.type is not ObserverType.PERIODIC_FRAME or obs.connection is None or \
                     (obs.params.get("min_gap_ms") is None and obs.params.get("dlc") is None):
                 continue
             fid = foreign_id(self.connections[obs.connection].via or "")
-            if self.components.get(fid) is not None and self.components[fid].implicit:
-                self.observers[oid] = replace(obs, suspects=(fid,))
+            if self.components.get(fid) is None or not self.components[fid].implicit:
+                continue
+            self.observers[oid] = replace(obs, suspects=(fid,))
+            twin = f"{oid}.foreign"
+            if obs.params.get("min_gap_ms") is not None and twin not in self.observers:
+                self.observers[twin] = Observer(twin, ObserverType.FOREIGN_FRAMES, component=fid,
+                                                params=MappingProxyType({
+                    "frame": obs.connection, "of": oid, "max_gap_ms": obs.params["max_gap_ms"],
+                    "min_gap_ms": obs.params["min_gap_ms"], "implicit": True,
+                    "description": f"frames beside {obs.connection}'s cadence (another transmitter)"}))
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)
@@ -748,7 +762,7 @@ class _Builder:
 
     # -- observers --------------------------------------------------------
     def _observers(self, mapping: LMap) -> None:
-        types = [t.value for t in ObserverType]
+        types = _USER_TYPES
         self._duplicates(mapping, "observers", "an observer id used once")
         for oid, body, key_mark, value_mark in _items(mapping):
             path = f"observers.{oid}"

@@ -70,6 +70,9 @@ class ObserverType(str, enum.Enum):
     SIGNAL_CHANGE = "signal_change"
     MESSAGE_COUNTER = "message_counter"
     NODE_GUARD = "node_guard"
+    #: implicit (the loader's): frames beside a periodic frame's cadence, on
+    #: the bus's foreign transmitter (observers/cadence.py)
+    FOREIGN_FRAMES = "foreign_frames"
 
 
 #: Observers that watch a connection (their violation is not ok(y)).

@@ -557,7 +557,8 @@ def _left_out(model: Model, services: list[str], used_connections: set[str],
     kinds = Counter(c.kind for c in model.components.values()
                     if c.kind is not Kind.SERVICE and not c.implicit)
     conns = Counter(c.type.value for c in model.connections.values() if c.id not in used_connections)
-    obs = Counter(o.type.value for o in model.observers.values() if o.id not in used_observers)
+    obs = Counter(o.type.value for o in model.observers.values()
+                  if o.id not in used_observers and not o.params.get("implicit"))
     parts = [_KIND_WORDS[kind][n != 1].format(n) for kind, n in sorted(kinds.items())]
     parts += [f"{n} {ctype} connection{'s' * (n != 1)}" for ctype, n in sorted(conns.items())]
     parts += [f"{n} {otype} observer{'s' * (n != 1)}" for otype, n in sorted(obs.items())]

@@ -7,13 +7,14 @@ from typing import Callable
 from ..model.types import Model, Observer, ObserverType
 from .base import Notice, ObserverLogic, Transition
 from .busstate import BusState, ErrorFrame, decode_error_frame
+from .cadence import ForeignFrames
 from .canopen import Emcy, Heartbeat, NodeGuard, decode_emcy
 from .process import Alive, Memory, ProcessSample, Progress, Threads
 from .signals import MessageCounter, SignalChange, SignalRange
 from .timing import Calls, Conditional, Periodic
 
 __all__ = [
-    "Alive", "BusState", "Calls", "Conditional", "Emcy", "ErrorFrame", "Heartbeat", "Memory",
+    "Alive", "BusState", "ForeignFrames", "Calls", "Conditional", "Emcy", "ErrorFrame", "Heartbeat", "Memory",
     "MessageCounter", "NodeGuard", "Notice", "ObserverLogic", "Periodic", "ProcessSample", "Progress",
     "SignalChange", "SignalRange", "Threads", "Transition",
     "build_observer", "build_observers", "decode_emcy", "decode_error_frame",
@@ -37,6 +38,7 @@ _LOGIC: dict[ObserverType, Callable[[Observer], ObserverLogic]] = {
     ObserverType.SIGNAL_CHANGE: SignalChange,
     ObserverType.MESSAGE_COUNTER: MessageCounter,
     ObserverType.NODE_GUARD: NodeGuard,
+    ObserverType.FOREIGN_FRAMES: ForeignFrames,
 }
 
 

@@ -19,6 +19,7 @@ from ..model import canopen_ids
 from ..model.types import SIGNAL_OBSERVERS, Kind, Model, ObserverType
 from .base import ObserverLogic
 from .busstate import BusState, decode_error_frame
+from .cadence import ForeignFrames
 from .canopen import Emcy, Heartbeat, NodeGuard
 from .signals import SignalObserver
 from .timing import Conditional, Periodic
@@ -144,6 +145,13 @@ class FrameRouter:
                     assert isinstance(logic, Emcy)
                     self._add(canopen_ids.cob_id("emcy", node.params["node_id"]), None, False,
                               lambda now, msg, f=logic.feed: f(now, msg.data))
+                continue
+            if spec.type is ObserverType.FOREIGN_FRAMES:  # on the foreign transmitter, fed a frame's
+                conn = model.connections[str(spec.params["frame"])]
+                if conn.via == self.bus and conn.cob_id is not None:
+                    assert isinstance(logic, ForeignFrames)
+                    self._add(conn.cob_id, conn.mask, conn.extended,
+                              lambda now, msg, f=logic.feed: f(now))
                 continue
             if spec.connection is None:
                 continue

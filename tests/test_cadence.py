@@ -1,0 +1,178 @@
+"""Frames beside a producer's cadence (observers/cadence.py): another
+transmitter on a model id told from the producer's own babbling, and what
+that does to the diagnosis (issue 11: a foreign transmitter must cost no
+repair of the healthy producer)."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+
+from candiag.diagnosis import Kernel
+from candiag.model.loader import load_model
+from candiag.model.types import ObserverState, ObserverType
+from candiag.observers import ForeignFrames
+from candiag.observers.cadence import LEARN_GIVE_UP, WINDOW_SLOTS
+
+ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
+OK, VIOLATED, UNKNOWN = ObserverState.OK, ObserverState.VIOLATED, ObserverState.UNKNOWN
+PERIOD = 0.02  # the robot's SYNC
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ROBOT)
+
+
+def _run(model, frames: list[float], observer: str = "sync.foreign", every_tick: bool = True,
+         tick_s: float = 0.01) -> list[tuple[float, ObserverState, str]]:
+    """Feeds ``frames`` (times) in order, ticking every ``tick_s`` between
+    them; the transitions as (at, state, detail)."""
+    logic = ForeignFrames(model.observers[observer])
+    logic.reset(0.0)
+    out, tick = [], 0.0
+    for at in sorted(frames):
+        while tick + tick_s <= at:
+            tick += tick_s
+            if every_tick:
+                logic.due = 0.0
+            change = logic.tick(tick)
+            if change is not None:
+                out.append((change.at, change.state, change.detail))
+        logic.feed(at)
+    for _ in range(int(2 * WINDOW_SLOTS * PERIOD / tick_s) + 2):  # and a while after the last
+        tick += tick_s
+        if every_tick:
+            logic.due = 0.0
+        change = logic.tick(tick)
+        if change is not None:
+            out.append((change.at, change.state, change.detail))
+    return out
+
+
+def _producer(rng: random.Random, seconds: float, jitter_s: float = 0.0003, period: float = PERIOD,
+              start: float = 0.0) -> list[float]:
+    return [start + i * period + rng.gauss(0.0, jitter_s) for i in range(1, int(seconds / period))]
+
+
+def _states(transitions) -> list[ObserverState]:
+    return [state for _, state, _ in transitions]
+
+
+def test_the_robot_model_gives_each_rate_bounded_frame_observer_a_twin_on_the_foreign_transmitter(model):
+    twins = {oid: o for oid, o in model.observers.items() if o.type is ObserverType.FOREIGN_FRAMES}
+    # sync and drive_tpdo1_rate have a min_gap_ms; sonar_tpdo1 has none
+    assert sorted(twins) == ["drive_tpdo1_rate.foreign", "sync.foreign"]
+    assert twins["sync.foreign"].component == "can0.foreign"
+    assert twins["sync.foreign"].params["frame"] == "SYNC"
+    assert twins["sync.foreign"].connection is None  # its violation blames the foreign transmitter only
+
+
+def test_a_steady_producer_is_ok_once_its_cadence_is_learned(model):
+    transitions = _run(model, _producer(random.Random(1), 30.0))
+    assert _states(transitions) == [OK]
+    assert transitions[0][0] < 0.3  # nine frames
+    assert "cadence of 20 ms" in transitions[0][2]
+
+
+def test_late_frames_of_a_loaded_machine_are_no_evidence(model):
+    rng = random.Random(2)
+    frames = [t + (rng.uniform(0.004, 0.015) if rng.random() < 0.1 else 0.0)
+              for t in _producer(rng, 60.0, jitter_s=0.0008)]
+    assert VIOLATED not in _states(_run(model, frames))
+
+
+def test_another_transmitter_at_the_producers_rate_is_seen_and_ends_with_it(model):
+    rng = random.Random(3)
+    foreign = [5.0037 + i * 0.01003 for i in range(500)]  # 100 Hz, its own clock, 5-10 s
+    transitions = _run(model, _producer(rng, 20.0) + foreign)
+    assert _states(transitions) == [OK, UNKNOWN, VIOLATED, OK]
+    at, _, detail = transitions[2]
+    assert 5.0 < at < 5.0 + 8 * PERIOD  # within a few of the producer's periods
+    assert "another transmitter" in detail
+    assert 10.0 < transitions[3][0] <= 10.0 + WINDOW_SLOTS * PERIOD + 0.05
+
+
+@pytest.mark.parametrize("rate_hz", [15.0, 25.0, 100.0, 150.0])
+def test_another_transmitter_at_rates_up_to_a_few_times_the_producers_is_evidence(model, rate_hz):
+    rng = random.Random(int(rate_hz))
+    foreign = [5.0 + rng.uniform(0, 0.01) + i / rate_hz for i in range(int(5 * rate_hz))]
+    assert VIOLATED in _states(_run(model, _producer(rng, 15.0) + foreign))
+
+
+def test_the_producer_babbling_is_never_blamed_on_another(model):
+    """Its timer gone wild: frames at random, 0.5-8 ms apart, instead of
+    its cadence (no frame is its own: there is no cadence left)."""
+    rng = random.Random(4)
+    frames = _producer(rng, 6.0)
+    t = frames[-1]
+    for _ in range(3000):
+        t += rng.uniform(0.0005, 0.008)
+        frames.append(t)
+    assert VIOLATED not in _states(_run(model, frames))
+
+
+def test_a_flood_on_the_id_is_too_dense_to_tell_and_its_end_is_no_evidence(model):
+    rng = random.Random(5)
+    flood = [5.0 + i * 0.0005 for i in range(10000)]  # 2,000 frames/s for 5 s
+    transitions = _run(model, _producer(rng, 15.0) + flood)
+    assert VIOLATED not in _states(transitions)
+    assert UNKNOWN in _states(transitions) and _states(transitions)[-1] is OK
+
+
+def test_an_irregular_stream_is_not_judged_and_says_so(model):
+    rng = random.Random(6)
+    t, frames = 0.0, []
+    for _ in range(LEARN_GIVE_UP + 10):
+        t += rng.uniform(0.006, 0.06)
+        frames.append(t)
+    transitions = _run(model, frames)
+    assert _states(transitions) == [OK]
+    assert "not judged" in transitions[0][2]
+
+
+def test_a_silence_then_a_new_phase_is_learned_again_without_evidence(model):
+    rng = random.Random(7)
+    frames = _producer(rng, 5.0) + _producer(rng, 5.0, start=6.0113)  # restarted 1 s later
+    assert VIOLATED not in _states(_run(model, frames))
+
+
+def test_a_producer_sending_twice_a_period_on_time_reads_as_another_transmitter(model):
+    """The documented limit: no timing tells these apart (it is reported
+    then, since the foreign transmitter is never restarted)."""
+    rng = random.Random(8)
+    frames = _producer(rng, 12.0)
+    frames += [t + PERIOD / 2 for t in frames if 6.0 < t < 9.0]
+    assert VIOLATED in _states(_run(model, frames))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_due_skipping_gives_the_transitions_of_evaluating_at_every_tick(model, seed):
+    rng = random.Random(seed)
+    frames = _producer(rng, 20.0, jitter_s=rng.choice((0.0002, 0.001)))
+    for _ in range(rng.randrange(1, 4)):  # bursts of others, late frames, silences
+        start = rng.uniform(1.0, 18.0)
+        kind = rng.randrange(3)
+        if kind == 0:
+            frames += [start + i / rng.choice((30.0, 100.0, 2000.0)) for i in range(rng.randrange(5, 400))]
+        elif kind == 1:
+            frames = [t + 0.012 if start < t < start + 1 and rng.random() < 0.2 else t for t in frames]
+        else:
+            frames = [t for t in frames if not start < t < start + rng.uniform(0.05, 0.5)]
+    tick = rng.choice((0.01, 0.05, 0.1))
+    assert _run(model, frames, tick_s=tick) == _run(model, frames, every_tick=False, tick_s=tick)
+
+
+def test_the_twin_makes_the_foreign_transmitter_the_only_diagnosis(model):
+    """Babbling SYNC beside its intact cadence: not the CAN service, its
+    consumers or the bus, but a transmitter the model does not name."""
+    kernel = Kernel(model)
+    rest = [o for o in model.observers if o not in ("sync", "sync.foreign")]
+    first = kernel.diagnose(kernel.observations(violated=["sync", "sync.foreign"], ok=rest)).first()
+    assert first.components == ("can0.foreign",)
+    # without the twin's evidence (a flood too dense to tell: unknown) the
+    # producer ranks first, as before, and the foreign transmitter next
+    result = kernel.diagnose(kernel.observations(violated=["sync"], ok=rest))
+    assert [d.components for d in result.diagnoses(2)] == [("CAN",), ("can0.foreign",)]
