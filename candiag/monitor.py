@@ -47,6 +47,8 @@ class Monitor:
         self.settle_s = settle_s if settle_s is not None else model.derived_settle_ms() / 1e3
         self.logics = logics if logics is not None else build_observers(model)
         self.last_change = 0.0
+        #: an observer that went unknown to decide will have decided by then
+        self.deciding_until = 0.0
         self.suspended = False
         self._at_now: list[ObserverLogic] = list(self.logics.values())
         self._noisy = [l for l in self.logics.values() if l.makes_notices]
@@ -103,6 +105,8 @@ class Monitor:
                     self._violated.add(c.observer)
                 else:
                     self._violated.discard(c.observer)
+                    if c.state is ObserverState.UNKNOWN:
+                        self.deciding_until = max(self.deciding_until, self.logics[c.observer].deciding_until)
         return changes
 
     def _source_at(self, source: _Source, now: float) -> float:
@@ -147,12 +151,14 @@ class Monitor:
 
     def stable(self, now: float) -> bool:
         """No observer changed state for the settle time, as far as every
-        source has delivered its input (:meth:`horizon`)."""
-        return self.horizon(now) - self.last_change >= self.settle_s
+        source has delivered its input (:meth:`horizon`), and none is
+        deciding (:attr:`ObserverLogic.deciding_until`)."""
+        horizon = self.horizon(now)
+        return horizon - self.last_change >= self.settle_s and horizon >= self.deciding_until
 
     def settled_by_clock(self, now: float) -> bool:
         """The settle time is over by the clock, whatever the horizons."""
-        return now - self.last_change >= self.settle_s
+        return now - self.last_change >= self.settle_s and now >= self.deciding_until
 
     def all_ok(self) -> bool:
         return all(l.state is ObserverState.OK for l in self.logics.values())

@@ -9,6 +9,7 @@ and the Kernel on its first stable snapshot. Software observers are not fed
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import uuid
@@ -55,10 +56,18 @@ class SyncProducer:
     def _run(self) -> None:
         sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
         next_at = time.monotonic()
+        self.sent: list[tuple[float, float]] = []  # (when due, how late it went)
         while not self._stop.is_set():
             self.bus.send(sync)
+            now = time.monotonic()
+            self.sent.append((next_at, now - next_at))
             next_at += SYNC_PERIOD_S
-            self._stop.wait(max(0.0, next_at - time.monotonic()))
+            self._stop.wait(max(0.0, next_at - now))
+
+    def late_share(self, since: float, by_s: float = 0.001) -> float:
+        """The share of SYNCs due since ``since`` that went ``by_s`` or more late."""
+        sent = [late for due, late in self.sent if due >= since]
+        return sum(late >= by_s for late in sent) / max(1, len(sent))
 
     def stop(self) -> None:
         self._stop.set()
@@ -166,12 +175,19 @@ def no_leaks() -> Iterator[None]:
 
 @pytest.fixture
 def live(robot: Model) -> Iterator[Robot]:
+    # The SYNC producer, the nodes and the agent's reader are threads of one
+    # process here, not devices of their own: a thread waiting for the GIL
+    # must not make the producer's cadence jitter by Python's 5 ms switch
+    # interval (the foreign-frames twin judges that cadence).
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
     r = Robot(robot)
     try:
         r.healthy()
         yield r
     finally:
         r.close()
+        sys.setswitchinterval(interval)
 
 
 def every_sender_stops(live: Robot) -> Callable[[], None]:
@@ -258,12 +274,26 @@ def test_another_transmitter_beside_an_intact_cadence_is_the_foreign_one_first(
     while the id's producer goes on at its period (issue 11): its twin
     sees frames beside the producer's cadence, and the one diagnosis is
     the foreign transmitter; the producer is not blamed."""
-    flood = Flood(live.channel, can_id, 100, data)
-    try:
-        outcome = live.diagnose_after(flood.start)
-    finally:
-        flood.close()
-    assert f"{observer}.foreign" in outcome.violated, outcome
+    for attempt in range(3):
+        flood = Flood(live.channel, can_id, 100, data)
+        start = time.monotonic()
+        try:
+            outcome = live.diagnose_after(flood.start)
+            detail = live.logics[f"{observer}.foreign"].status(time.monotonic())["detail"]
+        finally:
+            flood.close()
+        late = live.sync.late_share(start)
+        if f"{observer}.foreign" in outcome.violated or "cadence is broken" not in detail:
+            break
+        # The producer (a thread here, beside the nodes and the reader, or
+        # the drive answering its SYNC) kept no cadence on this loaded
+        # machine, as the twin saw: the scenario's premise did not hold, and
+        # a broken cadence is rightly no evidence (tests/test_cadence.py
+        # judges the same frames without a machine's load). Again, after
+        # the twin has seen the flood end.
+        time.sleep(1.5)
+        live.healthy()
+    assert f"{observer}.foreign" in outcome.violated, (detail, f"{late:.0%} of SYNCs late", outcome)
     assert outcome.diagnosis == ("can0.foreign",), outcome
 
 

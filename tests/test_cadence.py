@@ -77,6 +77,15 @@ def test_a_steady_producer_is_ok_once_its_cadence_is_learned(model):
     assert "cadence of 20 ms" in transitions[0][2]
 
 
+@pytest.mark.parametrize("late, jitter_s", [(0.05, 0.0003), (0.2, 0.001), (0.4, 0.003)])
+def test_a_jittery_producer_late_now_and_then_stays_ok_for_minutes(model, late, jitter_s):
+    for seed in range(3):
+        rng = random.Random(seed)
+        frames = [t + (rng.uniform(0.002, 0.03) if rng.random() < late else 0.0)
+                  for t in _producer(rng, 60.0, jitter_s=jitter_s)]
+        assert _states(_run(model, frames, tick_s=0.1)) == [OK], (seed, late, jitter_s)
+
+
 def test_late_frames_of_a_loaded_machine_are_no_evidence(model):
     rng = random.Random(2)
     frames = [t + (rng.uniform(0.004, 0.015) if rng.random() < 0.1 else 0.0)
@@ -90,7 +99,7 @@ def test_another_transmitter_at_the_producers_rate_is_seen_and_ends_with_it(mode
     transitions = _run(model, _producer(rng, 20.0) + foreign)
     assert _states(transitions) == [OK, UNKNOWN, VIOLATED, OK]
     at, _, detail = transitions[2]
-    assert 5.0 < at < 5.0 + 8 * PERIOD  # within a few of the producer's periods
+    assert 5.0 < at < 5.0 + (WINDOW_SLOTS + 5) * PERIOD  # once a window showed the cadence held
     assert "another transmitter" in detail
     assert 10.0 < transitions[3][0] <= 10.0 + WINDOW_SLOTS * PERIOD + 0.05
 
@@ -102,16 +111,20 @@ def test_another_transmitter_at_rates_up_to_a_few_times_the_producers_is_evidenc
     assert VIOLATED in _states(_run(model, _producer(rng, 15.0) + foreign))
 
 
-def test_the_producer_babbling_is_never_blamed_on_another(model):
-    """Its timer gone wild: frames at random, 0.5-8 ms apart, instead of
-    its cadence (no frame is its own: there is no cadence left)."""
-    rng = random.Random(4)
-    frames = _producer(rng, 6.0)
-    t = frames[-1]
-    for _ in range(3000):
-        t += rng.uniform(0.0005, 0.008)
-        frames.append(t)
-    assert VIOLATED not in _states(_run(model, frames))
+@pytest.mark.parametrize("longest_gap_s, jitter_s", [(0.004, 0.0003), (0.008, 0.0003), (0.02, 0.0003),
+                                                    (0.004, 0.002), (0.008, 0.002)])
+def test_the_producer_babbling_is_never_blamed_on_another(model, longest_gap_s, jitter_s):
+    """Its timer gone wild: frames at random, 0.5 ms to ``longest_gap_s``
+    apart, instead of its cadence (no frame is its own: there is no
+    cadence left)."""
+    for seed in range(5):
+        rng = random.Random(seed)
+        frames = _producer(rng, 6.0, jitter_s=jitter_s)  # (a wide jitter: slots hit by chance more)
+        t = frames[-1]
+        for _ in range(int(8.0 / (longest_gap_s / 2))):
+            t += rng.uniform(0.0005, longest_gap_s)
+            frames.append(t)
+        assert VIOLATED not in _states(_run(model, frames)), seed
 
 
 def test_a_flood_on_the_id_is_too_dense_to_tell_and_its_end_is_no_evidence(model):
@@ -120,6 +133,45 @@ def test_a_flood_on_the_id_is_too_dense_to_tell_and_its_end_is_no_evidence(model
     transitions = _run(model, _producer(rng, 15.0) + flood)
     assert VIOLATED not in _states(transitions)
     assert UNKNOWN in _states(transitions) and _states(transitions)[-1] is OK
+
+
+def test_a_cadence_that_jumped_is_found_again_for_the_next_transmitter(model):
+    """The producer restarted within a period or two, half a period off its
+    old slots: every frame falls between them (misses and extras alike, no
+    evidence), and the slots lock on it again, so that another transmitter
+    later is still told apart."""
+    rng = random.Random(9)
+    frames = _producer(rng, 3.0) + _producer(rng, 12.0, start=3.0 + 0.5 * PERIOD)
+    frames += [8.0037 + i * 0.01003 for i in range(200)]
+    transitions = _run(model, [t for t in frames if not 2.99 < t < 3.03])
+    assert _states(transitions) == [OK, UNKNOWN, VIOLATED, OK], transitions
+
+
+def _time_not_violated(transitions, start: float, end: float) -> float:
+    state = VIOLATED if [s for at, s, _ in transitions if at <= start][-1:] == [VIOLATED] else OK
+    since, total = start, 0.0
+    for at, new, _ in transitions:
+        if start < at < end:
+            total += (at - since) if state is not VIOLATED else 0.0
+            state, since = new, at
+    return total + ((end - since) if state is not VIOLATED else 0.0)
+
+
+def test_a_cadence_lost_among_anothers_frames_is_found_again(model):
+    """The producer's cadence shifts (its timer restarted) while another
+    transmitter sends: every slot misses, and the frames beside are no
+    fewer than the misses; the slots find the cadence where it went, so
+    the evidence is back within a window or two, not after seconds."""
+    slow = 0
+    for seed in range(10):
+        rng = random.Random(seed)
+        shift = rng.uniform(0.1, 0.9) * PERIOD
+        frames = _producer(rng, 6.0) + _producer(rng, 14.0, start=6.0 + shift)
+        frames = [t for t in frames if not 5.99 < t < 6.02]
+        offset = rng.uniform(0, 0.01)
+        frames += [5.0 + offset + i * 0.01 * (1 + rng.uniform(-1e-3, 1e-3)) for i in range(800)]
+        slow += _time_not_violated(_run(model, frames), 6.0, 13.0) > 2.0
+    assert slow <= 1
 
 
 def test_an_irregular_stream_is_not_judged_and_says_so(model):

@@ -111,7 +111,7 @@ def _bus_observers(model):
     """Each bus-level observer as (type, what it watches by CAN id or node id)."""
     out = {}
     for oid, obs in model.observers.items():
-        if obs.type not in BUS_LEVEL:
+        if obs.type not in BUS_LEVEL or obs.params.get("implicit"):  # (the loader's, not learned)
             continue
         if obs.connection is not None:
             conn = model.connections[obs.connection]

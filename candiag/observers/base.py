@@ -56,6 +56,10 @@ class ObserverLogic:
 
     #: whether it ever appends to ``notices`` (the monitor collects only those)
     makes_notices = False
+    #: set by an observer whose change to ``unknown`` means it is deciding:
+    #: until this time no snapshot is stable (Monitor.stable), so that no
+    #: diagnosis is made without the verdict it is about to give
+    deciding_until = -INF
 
     def __init__(self, spec: Observer) -> None:
         self.spec = spec

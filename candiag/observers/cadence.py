@@ -14,32 +14,45 @@ twin of this type on the bus's foreign transmitter (``OBSERVER.foreign``).
 How it reads the frames:
 
 - **Learning**: the first :data:`LEARN_GAPS` gaps give the period (their
-  median) and the jitter, if they are alike (within :data:`LEARN_SPREAD`
+  mean: a late frame's two gaps cancel) and the jitter, if they are alike (within :data:`LEARN_SPREAD`
   of the median) and within the observer's bounds; else it learns on.
   After :data:`LEARN_GIVE_UP` gaps without a cadence the stream is
   irregular (an event-driven frame): nothing beside a cadence can be told,
   and the observer is ``ok`` with a detail that says so.
-- **Slots**: a frame within the tolerance of the current slot meets it (the
-  first one; the slot follows it a little, :data:`PHASE_GAIN`, and the
-  period follows the producer's clock, :data:`PERIOD_GAIN`); a second frame
-  in the same slot, or one between slots, is an *extra*; a slot that ends
-  without a frame is a *miss*. The tolerance is four times the jitter seen
-  at the slots plus half a millisecond, at least 1 ms and at most a quarter
-  of the period.
-- **Judging**, over the last :data:`WINDOW_SLOTS` periods: a late frame
-  makes a miss and an extra, so the evidence is the extras beyond the
-  misses. *Violated* with :data:`MIN_EXTRAS` of them and at most
-  :data:`MAX_MISSES` misses (the cadence intact); *unknown* where the
-  cadence is broken too (misses beside the extras: the producer's own
-  babbling cannot be told from another's frames), or where the extras are
-  denser than :data:`MAX_EXTRAS_PER_SLOT` a slot (a babbling idiot: any
-  cadence can be picked out of them); *ok* otherwise.
+- **Slots**: each period has a slot, a window of the tolerance either side
+  of where the producer's frame is due (four times its jitter plus half a
+  millisecond, at least 1 ms, at most a quarter of the period). The first
+  frame in the window is the slot's; any other frame, in the window or
+  between windows, is an *extra*. A slot is *hit* where a frame in it came
+  within the producer's own jitter (three times it plus 0.2 ms); else it is
+  a *miss*. The slots follow the producer's clock: the period by each hit
+  (:data:`PERIOD_GAIN`, within :data:`PERIOD_RANGE` of the learned one), the
+  phase a little (:data:`PHASE_GAIN`), by the slot's frame where it was the
+  only one in the window and hit, or where no extras are about (another's
+  frames must not pull the slots).
+- **Judging**: a late frame makes a miss and an extra, so the evidence is
+  the extras beyond the misses, over the last :data:`WINDOW_SLOTS`
+  periods. With :data:`MIN_EXTRAS` of them it waits until that many
+  periods have passed since the first (no snapshot is stable meanwhile:
+  ``deciding_until``), then it is *violated* where enough of those slots
+  were hit: the cadence intact (at least :data:`HIT_FLOOR` of them, and
+  :data:`HIT_OVER_CHANCE` more than frames as many as the extras could
+  hit, however placed; once violated, :data:`HIT_STAY_MARGIN` less), and
+  *unknown* where they were not
+  (the producer's own babbling: its cadence is gone, so its frames cannot
+  be told from another's), or where the extras are denser than
+  :data:`MAX_EXTRAS_PER_SLOT` a period (a babbling idiot: any cadence
+  could be picked out of them; that lasts a window after the flood).
+  Otherwise *ok*.
 - A silence of more than the window ends the cadence (that is the periodic
-  observer's fault to see); the next frames lock on again.
+  observer's fault to see); the next frames lock on again. So do slots
+  that missed more than half the window while the extras are no more than
+  the misses (a jittery producer the slots lost: no other's frames).
 
 What it cannot tell: a producer that sends twice a period, on time, reads
 as another transmitter beside it. It is then reported, not repaired: the
-diagnosis names a component that is never restarted.
+diagnosis names a component that is never restarted. Fewer than
+:data:`MIN_EXTRAS` extra frames a window are not judged.
 """
 
 from __future__ import annotations
@@ -55,26 +68,30 @@ LEARN_GAPS = 8
 LEARN_SPREAD = 0.25
 #: gaps after which a stream without a cadence is taken as irregular
 LEARN_GIVE_UP = 64
-#: periods over which extras and misses are counted
-WINDOW_SLOTS = 16
+#: periods over which extras and slots are counted
+WINDOW_SLOTS = 32
 #: extras beyond the misses, in the window, that are evidence
-MIN_EXTRAS = 3
-#: misses in the window with which the cadence is still intact
-MAX_MISSES = 1
-#: more extras a slot than this, and any cadence could be picked out of them
+MIN_EXTRAS = 6
+#: the share of the window's slots hit for the cadence to be intact, at
+#: least, to become violated (a loaded machine delays a producer now and
+#: then) and, above what the extras would hit by chance, what it takes; a
+#: violation stays while HIT_STAY_MARGIN less is hit
+HIT_FLOOR = 0.75
+HIT_OVER_CHANCE = 0.3
+HIT_STAY_MARGIN = 0.1
+#: more extras a period than this, and any cadence could be picked out of them
 MAX_EXTRAS_PER_SLOT = 4
-#: how far a met slot follows the frame that met it, and the period the slots
+#: how far the next slot follows the closest frame of this one
 PHASE_GAIN = 0.2
+#: how far the period follows the producer's clock, and within what of the learned one
 PERIOD_GAIN = 0.02
-#: the period followed stays within this fraction of the learned one
 PERIOD_RANGE = 0.05
-#: slots that must have ended since the first extra before it is judged (a
-#: broken cadence shows as misses only when its slots end)
-JUDGE_AFTER_SLOTS = 4
 #: weight of the newest deviation in the jitter's moving average
 JITTER_GAIN = 0.05
 TOL_MIN_S = 0.001
 TOL_MARGIN_S = 0.0005
+HIT_MIN_S = 0.0005
+HIT_MARGIN_S = 0.0002
 
 
 class ForeignFrames(ObserverLogic):
@@ -95,49 +112,112 @@ class ForeignFrames(ObserverLogic):
         self._learn: deque[float] = deque(maxlen=LEARN_GAPS)
         self._gaps_seen = 0
         self._last: float | None = None
-        self.slot = 0.0       # the current slot's middle
-        self.met = False      # whether a frame met it
+        self.slot = 0.0          # the current slot's middle
+        self.in_slot = 0         # frames in its window so far
+        self.closest = INF       # the deviation of the closest of them
         self.jitter = 0.0
+        #: the last WINDOW_SLOTS slots, hit (True) or missed
+        self.slots: deque[bool] = deque(maxlen=WINDOW_SLOTS)
+        self.missed = 0          # misses in ``slots``
         self.extras: deque[float] = deque()
-        self.misses: deque[float] = deque()
-        self.dense_at = -INF  # when the extras were last too many to judge
+        #: every frame of about the last window (for finding a lost cadence)
+        self.recent: deque[float] = deque(maxlen=WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1))
+        self._search_after = -INF
+        self.dense_at = -INF     # when the extras were last too many to judge
+        #: when the extras beyond the misses reached MIN_EXTRAS (INF: they are
+        #: fewer), and a window after: until then it is deciding
+        self.extras_since, self.deciding_until = INF, -INF
 
     # -- input -------------------------------------------------------------
     def feed(self, now: float) -> None:
         if self.period is None:
             self._learning(now)
             return
-        period = self.period
-        slot = self.slot
         tol = self.tolerance
-        if now > slot + tol:  # slots ended: the current one, and any the frame skipped
-            passed = int((now - slot - tol) // period) + 1
+        if now > self.slot + tol:  # slots ended: the current one, and any the frame skipped
+            passed = int((now - self.slot - tol) // self.period) + 1
             if passed > WINDOW_SLOTS:  # a silence: the periodic observer's to see
                 self._lock(now)
                 return
-            missed = passed - 1 + (not self.met)
-            if missed:
-                self._add(self.misses, now, missed)
-            slot += passed * period
-            self.slot = slot
-            self.met = False
-        if now >= slot - tol and not self.met:
-            dev = now - slot
-            self.met = True
-            self.slot = slot + PHASE_GAIN * dev
-            if not self.extras:  # the producer's jitter and clock, followed while nothing else is seen
-                self.jitter += JITTER_GAIN * (abs(dev) - self.jitter)
-                lo, hi = self.learned * (1 - PERIOD_RANGE), self.learned * (1 + PERIOD_RANGE)
-                self.period = min(hi, max(lo, period + PERIOD_GAIN * dev))
-            return
-        self._add(self.extras, now, 1)
-
-    def _add(self, times: deque[float], now: float, n: int) -> None:
-        for _ in range(min(n, WINDOW_SLOTS)):
-            times.append(now)
-        if len(times) > WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1):
-            times.popleft()  # beyond what any judgement needs: memory stays bounded
+            self._close(passed)
+            if self.missed > WINDOW_SLOTS // 2:
+                if len(self.extras) < self.missed + MIN_EXTRAS:
+                    self._lock(now)  # the slots lost a cadence that goes on (late frames, no others): again
+                    self.recent.append(now)
+                    return
+                self._find_cadence(now)  # lost among others' frames: where is it now?
+        self.recent.append(now)
+        slot = self.slot
+        if now >= slot - tol:
+            self.in_slot += 1
+            if abs(now - slot) < abs(self.closest):
+                self.closest = now - slot
+            if self.in_slot == 1:
+                return
+        extras = self.extras
+        extras.append(now)
+        horizon = now - WINDOW_SLOTS * self.period
+        while extras[0] <= horizon or len(extras) > WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1):
+            extras.popleft()  # out of the window, or beyond what any judgement needs
+        if self.extras_since == INF and len(extras) - self.missed >= MIN_EXTRAS:
+            # the evidence starts: judged once a window of slots has passed
+            self.extras_since, self.deciding_until = now, now + WINDOW_SLOTS * self.period
         self.due = 0.0
+
+    def _close(self, passed: int) -> None:
+        """The current slot ended, and ``passed - 1`` more with no frame."""
+        period, dev = self.period, self.closest
+        assert period is not None
+        hit = abs(dev) <= self.hit_band
+        for outcome in (hit, *([False] * min(passed - 1, WINDOW_SLOTS))):
+            if len(self.slots) == WINDOW_SLOTS and not self.slots[0]:
+                self.missed -= 1
+            self.slots.append(outcome)
+            self.missed += not outcome
+        alone = self.in_slot == 1  # two in the window: which is the producer's is not known
+        if hit and alone:  # the producer's frame: the slots follow its clock
+            lo, hi = self.learned * (1 - PERIOD_RANGE), self.learned * (1 + PERIOD_RANGE)
+            self.period = period = min(hi, max(lo, period + PERIOD_GAIN * dev))
+        if alone:  # a cadence beside it, the producer's or another's, keeps the slots
+            if not self.extras:  # and its jitter, while nothing else is about
+                self.jitter += JITTER_GAIN * (abs(dev) - self.jitter)
+            self.slot += PHASE_GAIN * dev
+        self.slot += passed * period
+        self.in_slot, self.closest = 0, INF
+        if not hit or passed > 1:
+            self.due = 0.0
+
+    def _find_cadence(self, now: float) -> None:
+        """The slots missed most of the window while other frames came: the
+        phase (modulo the period) that the most recent frames keep, within
+        the hit band, is the cadence again where it holds most slots (the
+        producer's, or another's as steady, which is as good: either is a
+        cadence with frames beside it). Tried once in a quarter window."""
+        period = self.period
+        assert period is not None
+        if now < self._search_after:
+            return
+        self._search_after = now + WINDOW_SLOTS * period / 4
+        horizon = now - WINDOW_SLOTS * period
+        phases = sorted(t % period for t in self.recent if t > horizon)
+        if not phases:
+            return
+        width = 2 * self.hit_band
+        ring = phases + [p + period for p in phases]
+        best, best_at, j = 0, 0.0, 0
+        for i, p in enumerate(phases):
+            if j < i:
+                j = i
+            while j + 1 < len(ring) and ring[j + 1] - p <= width:
+                j += 1
+            if j - i + 1 > best:
+                best, best_at = j - i + 1, (p + ring[j]) / 2
+        if best < HIT_FLOOR * WINDOW_SLOTS:
+            return
+        self.slot = best_at + round((now - best_at) / period) * period
+        self.in_slot, self.closest = 0, INF
+        self.slots.clear()
+        self.missed = 0
 
     def _learning(self, now: float) -> None:
         last, self._last = self._last, now
@@ -151,7 +231,8 @@ class ForeignFrames(ObserverLogic):
         median = gaps[len(gaps) // 2]
         if median > 0 and self.min_gap <= median <= self.max_gap and \
                 all(abs(g - median) <= LEARN_SPREAD * median for g in gaps):
-            self.period = self.learned = median
+            # the span over the gaps, not their median: a late frame's two gaps cancel
+            self.period = self.learned = sum(gaps) / len(gaps)
             self.jitter = sum(abs(g - median) for g in gaps) / len(gaps) / 2
             self._lock(now)
         elif self._gaps_seen >= LEARN_GIVE_UP:
@@ -159,9 +240,12 @@ class ForeignFrames(ObserverLogic):
             self.due = 0.0
 
     def _lock(self, now: float) -> None:
-        self.slot, self.met = now, True
+        """This frame is the producer's: its slot is the first."""
+        self.slot, self.in_slot, self.closest = now, 1, 0.0
+        self.slots.clear()
+        self.missed = 0
         self.extras.clear()
-        self.misses.clear()
+        self.extras_since, self.deciding_until = INF, -INF
         self.due = 0.0
 
     def resync(self) -> None:
@@ -172,8 +256,11 @@ class ForeignFrames(ObserverLogic):
 
     @property
     def tolerance(self) -> float:
-        period = self.period or 0.0
-        return min(period / 4, max(TOL_MIN_S, 4 * self.jitter + TOL_MARGIN_S))
+        return min((self.period or 0.0) / 4, max(TOL_MIN_S, 4 * self.jitter + TOL_MARGIN_S))
+
+    @property
+    def hit_band(self) -> float:
+        return min(self.tolerance, max(HIT_MIN_S, 3 * self.jitter + HIT_MARGIN_S))
 
     # -- judging -----------------------------------------------------------
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
@@ -184,16 +271,18 @@ class ForeignFrames(ObserverLogic):
                 return OK, "no steady cadence to tell other frames by (not judged)", now
             return UNKNOWN, "learning the producer's cadence", now
         window = WINDOW_SLOTS * period
-        horizon = now - window
-        extras, misses = self.extras, self.misses
-        while extras and extras[0] <= horizon:
+        extras = self.extras
+        while extras and extras[0] <= now - window:
             extras.popleft()
-        while misses and misses[0] <= horizon:
-            misses.popleft()
-        first = min(extras[0] if extras else INF, misses[0] if misses else INF)
-        self.due = first + window  # when the oldest leaves the window
-        beyond = len(extras) - len(misses)
-        if beyond < MIN_EXTRAS:
+        self.due = extras[0] + window if extras else INF  # when the oldest leaves
+        # slots that ended since the last frame were missed, as the next frame will tell
+        ended = 0
+        if extras and now > self.slot + self.tolerance:
+            ended = int((now - self.slot - self.tolerance) // period)
+            self.due = min(self.due, self.slot + self.tolerance + (ended + 1) * period)
+        missed = min(WINDOW_SLOTS, self.missed + ended)
+        if len(extras) - missed < MIN_EXTRAS:
+            self.extras_since, self.deciding_until = INF, -INF
             return OK, f"cadence of {ms(period)}, no frames beside it", now
         if len(extras) > MAX_EXTRAS_PER_SLOT * WINDOW_SLOTS:
             self.dense_at = now
@@ -201,12 +290,17 @@ class ForeignFrames(ObserverLogic):
             self.due = min(self.due, self.dense_at + window)
             return UNKNOWN, (f"{len(extras)} frames beside a cadence of {ms(period)} in {ms(window)}: "
                              "too many to tell the producer's own"), now
-        if now - extras[0] < JUDGE_AFTER_SLOTS * period:
-            self.due = extras[0] + JUDGE_AFTER_SLOTS * period
+        if now < self.deciding_until:
+            self.due = min(self.due, self.deciding_until)
             return UNKNOWN, (f"{len(extras)} frames beside a cadence of {ms(period)}: "
                              "watching whether the cadence holds"), now
-        if len(misses) > MAX_MISSES:
-            return UNKNOWN, (f"{len(extras)} extra frames and {len(misses)} missed slots in {ms(window)}: "
-                             "the cadence is broken too"), now
-        return VIOLATED, (f"{len(extras)} frames beside the producer's cadence of {ms(period)} "
-                          f"in {ms(window)}: another transmitter"), extras[-1]
+        hits = min(len(self.slots) + ended, WINDOW_SLOTS) - missed
+        # the most of the slots that frames as many as the extras, however
+        # placed, could hit: each covers a band's width of the time
+        chance = min(1.0, 2.0 * self.hit_band * len(extras) / window)
+        need = max(HIT_FLOOR, chance + HIT_OVER_CHANCE) - (HIT_STAY_MARGIN if self.state is VIOLATED else 0.0)
+        if hits >= need * WINDOW_SLOTS:
+            return VIOLATED, (f"{len(extras)} frames beside the producer's cadence of {ms(period)} "
+                              f"in {ms(window)}: another transmitter"), now
+        return UNKNOWN, (f"{len(extras)} extra frames and {missed} of {min(len(self.slots) + ended, WINDOW_SLOTS)} slots "
+                         f"missed in {ms(window)}: the producer's cadence is broken too"), now
