@@ -5,8 +5,8 @@ The demo's robot (models/robot.yaml, its agent with ``--metrics``, the
 emulated nodes, the services and the broker) runs fault-free in a private
 network, PID and mount namespace of its own (as ``benchmarks/recovery.py``
 runs it; needs root). A scraper, a process of its own (not counted), asks
-the endpoint N times with the Accept header Prometheus sends (OpenMetrics;
-``--text``: Prometheus' text format), twice: one scrape every ``--every-ms``
+the endpoint N times with the Accept and Accept-Encoding headers Prometheus
+sends (OpenMetrics, gzip; ``--text``: Prometheus' text format), twice: one scrape every ``--every-ms``
 (default 100 ms), then N back to back. Per scrape it times the request
 (connect, send) to the first and to the last byte, and checks the answer
 (status 200, the format asked, the ``candiag_healthy`` sample).
@@ -48,12 +48,13 @@ PROMETHEUS_ACCEPT = ("application/openmetrics-text;version=1.0.0,application/ope
                      "version=0.0.1;q=0.75,text/plain;version=0.0.4;q=0.5,*/*;q=0.1")
 TEXT_ACCEPT = "text/plain;version=0.0.4"
 #: the scraper, a process of its own in the namespace: one line of JSON,
-#: [[ms to the last byte, ms to the first byte, bytes of the body], ...]
+#: [[ms to the last byte, ms to the first byte, bytes of the text, bytes on
+#: the wire], ...]; it accepts gzip, as Prometheus does
 SCRAPER = r"""
-import json, socket, sys, time
+import gzip, json, socket, sys, time
 host, port, every, n, accept = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 request = (f"GET /metrics HTTP/1.1\r\nHost: {host}:{port}\r\nAccept: {accept}\r\n"
-           "User-Agent: candiag-benchmark\r\nConnection: close\r\n\r\n").encode()
+           "Accept-Encoding: gzip\r\nUser-Agent: candiag-benchmark\r\nConnection: close\r\n\r\n").encode()
 want = b"application/openmetrics-text" if "openmetrics" in accept else b"text/plain"
 out, clock = [], time.perf_counter
 due = clock()
@@ -74,11 +75,12 @@ for _ in range(n):
             chunks.append(data)
     t1 = clock()
     answer = b"".join(chunks)
-    head, _, body = answer.partition(b"\r\n\r\n")
+    head, _, wire = answer.partition(b"\r\n\r\n")
+    body = gzip.decompress(wire) if b"content-encoding: gzip" in head.lower() else wire
     if not head.startswith(b"HTTP/1.") or b" 200 " not in head.split(b"\r\n")[0] \
             or want not in head.lower() or b"\ncandiag_healthy " not in b"\n" + body:
         sys.exit("bad answer: " + head.decode(errors="replace"))
-    out.append([(t1 - t0) * 1e3, (first - t0) * 1e3, len(body)])
+    out.append([(t1 - t0) * 1e3, (first - t0) * 1e3, len(body), len(wire)])
 print(json.dumps(out))
 """
 
@@ -120,7 +122,7 @@ def child(scrapes: int, every_s: float, idle_s: float, accept: str) -> int:
             runs.append({"every_ms": round(every * 1e3), "scrapes": len(rows),
                          "load_1min": round(load, 2), "load_1min_after": round(os.getloadavg()[0], 2),
                          "wall_ms": [r[0] for r in rows], "first_byte_ms": [r[1] for r in rows],
-                         "bytes": [r[2] for r in rows],
+                         "bytes": [r[2] for r in rows], "wire_bytes": [r[3] for r in rows],
                          "agent_cpu_ms_per_scrape": round(1e3 * (spent - idle_rate * wall) / len(rows), 3),
                          "agent_idle_cpu_percent": round(100 * idle_rate, 2)})
         healthy = robot.healthy()
@@ -148,6 +150,7 @@ def summarize(run: dict) -> dict:
             "agent_cpu_ms_per_scrape": run["agent_cpu_ms_per_scrape"],
             "agent_idle_cpu_percent": run["agent_idle_cpu_percent"],
             "bytes": {"min": min(run["bytes"]), "max": max(run["bytes"])},
+            "wire_bytes": {"min": min(run["wire_bytes"]), "max": max(run["wire_bytes"])},
             "load_1min": run["load_1min"], "load_1min_after": run["load_1min_after"]}
 
 
@@ -155,7 +158,7 @@ def print_table(summaries: list[dict], fmt: str, healthy: bool) -> None:
     print(f"metrics scrapes of the demo's agent ({fmt}; healthy at the end: "
           f"{'yes' if healthy else 'NO'}; goal < {SCRAPE_GOAL_MS:g} ms)\n")
     head = ("scrapes", "wall p50/p99/max ms", "first byte p50", f"< {SCRAPE_GOAL_MS:g} ms",
-            "agent CPU/scrape", "bytes", "load 1 min")
+            "agent CPU/scrape", "bytes (on the wire)", "load 1 min")
     lines = [head]
     for s in summaries:
         w = s["wall_ms"]
@@ -163,7 +166,8 @@ def print_table(summaries: list[dict], fmt: str, healthy: bool) -> None:
                                              else "back to back"),
                       f"{w['p50']:.2f}/{w['p99']:.2f}/{w['max']:.2f}", f"{s['first_byte_ms_p50']:.2f}",
                       f"{s['within_goal']}/{s['scrapes']}", f"{s['agent_cpu_ms_per_scrape']:.2f} ms",
-                      f"{s['bytes']['min']}-{s['bytes']['max']}",
+                      f"{s['bytes']['min']}-{s['bytes']['max']} "
+                      f"({s['wire_bytes']['min']}-{s['wire_bytes']['max']})",
                       f"{s['load_1min']:.2f}-{s['load_1min_after']:.2f}"))
     widths = [max(len(str(line[i])) for line in lines) for i in range(len(head))]
     for i, line in enumerate(lines):

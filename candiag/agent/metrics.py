@@ -11,14 +11,25 @@ bytes), ``_total`` on counters, ratios 0..1, and labels from the model only
 
 from __future__ import annotations
 
+import gzip
 import logging
+import math
+import re
+import socket
 import threading
+from functools import partial
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler
 from typing import Any, Callable, Iterable, Iterator
+from urllib.parse import parse_qs, unquote, urlsplit
 
 from prometheus_client.core import (CounterMetricFamily, GaugeMetricFamily,
                                     HistogramMetricFamily, Metric)
-from prometheus_client.exposition import generate_latest, start_wsgi_server
+from prometheus_client.exposition import choose_encoder, generate_latest, gzip_accepted
+from prometheus_client.openmetrics.exposition import ALLOWUTF8, UNDERSCORES
+from prometheus_client.openmetrics.exposition import generate_latest as om_generate_latest
 from prometheus_client.registry import CollectorRegistry
+from prometheus_client.utils import floatToGoString
 
 from ..errors import CandiagError
 from ..model.types import NMTState, ObserverState
@@ -153,52 +164,247 @@ def _services(services: Iterable[dict], gauge: Callable, counter: Callable) -> N
             rss.add_metric([s["id"]], float(s["rss_bytes"]))
 
 
-class ReportCollector:
-    """A prometheus_client collector over a callable that returns the report."""
-
-    def __init__(self, report: Callable[[], dict]) -> None:
-        self._report = report
-
-    def collect(self) -> Iterator[Metric]:
-        yield from families(self._report())
-
-
-def registry_for(report: Callable[[], dict]) -> CollectorRegistry:
-    registry = CollectorRegistry(auto_describe=False)
-    registry.register(ReportCollector(report))
-    return registry
-
-
 def exposition(report: dict) -> str:
     """The report in Prometheus' text format (node_exporter's textfile
     collector reads it)."""
-    return generate_latest(registry_for(lambda: report)).decode()
+    return render(families(report)).decode()
+
+
+#: a name that every escaping scheme of prometheus_client's underscores and
+#: allow-utf-8 leaves as it is (no ':' either: OpenMetrics' sample names
+#: are escaped as label names); every name of :func:`families` is one
+_PLAIN_NAME = re.compile(r"[a-zA-Z_][a-zA-Z0-9_]*\Z")
+_RENDERED_TYPES = ("gauge", "counter", "histogram")
+_VALUES = {0.0: "0.0", 1.0: "1.0"}  # most samples (one-hot states; -0.0 is not "0.0")
+
+
+def render(metrics: Iterable[Metric], openmetrics: bool = False) -> bytes:
+    """What prometheus_client's ``generate_latest`` writes for ``metrics``
+    (Prometheus' text format 0.0.4, or with ``openmetrics`` OpenMetrics
+    1.0.0; names escaped with underscores), byte for byte, at a fraction of
+    its cost: OpenMetrics' writer escapes every sample's name a character
+    at a time (2.6 ms a scrape of the robot, against 0.3 ms here).
+
+    For what :func:`families` makes (gauges, counters, histograms; plain
+    names; no units, timestamps or exemplars); anything else goes through
+    prometheus_client's writer itself. tests/test_metrics_render.py holds
+    the two against each other."""
+    metrics = list(metrics)
+    if not all(m.type in _RENDERED_TYPES and not m.unit and _PLAIN_NAME.match(m.name)
+               for m in metrics):
+        return _by_library(om_generate_latest if openmetrics else generate_latest, metrics)
+    out: list[str] = []
+    escaped: dict[str, str] = {}  # label value -> escaped, for this rendering
+
+    def label(value: str) -> str:
+        text = escaped.get(value)
+        if text is None:
+            text = escaped[value] = value.replace("\\", r"\\").replace("\n", r"\n") \
+                .replace('"', r'\"')
+        return text
+
+    for m in metrics:
+        name, doc = m.name, m.documentation.replace("\\", r"\\").replace("\n", r"\n")
+        if openmetrics:
+            doc = doc.replace('"', r'\"')
+        elif m.type == "counter":
+            name += "_total"
+        out.append(f"# HELP {name} {doc}\n# TYPE {name} {m.type}\n")
+        for s in m.samples:
+            if s.timestamp is not None or s.exemplar is not None:
+                return _by_library(om_generate_latest if openmetrics else generate_latest, metrics)
+            value = _VALUES.get(s.value)
+            if value is None or (value == "0.0" and math.copysign(1.0, s.value) < 0):
+                value = floatToGoString(s.value)
+            if s.labels:
+                labels = ",".join([f'{k}="{label(v)}"' for k, v in sorted(s.labels.items())])
+                out.append(f"{s.name}{{{labels}}} {value}\n")
+            else:
+                out.append(f"{s.name} {value}\n")
+    if openmetrics:
+        out.append("# EOF\n")
+    return "".join(out).encode()
+
+
+def _by_library(encoder: Callable, metrics: list[Metric]) -> bytes:
+    """``encoder``, one of prometheus_client's, on ``metrics``."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Families(metrics))
+    return encoder(registry)
+
+
+class _Families:
+    def __init__(self, metrics: list[Metric]) -> None:
+        self._metrics = metrics
+
+    def collect(self) -> list[Metric]:
+        return self._metrics
+
+
+#: a connection that has not sent its request by then is dropped (one
+#: scrape at a time: a client that connects and says nothing holds the
+#: next one up this long at most)
+REQUEST_TIMEOUT_S = 2.0
+#: gzip where the scraper accepts it (Prometheus does), at level 1: a
+#: tenth of level 9's CPU (0.04 ms against 0.5 ms for the robot's 22 KB)
+#: for a few hundred bytes more on the wire
+GZIP_LEVEL = 1
+
+
+def answer(report: Callable[[], dict], path: str, accept: str | None,
+           accept_encoding: str | None) -> tuple[HTTPStatus, list[tuple[str, str]], bytes]:
+    """The answer to a GET of ``path``: what prometheus_client's WSGI app
+    answers (any path; ``/favicon.ico`` empty; ``name[]`` selects samples;
+    the format from the Accept header, gzip where accepted). Where that app
+    answered ``name[]`` with nothing (its registry could not see the
+    collector's names), this selects those samples."""
+    url = urlsplit(path)
+    if unquote(url.path) == "/favicon.ico":
+        return HTTPStatus.OK, [], b""
+    encoder, content_type = choose_encoder(accept or "")
+    metrics = families(report())
+    names = parse_qs(url.query).get("name[]")
+    if names:
+        metrics = [m for m in map(partial(_restricted, set(names)), metrics) if m is not None]
+    body = _encode(encoder, metrics)
+    headers = [("Content-Type", content_type)]
+    if gzip_accepted(accept_encoding or ""):
+        body = gzip.compress(body, compresslevel=GZIP_LEVEL)
+        headers.append(("Content-Encoding", "gzip"))
+    return HTTPStatus.OK, headers, body
+
+
+def _restricted(names: set[str], metric: Metric) -> Metric | None:
+    samples = [s for s in metric.samples if s.name in names]
+    if not samples:
+        return None
+    out = Metric(metric.name, metric.documentation, metric.type)
+    out.samples = samples
+    return out
+
+
+def _encode(encoder: Callable, metrics: list[Metric]) -> bytes:
+    """``encoder`` (prometheus_client's choice for the Accept header) on
+    ``metrics``: by :func:`render` where it writes the same bytes (text or
+    OpenMetrics, underscores or allow-utf-8 escaping, which leave plain
+    names alone), else by ``encoder`` itself."""
+    func, options = getattr(encoder, "func", encoder), getattr(encoder, "keywords", {})
+    if options.get("escaping", UNDERSCORES) in (UNDERSCORES, ALLOWUTF8) \
+            and set(options) <= {"escaping", "version"}:
+        if func is generate_latest and "version" not in options:
+            return render(metrics)
+        if func is om_generate_latest:
+            return render(metrics, openmetrics=True)
+    return _by_library(encoder, metrics)
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """One HTTP/1.0 request: the connection closes after the answer (a
+    kept-alive one would hold the only serving thread between scrapes)."""
+
+    server_version = "candiag"
+    disable_nagle_algorithm = True  # the body right after the headers, not at their ACK
+    report: Callable[[], dict]
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's names
+        try:
+            status, headers, body = answer(self.report, self.path, self.headers.get("Accept"),
+                                           self.headers.get("Accept-Encoding"))
+        except Exception:  # noqa: BLE001 - a failed scrape must not end the endpoint
+            logger.exception("metrics scrape failed")
+            self.send_error(HTTPStatus.INTERNAL_SERVER_ERROR)
+            return
+        self._send(status, headers, body)
+
+    def do_OPTIONS(self) -> None:  # noqa: N802
+        self._send(HTTPStatus.OK, [("Allow", "OPTIONS,GET")], b"")
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("do_"):  # any other method, as prometheus_client answers it
+            return self._not_allowed
+        raise AttributeError(name)
+
+    def _not_allowed(self) -> None:
+        self._send(HTTPStatus.METHOD_NOT_ALLOWED, [("Allow", "OPTIONS,GET")],
+                   f"# HTTP 405 Method Not Allowed: {self.command}; use OPTIONS or GET\n".encode())
+
+    def _send(self, status: HTTPStatus, headers: list[tuple[str, str]], body: bytes) -> None:
+        self.send_response(status)
+        for key, value in headers:
+            self.send_header(key, value)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002
+        logger.debug("metrics: %s " + format, self.address_string(), *args)
 
 
 class MetricsServer:
     """The agent's HTTP endpoint (``/metrics``, any path): Prometheus text,
-    or OpenMetrics when the scraper asks for it. A thread of its own; each
-    scrape builds the report once."""
+    or OpenMetrics when the scraper asks for it. One thread of its own,
+    asleep in ``accept`` between scrapes (no poll, no thread per request);
+    each scrape builds the report once and renders it (:func:`render`)."""
 
-    def __init__(self, host: str, port: int, report: Callable[[], dict]) -> None:
+    def __init__(self, host: str, port: int, report: Callable[[], dict], *,
+                 request_timeout_s: float = REQUEST_TIMEOUT_S) -> None:
         self.host, self.port = host, port
-        self.registry = registry_for(report)
-        self._server: Any = None
+        self._handler = type("Handler", (_Handler,), {"report": staticmethod(report),
+                                                      "timeout": request_timeout_s})
+        self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
 
     def start(self) -> None:
         try:
-            self._server, self._thread = start_wsgi_server(self.port, self.host, self.registry)
+            family, _, _, _, address = socket.getaddrinfo(
+                self.host, self.port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+            sock = socket.socket(family, socket.SOCK_STREAM)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(address)
+                sock.listen(16)
+            except OSError:
+                sock.close()
+                raise
         except OSError as exc:
             raise CandiagError(f"cannot serve metrics on {self.host}:{self.port}: "
                                f"{exc.strerror or exc}") from exc
-        self.port = self._server.server_port  # the one chosen where 0 was asked
+        self._sock = sock
+        self._stopping.clear()
+        self.port = sock.getsockname()[1]  # the one chosen where 0 was asked
+        self._thread = threading.Thread(target=self._serve, args=(sock,), name="metrics",
+                                        daemon=True)
+        self._thread.start()
+
+    def _serve(self, sock: socket.socket) -> None:
+        while True:
+            try:
+                conn, peer = sock.accept()
+            except OSError as exc:
+                if self._stopping.is_set():
+                    return
+                logger.warning("metrics accept failed: error=%s", exc)
+                self._stopping.wait(0.1)  # (out of file descriptors: not a busy loop)
+                continue
+            try:
+                self._handler(conn, peer, self)
+                conn.shutdown(socket.SHUT_WR)
+            except OSError as exc:  # the scraper went away
+                logger.debug("metrics connection failed: peer=%s error=%s", peer, exc)
+            finally:
+                conn.close()
 
     def stop(self) -> None:
-        if self._server is not None:
-            self._server.shutdown()
-            self._server.server_close()
-            self._server = None
+        if self._sock is not None:
+            self._stopping.set()
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)  # ends the accept (Linux)
+            except OSError:
+                pass
+            self._sock.close()
+            self._sock = None
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
