@@ -24,7 +24,7 @@ from prometheus_client.exposition import choose_encoder, generate_latest
 from prometheus_client.openmetrics.exposition import generate_latest as om_generate_latest
 from prometheus_client.registry import CollectorRegistry
 
-from candiag.agent.metrics import MetricsServer, _Families, answer, families, render
+from candiag.agent.metrics import Exposition, MetricsServer, _Families, answer, families, render
 
 from .test_metrics import _agent, feed
 
@@ -91,6 +91,14 @@ def test_render_writes_prometheus_clients_bytes_for_every_report(agent):
     text = render(families(report)).decode()
     assert 'observer="a \\"quoted\\"\\\\back\\nslash é ü"' in text  # (the hostile one is there)
     assert 'candiag_service_rss_bytes{service="tiny"} 1e+22' in text
+
+
+def test_an_exposition_kept_between_scrapes_writes_each_one_afresh(agent):
+    writer = Exposition(max_series=100)  # the robot has 204 series: cleared as it goes
+    for report in reports(agent) + reports(agent)[::-1]:  # values change, series come and go
+        for openmetrics, encoder in ((True, om_generate_latest), (False, generate_latest)):
+            assert writer.render(families(report), openmetrics) == by_library(encoder, report)
+        assert len(writer._prefixes) <= 100 + sum(len(f.samples) for f in families(report))
 
 
 @pytest.mark.parametrize("accept", ACCEPTS)

@@ -178,52 +178,70 @@ _RENDERED_TYPES = ("gauge", "counter", "histogram")
 _VALUES = {0.0: "0.0", 1.0: "1.0"}  # most samples (one-hot states; -0.0 is not "0.0")
 
 
-def render(metrics: Iterable[Metric], openmetrics: bool = False) -> bytes:
-    """What prometheus_client's ``generate_latest`` writes for ``metrics``
-    (Prometheus' text format 0.0.4, or with ``openmetrics`` OpenMetrics
-    1.0.0; names escaped with underscores), byte for byte, at a fraction of
-    its cost: OpenMetrics' writer escapes every sample's name a character
-    at a time (2.6 ms a scrape of the robot, against 0.3 ms here).
+class Exposition:
+    """Writes what prometheus_client's ``generate_latest`` writes for
+    metric families (Prometheus' text format 0.0.4, or OpenMetrics 1.0.0;
+    names escaped with underscores), byte for byte, at a fraction of its
+    cost: OpenMetrics' writer escapes every sample's name a character at a
+    time (2.6 ms a scrape of the robot, against 0.1-0.3 ms here).
 
     For what :func:`families` makes (gauges, counters, histograms; plain
     names; no units, timestamps or exemplars); anything else goes through
-    prometheus_client's writer itself. tests/test_metrics_render.py holds
-    the two against each other."""
-    metrics = list(metrics)
-    if not all(m.type in _RENDERED_TYPES and not m.unit and _PLAIN_NAME.match(m.name)
-               for m in metrics):
-        return _by_library(om_generate_latest if openmetrics else generate_latest, metrics)
-    out: list[str] = []
-    escaped: dict[str, str] = {}  # label value -> escaped, for this rendering
+    prometheus_client's writer itself. It keeps each series' line up to its
+    value from one rendering to the next (a scrape names the series the
+    last one did, only the values are new), at most ``max_series`` of them.
+    tests/test_metrics_render.py holds it against prometheus_client."""
 
-    def label(value: str) -> str:
-        text = escaped.get(value)
-        if text is None:
-            text = escaped[value] = value.replace("\\", r"\\").replace("\n", r"\n") \
-                .replace('"', r'\"')
-        return text
+    def __init__(self, max_series: int = 10_000) -> None:
+        self.max_series = max_series
+        self._prefixes: dict[tuple, str] = {}  # (sample name, label names, values) -> line start
 
-    for m in metrics:
-        name, doc = m.name, m.documentation.replace("\\", r"\\").replace("\n", r"\n")
+    def render(self, metrics: Iterable[Metric], openmetrics: bool = False) -> bytes:
+        metrics = list(metrics)
+        if not all(m.type in _RENDERED_TYPES and not m.unit and _PLAIN_NAME.match(m.name)
+                   for m in metrics):
+            return _by_library(om_generate_latest if openmetrics else generate_latest, metrics)
+        prefixes = self._prefixes
+        if len(prefixes) > self.max_series:
+            prefixes.clear()
+        out: list[str] = []
+        for m in metrics:
+            name, doc = m.name, m.documentation.replace("\\", r"\\").replace("\n", r"\n")
+            if openmetrics:
+                doc = doc.replace('"', r'\"')
+            elif m.type == "counter":
+                name += "_total"
+            out.append(f"# HELP {name} {doc}\n# TYPE {name} {m.type}\n")
+            for s in m.samples:
+                if s.timestamp is not None or s.exemplar is not None:
+                    return _by_library(om_generate_latest if openmetrics else generate_latest,
+                                       metrics)
+                labels = s.labels
+                key = (s.name, *labels, *labels.values())
+                prefix = prefixes.get(key)
+                if prefix is None:
+                    prefix = prefixes[key] = _line_start(s.name, labels)
+                value = _VALUES.get(s.value)
+                if value is None or (value == "0.0" and math.copysign(1.0, s.value) < 0):
+                    value = floatToGoString(s.value)
+                out.append(prefix + value + "\n")
         if openmetrics:
-            doc = doc.replace('"', r'\"')
-        elif m.type == "counter":
-            name += "_total"
-        out.append(f"# HELP {name} {doc}\n# TYPE {name} {m.type}\n")
-        for s in m.samples:
-            if s.timestamp is not None or s.exemplar is not None:
-                return _by_library(om_generate_latest if openmetrics else generate_latest, metrics)
-            value = _VALUES.get(s.value)
-            if value is None or (value == "0.0" and math.copysign(1.0, s.value) < 0):
-                value = floatToGoString(s.value)
-            if s.labels:
-                labels = ",".join([f'{k}="{label(v)}"' for k, v in sorted(s.labels.items())])
-                out.append(f"{s.name}{{{labels}}} {value}\n")
-            else:
-                out.append(f"{s.name} {value}\n")
-    if openmetrics:
-        out.append("# EOF\n")
-    return "".join(out).encode()
+            out.append("# EOF\n")
+        return "".join(out).encode()
+
+
+def _line_start(name: str, labels: dict[str, str]) -> str:
+    if not labels:
+        return name + " "
+    text = ",".join(['{}="{}"'.format(k, v.replace("\\", r"\\").replace("\n", r"\n")
+                                       .replace('"', r'\"'))
+                     for k, v in sorted(labels.items())])
+    return f"{name}{{{text}}} "
+
+
+def render(metrics: Iterable[Metric], openmetrics: bool = False) -> bytes:
+    """``metrics`` as prometheus_client writes them (:class:`Exposition`)."""
+    return Exposition().render(metrics, openmetrics)
 
 
 def _by_library(encoder: Callable, metrics: list[Metric]) -> bytes:
@@ -251,8 +269,8 @@ REQUEST_TIMEOUT_S = 2.0
 GZIP_LEVEL = 1
 
 
-def answer(report: Callable[[], dict], path: str, accept: str | None,
-           accept_encoding: str | None) -> tuple[HTTPStatus, list[tuple[str, str]], bytes]:
+def answer(report: Callable[[], dict], path: str, accept: str | None, accept_encoding: str | None,
+           writer: Exposition | None = None) -> tuple[HTTPStatus, list[tuple[str, str]], bytes]:
     """The answer to a GET of ``path``: what prometheus_client's WSGI app
     answers (any path; ``/favicon.ico`` empty; ``name[]`` selects samples;
     the format from the Accept header, gzip where accepted). Where that app
@@ -266,7 +284,7 @@ def answer(report: Callable[[], dict], path: str, accept: str | None,
     names = parse_qs(url.query).get("name[]")
     if names:
         metrics = [m for m in map(partial(_restricted, set(names)), metrics) if m is not None]
-    body = _encode(encoder, metrics)
+    body = _encode(encoder, metrics, writer or Exposition())
     headers = [("Content-Type", content_type)]
     if gzip_accepted(accept_encoding or ""):
         body = gzip.compress(body, compresslevel=GZIP_LEVEL)
@@ -283,18 +301,18 @@ def _restricted(names: set[str], metric: Metric) -> Metric | None:
     return out
 
 
-def _encode(encoder: Callable, metrics: list[Metric]) -> bytes:
+def _encode(encoder: Callable, metrics: list[Metric], writer: Exposition) -> bytes:
     """``encoder`` (prometheus_client's choice for the Accept header) on
-    ``metrics``: by :func:`render` where it writes the same bytes (text or
+    ``metrics``: by ``writer`` where it writes the same bytes (text or
     OpenMetrics, underscores or allow-utf-8 escaping, which leave plain
     names alone), else by ``encoder`` itself."""
     func, options = getattr(encoder, "func", encoder), getattr(encoder, "keywords", {})
     if options.get("escaping", UNDERSCORES) in (UNDERSCORES, ALLOWUTF8) \
             and set(options) <= {"escaping", "version"}:
         if func is generate_latest and "version" not in options:
-            return render(metrics)
+            return writer.render(metrics)
         if func is om_generate_latest:
-            return render(metrics, openmetrics=True)
+            return writer.render(metrics, openmetrics=True)
     return _by_library(encoder, metrics)
 
 
@@ -305,11 +323,12 @@ class _Handler(BaseHTTPRequestHandler):
     server_version = "candiag"
     disable_nagle_algorithm = True  # the body right after the headers, not at their ACK
     report: Callable[[], dict]
+    exposition: Exposition
 
     def do_GET(self) -> None:  # noqa: N802 - http.server's names
         try:
             status, headers, body = answer(self.report, self.path, self.headers.get("Accept"),
-                                           self.headers.get("Accept-Encoding"))
+                                           self.headers.get("Accept-Encoding"), self.exposition)
         except Exception:  # noqa: BLE001 - a failed scrape must not end the endpoint
             logger.exception("metrics scrape failed")
             self.send_error(HTTPStatus.INTERNAL_SERVER_ERROR)
@@ -345,12 +364,13 @@ class MetricsServer:
     """The agent's HTTP endpoint (``/metrics``, any path): Prometheus text,
     or OpenMetrics when the scraper asks for it. One thread of its own,
     asleep in ``accept`` between scrapes (no poll, no thread per request);
-    each scrape builds the report once and renders it (:func:`render`)."""
+    each scrape builds the report once and writes it (:class:`Exposition`)."""
 
     def __init__(self, host: str, port: int, report: Callable[[], dict], *,
                  request_timeout_s: float = REQUEST_TIMEOUT_S) -> None:
         self.host, self.port = host, port
         self._handler = type("Handler", (_Handler,), {"report": staticmethod(report),
+                                                      "exposition": Exposition(),
                                                       "timeout": request_timeout_s})
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
