@@ -91,3 +91,20 @@ def test_fault_matrix_runs_two_cheap_scenarios():
         assert counts == (1, 1, 0, 0), row
     assert rows["mqtt-malformed"]["trials"][0]["malformed"] > 0  # the junk reached the tap
     assert rows["safe-state-missing"]["trials"][0]["events"]["safe state failed"] == 1
+
+
+@pytest.mark.skipif(_NO_NETNS is not None, reason=_NO_NETNS or "")
+def test_metrics_benchmark_scrapes_the_demos_agent():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "metrics.py"), "--scrapes", "5",
+                           "--every-ms", "20", "--idle-s", "0.2", "--json"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    runs = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [(r["every_ms"], r["scrapes"]) for r in runs] == [(20, 5), (0, 5)]
+    for r in runs:  # the scraper checked each answer: status, format, a known sample
+        assert r["healthy_at_end"] and r["bytes"]["min"] > 10_000
+        assert r["wire_bytes"]["max"] < r["bytes"]["min"]  # gzip'd, as Prometheus asks
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "metrics.py"), "--scrapes", "0"],
+                          capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stderr) == (2, "error: --scrapes must be >= 1, --every-ms and "
+                                                 "--idle-s > 0\n")
