@@ -20,7 +20,7 @@ import threading
 from functools import partial
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 from urllib.parse import parse_qs, unquote, urlsplit
 
 from prometheus_client.core import (CounterMetricFamily, GaugeMetricFamily,
@@ -406,13 +406,15 @@ class MetricsServer:
                 if self._stopping.is_set():
                     return
                 logger.warning("metrics accept failed: error=%s", exc)
-                self._stopping.wait(0.1)  # (out of file descriptors: not a busy loop)
+                self._stopping.wait(1.0)  # (out of file descriptors: not a busy loop)
                 continue
             try:
                 self._handler(conn, peer, self)
                 conn.shutdown(socket.SHUT_WR)
             except OSError as exc:  # the scraper went away
                 logger.debug("metrics connection failed: peer=%s error=%s", peer, exc)
+            except Exception:  # noqa: BLE001 - one bad request must not end the endpoint
+                logger.exception("metrics request failed: peer=%s", peer)
             finally:
                 conn.close()
 
