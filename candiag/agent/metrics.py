@@ -183,7 +183,7 @@ class Exposition:
     metric families (Prometheus' text format 0.0.4, or OpenMetrics 1.0.0;
     names escaped with underscores), byte for byte, at a fraction of its
     cost: OpenMetrics' writer escapes every sample's name a character at a
-    time (2.6 ms a scrape of the robot, against 0.1-0.3 ms here).
+    time (2.6 ms a scrape of the robot, against 0.2-0.4 ms here).
 
     For what :func:`families` makes (gauges, counters, histograms; plain
     names; no units, timestamps or exemplars); anything else goes through
