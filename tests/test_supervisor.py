@@ -360,6 +360,7 @@ def test_escalation_timing_and_exact_signals_with_paper_delays():
     result = sup.stop("Motion")
     assert fx.calls == [
         ("spawn", ("motion", "--fast"), None, {"A": "1"}, "/logs/Motion.log"),
+        ("write", "/logs/Motion.launched"),
         ("killpg", pid, "SIGINT"), ("killpg", pid, "SIGTERM"), ("killpg", pid, "SIGKILL"),
     ]
     assert [n for n, _ in result.signals] == ["SIGINT", "SIGTERM", "SIGKILL"]
@@ -493,6 +494,33 @@ def test_a_program_given_by_its_path_is_that_program_only():
     assert find_process(procs, argv=["/srv/b/.venv/bin/python", "-m", "robot", "motion"]).pid == 21
     assert find_process(procs, argv=["/usr/bin/python", "-m", "robot", "motion"]) is None
     assert find_process(procs, argv=["python", "-m", "robot", "motion"]).pid == 20  # by name: any
+
+
+def test_what_an_agent_launched_is_adopted_by_the_next_whatever_its_user_now():
+    """A daemon that drops root (mosquitto runs as ``mosquitto``) is still
+    the one the last agent launched: the record of the launch (pid and start
+    time, in the log directory) says so, and says nothing of another
+    process given its pid later or of a supervisor with another log
+    directory (an agent of another checkout)."""
+    fx = RecordingEffects()
+    services = {"mqtt": {"run": ["/usr/sbin/mosquitto", "-c", "/etc/m.conf"]}}
+    pid = fake_supervisor(services, fx).start("mqtt").pid
+    assert fx.files["/logs/mqtt.launched"] == f"{pid} {fx.started(pid)}\n"
+    fx.set_user(pid, 102)  # the agent, SIGKILLed, leaves it running as mosquitto
+    again = fake_supervisor(services, fx)
+    assert again.pid("mqtt") == pid and again.start("mqtt").by == "already running"
+    assert [c[0] for c in fx.calls].count("spawn") == 1
+    other = Supervisor(make_model(services), "/elsewhere/logs", fx, grace_s=0.1)
+    assert other.pid("mqtt") is None  # the user rule holds where nothing was launched
+    record = fx.files["/logs/mqtt.launched"]
+    for torn in ("", f"{pid}", "garbage 12", f"{pid} {fx.started(pid)} 7"):
+        fx.files["/logs/mqtt.launched"] = torn  # an agent died writing it
+        assert fake_supervisor(services, fx).pid("mqtt") is None
+    fx.files["/logs/mqtt.launched"] = record
+    fx.end_process(pid)
+    fx.sleep(60.0)
+    fx.add_process(["/usr/sbin/mosquitto", "-c", "/etc/m.conf"], pid=pid, uid=102)
+    assert fake_supervisor(services, fx).pid("mqtt") is None  # its pid, a later process
 
 
 # -- systemd against the fake ------------------------------------------------------------

@@ -604,6 +604,81 @@ def test_an_agent_killed_during_a_repair_keeps_its_log_and_its_rate_limit(tmp_pa
     assert any(e["event"] == "permanent fault" and e["component"] == "Flaky" for e in events)
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="mosquitto drops root only when root starts it")
+def test_an_agent_started_again_adopts_the_broker_and_services_the_killed_one_launched(
+        tmp_path):
+    """Started by root, mosquitto runs as its own user: the agent started
+    again after a SIGKILL takes it (and the service) for the ones it
+    launched before, by the record of the launch, and launches nothing
+    (a second broker failed on the port: ``launch failed: mqtt``)."""
+    from candiag.sources.broker import MosquittoBroker, find_mosquitto, free_port
+
+    if find_mosquitto() is None:
+        pytest.skip("no mosquitto binary: apt-get install mosquitto")
+    broker = MosquittoBroker(free_port(), tmp_path / "broker")
+    broker.write_config()
+    sleeper = [sys.executable, "-c", "import time; time.sleep(600)", f"candiag-{tmp_path.name}"]
+    model = tmp_path / "adopt.yaml"
+    model.write_text(yaml.safe_dump({
+        "name": "adopt", "settle_ms": 200,
+        "brokers": {"mqtt": {"port": broker.port, "run": broker.argv()}},
+        "services": {"Sleeper": {"run": sleeper}},
+        "observers": {"sleeper_alive": {"type": "alive", "service": "Sleeper"}}}))
+    log, sock = tmp_path / "events.jsonl", tmp_path / "agent.sock"
+
+    def agent(*extra: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "candiag", "run", str(model), "--launch", "--event-log",
+             str(log), "--socket", str(sock), "--log-dir", str(tmp_path / "logs"), *extra],
+            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "agent.err", "a"))
+
+    def launched() -> dict[str, int]:
+        return {e["component"]: e["pid"] for e in _events(log) if e["event"] == "launched"}
+
+    def broker_user() -> int | None:
+        try:
+            return psutil.Process(launched()["mqtt"]).uids().real
+        except (KeyError, psutil.NoSuchProcess):
+            return None
+
+    first = agent()
+    second = None
+    try:
+        assert wait_until(lambda: len(launched()) == 2 or first.poll() is not None, 30), \
+            (tmp_path / "agent.err").read_text()
+        pids = launched()
+        assert wait_until(lambda: broker_user() not in (None, 0), 10), "mosquitto kept root"
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=10)
+        size_at_kill = log.stat().st_size
+        second = agent("--stop-on-exit")
+        assert wait_until(lambda: candiag("status", "--socket", str(sock)).returncode == 0, 30), \
+            (tmp_path / "agent.err").read_text()
+        after = [r for r in map(_record, log.read_bytes()[size_at_kill:].split(b"\n")) if r]
+        assert [e["event"] for e in after if "launch" in e["event"]] == [], after
+        assert all(psutil.pid_exists(pid) for pid in pids.values())
+        proc = candiag("status", "--json", "--socket", str(sock))
+        report = json.loads(proc.stdout)
+        assert {s["id"]: s.get("pid") for s in report["services"]}["Sleeper"] == pids["Sleeper"]
+    finally:
+        for agent_proc in (first, second):
+            if agent_proc is not None and agent_proc.poll() is None:
+                agent_proc.send_signal(signal.SIGINT)
+                try:
+                    agent_proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    agent_proc.kill()
+                    agent_proc.wait(timeout=10)
+        for pid in launched().values():  # what the killed agent left, if the second did not stop it
+            try:
+                psutil.Process(pid).kill()
+            except psutil.NoSuchProcess:
+                pass
+    assert second.returncode == 0, (tmp_path / "agent.err").read_text()
+    # the second agent stopped both at its exit: it had taken them for its own
+    assert wait_until(lambda: not any(map(psutil.pid_exists, pids.values())), 10)
+
+
 def _record(line: bytes) -> dict | None:
     try:
         record = json.loads(line)

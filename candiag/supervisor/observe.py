@@ -12,7 +12,10 @@ planner lists such services under ``cannot_restart``).
 Only a process of the agent's own user, or of the service's ``user`` in the
 model, is ever taken for a service (:func:`owner_uids`): another user's
 process with the same command line is passed over (``not adopted:`` in
-the log, once per process).
+the log, once per process). The one exception is the process the agent
+launched itself (``launched``: its pid, found by the process backend's
+record of its launch), which may have changed its user since (mosquitto,
+started by root, runs as ``mosquitto``).
 """
 
 from __future__ import annotations
@@ -68,14 +71,15 @@ _NOT_ADOPTED: set[tuple[int, int | None]] = set()
 
 def find_process(processes: Iterable[ProcInfo], *, argv: Sequence[str] | None = None,
                  match: str | None = None, name: str | None = None,
-                 uids: Collection[int] | None = None) -> ProcInfo | None:
+                 uids: Collection[int] | None = None,
+                 launched: int | None = None) -> ProcInfo | None:
     """The process that is the service: by ``match`` if given, else by
     ``argv``, else by ``name`` (exact process name), and, with ``uids``,
-    run by one of them. Of several, the one whose parent does not match
-    too (the service, not its children), then the lowest pid."""
+    run by one of them or the one whose pid is ``launched``. Of several, the one whose parent does not match too (the
+    service, not its children), then the lowest pid."""
     found = []
     for info in _hits(processes, argv, match, name):
-        if uids is not None and info.uid not in uids:
+        if uids is not None and info.uid not in uids and info.pid != launched:
             if (info.pid, info.uid) not in _NOT_ADOPTED:
                 if len(_NOT_ADOPTED) > 1024:
                     _NOT_ADOPTED.clear()

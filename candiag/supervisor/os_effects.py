@@ -3,7 +3,8 @@
 Every effect of starting and stopping a service goes through an
 :class:`Effects` object: reading the clock, sleeping, spawning, signalling
 a process group, polling and reaping, listing processes, running
-``systemctl``, reading a pid file or a log. :class:`OsEffects` does it for
+``systemctl``, reading a pid file or a log, writing the record of what was
+launched. :class:`OsEffects` does it for
 real (subprocess, os, signal, psutil); :class:`RecordingEffects` records
 every call, runs a fake clock and scripted fake processes, so that the
 backends' logic (escalation timing, start criteria, plan execution) is
@@ -22,7 +23,7 @@ import pwd
 import signal
 import subprocess
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator, Mapping, Protocol, Sequence
 
 import psutil
@@ -116,6 +117,12 @@ class Effects(Protocol):
     def processes(self) -> list[ProcInfo]:
         """Every live process but the agent itself."""
 
+    def started(self, pid: int) -> int | None:
+        """When the process started, in clock ticks since boot (the kernel's
+        count, which no clock update moves), None if it is gone: with the
+        pid, which process it is, as no later one given its pid started
+        then."""
+
     def user_id(self, name: str | None = None) -> int:
         """The agent's user id, or the user ``name``'s (KeyError: no such user)."""
 
@@ -124,6 +131,10 @@ class Effects(Protocol):
 
     def read_text(self, path: str) -> str | None:
         """A small file's text, or None if it does not exist."""
+
+    def write_text(self, path: str, text: str) -> None:
+        """Replace a small file's text (raises OSError; never through a
+        symbolic link)."""
 
     def tail(self, path: str, lines: int) -> list[str]:
         """The last ``lines`` lines of a (log) file, [] if it is missing."""
@@ -247,6 +258,16 @@ class OsEffects:
     def processes(self) -> list[ProcInfo]:
         return list(all_processes())
 
+    def started(self, pid: int) -> int | None:
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                stat = f.read()
+        except OSError:
+            return None
+        # after the name in parentheses (which may hold anything), the
+        # fields from the state on: the start time is the 20th
+        return int(stat.rpartition(b")")[2].split()[19])
+
     def user_id(self, name: str | None = None) -> int:
         return user_id(name)
 
@@ -265,6 +286,12 @@ class OsEffects:
                 return f.read(_TAIL_BYTES)
         except FileNotFoundError:
             return None
+
+    def write_text(self, path: str, text: str) -> None:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC | os.O_NOFOLLOW,
+                     0o640)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
 
     def tail(self, path: str, lines: int) -> list[str]:
         try:
@@ -303,6 +330,7 @@ class _FakeProcess:
     info: ProcInfo
     behaviour: FakeBehaviour
     spawned: bool
+    started: int = 0  # the fake clock's ms at its start
     ends_at: float | None = None
     code: int | None = None
 
@@ -312,7 +340,8 @@ class RecordingEffects:
 
     ``calls`` lists every effect as a tuple (``("spawn", argv, cwd, env,
     log_path)``, ``("killpg", pgid, "SIGINT")``, ``("kill", pid, "SIGTERM")``,
-    ``("run", argv)``); ``timed_calls`` the same with the fake time first.
+    ``("run", argv)``, ``("write", path)``); ``timed_calls`` the same with
+    the fake time first.
     Reading the clock, sleeping and polling are not recorded. Script it with
     :meth:`add_behaviour` (for the next spawns), :meth:`add_process` (a
     process not spawned by us), :meth:`script_run` and ``files``."""
@@ -342,8 +371,14 @@ class RecordingEffects:
         pid = pid if pid is not None else self._new_pid()
         info = ProcInfo(pid, 1, name if name is not None else os.path.basename(cmdline[0]),
                         tuple(cmdline), os.geteuid() if uid is None else uid)
-        self._procs[pid] = _FakeProcess(pid, pid, info, behaviour or FakeBehaviour(), spawned=False)
+        self._procs[pid] = _FakeProcess(pid, pid, info, behaviour or FakeBehaviour(),
+                                        spawned=False, started=round(self.time * 1000))
         return pid
+
+    def set_user(self, pid: int, uid: int) -> None:
+        """The process changes its user now (a daemon dropping root)."""
+        proc = self._procs[pid]
+        proc.info = replace(proc.info, uid=uid)
 
     def end_process(self, pid: int, code: int = 0) -> None:
         """The process ends now (it crashed, or someone else stopped it)."""
@@ -383,7 +418,8 @@ class RecordingEffects:
         behaviour = self._behaviours.pop(0) if self._behaviours else FakeBehaviour()
         pid = self._new_pid()
         info = ProcInfo(pid, os.getpid(), os.path.basename(argv[0]), tuple(argv), os.geteuid())
-        proc = _FakeProcess(pid, pid, info, behaviour, spawned=True)
+        proc = _FakeProcess(pid, pid, info, behaviour, spawned=True,
+                            started=round(self.time * 1000))
         if behaviour.exits_after is not None:
             proc.ends_at, proc.code = self.time + behaviour.exits_after, behaviour.exit_code
         self._procs[pid] = proc
@@ -440,6 +476,10 @@ class RecordingEffects:
     def processes(self) -> list[ProcInfo]:
         return [p.info for p in self._procs.values() if self._live(p)]
 
+    def started(self, pid: int) -> int | None:
+        proc = self._procs.get(pid)
+        return proc.started if proc is not None and self._live(proc) else None
+
     def user_id(self, name: str | None = None) -> int:
         if name is None:
             return os.geteuid()
@@ -454,6 +494,10 @@ class RecordingEffects:
 
     def read_text(self, path: str) -> str | None:
         return self.files.get(path)
+
+    def write_text(self, path: str, text: str) -> None:
+        self._record("write", path)
+        self.files[path] = text
 
     def tail(self, path: str, lines: int) -> list[str]:
         return self.logs.get(path, [])[-lines:] if lines > 0 else []

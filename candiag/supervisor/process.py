@@ -8,6 +8,12 @@ waited for with SIGCHLD: each poll reaps it once it has ended.
 
 A service restarted outside candiag is found again by its command line (or
 by ``match``, as for observe), and then stopped by signals like any other.
+
+Each launch is recorded in ``<log_dir>/<id>.launched`` (the pid and its
+start time in clock ticks since boot), so that an agent started again after
+its predecessor died takes what that one launched for its own even where the
+process runs as another user by now (a daemon dropping root: mosquitto runs
+as ``mosquitto``), and never a later process given the same pid.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ class ProcessService:
         self.stop_delays_s = tuple(component.repair.stop_delays_s)
         self.start_timeout_s = component.repair.start_timeout_s
         self.log_path = str(Path(log_dir) / f"{component.id}.log")
+        self.launch_path = str(Path(log_dir) / f"{component.id}.launched")
         self.effects = effects
         self.grace_s = grace_s
         self.poll_s = poll_s
@@ -85,12 +92,31 @@ class ProcessService:
         if self._pid is None and self._life.state not in (ServiceState.STARTING,
                                                           ServiceState.STOPPING):
             info = find_process(self.effects.processes(), argv=self.argv, match=self.match,
-                                uids=self.uids)
+                                uids=self.uids, launched=self._launched())
             if info is not None:
                 self._pid, self._pgid, self._owned = info.pid, self.effects.pgid_of(info.pid), False
                 self._life.to(ServiceState.RUNNING)
                 logger.info("found: service=%s pid=%d by=%s", self.id, info.pid,
                             "match" if self.match else "cmdline")
+
+    def _launched(self) -> int | None:
+        """The pid of the process the last launch recorded, while that
+        process runs."""
+        try:
+            pid, started = map(int, (self.effects.read_text(self.launch_path) or "").split())
+        except (ValueError, OSError):
+            return None  # none, or torn by an agent that died writing it
+        return pid if self.effects.started(pid) == started else None
+
+    def _record_launch(self, pid: int) -> None:
+        started = self.effects.started(pid)
+        if started is None:
+            return  # already gone: the start fails
+        try:
+            self.effects.write_text(self.launch_path, f"{pid} {started}\n")
+        except OSError as exc:  # only a later agent's adoption is lost
+            logger.warning("launch not recorded: service=%s path=%s error=%s", self.id,
+                           self.launch_path, exc)
 
     # -- starting -------------------------------------------------------------
     def start(self, ready: ReadyCheck | None = None) -> StartResult:
@@ -114,6 +140,7 @@ class ProcessService:
             raise StartError(self.id, f"cannot spawn {self.argv[0]}: {exc}") from exc
         self._pid, self._pgid, self._owned = pid, pid, True
         logger.info("spawned: service=%s pid=%d", self.id, pid)
+        self._record_launch(pid)
         deadline = t0 + self.start_timeout_s
         interval = self.poll_s
         while True:
