@@ -44,8 +44,14 @@ The scenarios and when a trial is **handled**:
 - ``foreign-tpdo``: the same on the drive's TPDO1 id (0x182, DLC 8).
 - ``flood`` (breaks the bus can0: a restart of the bus is no wrong
   repair): unknown ids (0x7F0-0x7FF) from :data:`FLOOD_SENDERS`
-  transmitters, together up to 50,000 frames/s for :data:`DISTURB_S`; the
-  rate reached is printed. Handled: as for the foreign transmitters.
+  transmitters, together :data:`FLOOD_RATE` frames/s (the goal:
+  :data:`FLOOD_GOAL`) for :data:`DISTURB_S`, each frame packed once in
+  python-can's udp_multicast wire format (:func:`frame_sender`); the rate
+  reached is printed, with the share of the flood the agent's reader took
+  (by its report) and the datagrams the kernel dropped at its sockets.
+  Handled: the bus-state observer (its load bound) violated, a report
+  asked during the flood saying so, and the robot healthy again after it
+  stops (within :data:`AFTER_S` + :data:`RECOVER_S`).
 - ``mqtt-oversized`` (breaks nothing): five 2 MiB messages on a watched
   event topic. Handled: the tap's connection kept (no ``channel lost``),
   the robot healthy at the end.
@@ -87,8 +93,9 @@ Usage: sudo python benchmarks/faults.py [--quick] [--runs N] [--stalls N]
 [--scenarios a,b] [--json] [--keep DIR]
 (``--quick``: one run of each scenario and two stalls, a few minutes;
 ``--json``: one object per line, one per scenario with its trials, the
-flood's with ``frames_per_s``, then one per run that failed; ``--keep``:
-each run's event log, agent log and services' logs in DIR).
+flood's with ``frames_per_s`` and ``taken_share``, then one per run that
+failed; ``--keep``: each run's event log, agent log and services' logs in
+DIR).
 """
 
 from __future__ import annotations
@@ -125,11 +132,19 @@ AFTER_S = 2.0
 STALL_WATCH_S = 6.0
 #: How long the robot may take to come up.
 START_S = 60.0
-FLOOD_RATE = 50_000
-#: The flood's transmitter processes (one reaches about 22,000 frames/s
-#: here beside the robot: python-can's udp_multicast costs the sender a
-#: copy per receiving socket)
-FLOOD_SENDERS = 2
+#: The flood's goal, and the rate its transmitters aim at (above the goal,
+#: so that a machine a little busier still reaches it)
+FLOOD_GOAL, FLOOD_RATE = 50_000, 55_000
+#: The flood's transmitter processes: one sent over 300,000 prepacked
+#: frames/s here (:func:`frame_sender`; python-can's Bus reached about
+#: 22,000 beside the robot)
+FLOOD_SENDERS = 1
+#: The most frames a transmitter sends at once when it is behind
+BURST = 256
+#: The flood's ids: none the model knows
+FLOOD_IDS = range(0x7F0, 0x800)
+#: How often the agent is asked for its report during a disturbance
+REPORT_EVERY_S = 1.0
 FOREIGN_HZ = 100.0
 STALLS_S = {"stall-1s": 1.0, "stall-3s": 3.0, "stall-10s": 10.0}
 #: A run's time limit (the 10 s stalls, ten of them, and the robot's start).
@@ -346,6 +361,14 @@ class AgentRobot:
             sock.recv(4)  # CONNACK
             sock.sendall(mqttwire.disconnect())
 
+    def bus_state_observer(self) -> str:
+        """The bus-state observer of the robot's bus (the load bound's)."""
+        from candiag.model import load_model
+
+        model = load_model(self.model)
+        return next(name for name, spec in model.observers.items()
+                    if spec.type.value == "bus_state")
+
     def unwell(self) -> dict:
         """What the last status names violated or unknown."""
         report = self.status() or {}
@@ -462,16 +485,50 @@ def transmit(bus, can_id: int, dlc: int, rate: float, span: int = 1) -> subproce
                              json.dumps(spec)], stdout=subprocess.PIPE, text=True)
 
 
+def frame_sender(spec: dict, frames: list) -> tuple[Callable[[int], object], Callable[[], None]]:
+    """A function that sends ``frames[i]`` on the bus of ``spec``, and one
+    that closes it. On udp_multicast each frame is packed once, by
+    python-can's own ``pack_message`` (its wire format: one msgpack'd
+    message a datagram, whose timestamp the receiver replaces), and sent on
+    a plain UDP socket connected to the group, which is no member of it:
+    python-can's Bus packs every frame again (a dict, msgpack: most of its
+    cost) and, a member of the group itself, is sent a copy of each. Its
+    errors are ``OSError``s. Elsewhere through python-can's Bus."""
+    import can
+
+    if spec["interface"] != "udp_multicast":
+        bus = can.Bus(interface=spec["interface"], channel=spec["channel"],
+                      receive_own_messages=False)
+        return (lambda i: bus.send(frames[i])), bus.shutdown
+    import inspect
+    import socket
+
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    port = inspect.signature(UdpMulticastBus.__init__).parameters["port"].default  # the robot's
+    datagrams = [pack_message(frame) for frame in frames]
+    family = socket.getaddrinfo(spec["channel"], port, type=socket.SOCK_DGRAM)[0][0]
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    one_hop = (socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) if family == socket.AF_INET else \
+        (socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS)
+    sock.setsockopt(*one_hop, 1)  # as python-can's: never past this namespace's loopback
+    sock.connect((spec["channel"], port))
+    send = sock.send
+    return (lambda i: send(datagrams[i])), sock.close
+
+
 def child_transmit(spec: dict) -> int:
     """Send frames at up to ``rate`` a second for ``seconds``; the ids
-    from ``id`` to ``id + span - 1`` in turn. Prints what it sent."""
+    from ``id`` to ``id + span - 1`` in turn, each time what is due since
+    the last (at most :data:`BURST` at once). Prints what it sent."""
     import can
 
     span = int(spec.get("span", 1))
-    bus = can.Bus(interface=spec["interface"], channel=spec["channel"], receive_own_messages=False)
     frames = [can.Message(arbitration_id=spec["id"] + i, data=bytes(spec["dlc"]),
                           is_extended_id=False) for i in range(span)]
-    period = 1.0 / spec["rate"]
+    send, close = frame_sender(spec, frames)
+    rate = spec["rate"]
     sent = errors = 0
     start = time.monotonic()
     end = start + spec["seconds"]
@@ -480,45 +537,99 @@ def child_transmit(spec: dict) -> int:
             now = time.monotonic()
             if now >= end:
                 break
-            due = start + sent * period
-            if due > now:
-                time.sleep(min(due - now, end - now))
+            due = min(int((now - start) * rate) + 1, sent + BURST)
+            if due <= sent:
+                time.sleep(min(start + due / rate - now, end - now))
                 continue
-            try:
-                bus.send(frames[sent % span])
-                sent += 1
-            except can.CanError:
-                errors += 1
+            while sent < due:
+                try:
+                    send(sent % span)
+                    sent += 1
+                except (can.CanError, OSError):
+                    errors += 1
+                    break
     finally:
-        bus.shutdown()
+        close()
     wall = time.monotonic() - start
     print(json.dumps({"sent": sent, "errors": errors, "seconds": round(wall, 3),
                       "rate": round(sent / wall, 1)}))
     return 0
 
 
+def flood_frames(report: dict | None) -> int | None:
+    """How many frames of the flood's ids the agent's reader took, by its
+    report (None: no report)."""
+    if report is None:
+        return None
+    return sum(entry["frames"] for bus in report.get("buses", []) for entry in bus.get("ids", [])
+               if int(entry["id"], 16) in FLOOD_IDS)
+
+
+def socket_drops(pid: int) -> int | None:
+    """The datagrams the kernel dropped at the UDP sockets of process
+    ``pid`` (a full receive buffer: a reader behind), from this
+    namespace's ``/proc/net/udp``; None if they cannot be read."""
+    try:
+        inodes = {os.readlink(f"/proc/{pid}/fd/{fd}") for fd in os.listdir(f"/proc/{pid}/fd")}
+        rows = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    # sl local rem st tx:rx tr:when retrnsmt uid timeout inode ref pointer drops
+    return sum(int(row.split()[-1]) for row in rows if f"socket:[{row.split()[9]}]" in inodes)
+
+
 def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
-    """A foreign transmitter, or a flood from FLOOD_SENDERS, for DISTURB_S."""
+    """A foreign transmitter, or a flood from FLOOD_SENDERS, for DISTURB_S.
+    While it lasts the agent is asked for its report every
+    :data:`REPORT_EVERY_S`. A flood is handled only if the bus-state
+    observer (the load bound) was violated and a report during the flood
+    said so (not healthy, the observer among the violated); with it the
+    frames of the flood the agent's reader took, beside those sent, and
+    the datagrams the kernel dropped at the agent's sockets."""
+    flood = scenario.name == "flood"
+    before = flood_frames(robot.status()) if flood else None
+    dropped = socket_drops(robot.agent.pid) if flood and robot.agent is not None else None
     t0 = time.monotonic()
-    if scenario.name == "flood":
-        span = 16 // FLOOD_SENDERS
-        procs = [transmit(robot.bus, 0x7F0 + i * span, 8, FLOOD_RATE / FLOOD_SENDERS, span=span)
-                 for i in range(FLOOD_SENDERS)]
+    if flood:
+        span = len(FLOOD_IDS) // FLOOD_SENDERS
+        procs = [transmit(robot.bus, FLOOD_IDS[i * span], 8, FLOOD_RATE / FLOOD_SENDERS,
+                          span=span) for i in range(FLOOD_SENDERS)]
     else:
         can_id, dlc = (0x080, 0) if scenario.name == "foreign-sync" else (0x182, 8)
         procs = [transmit(robot.bus, can_id, dlc, FOREIGN_HZ)]
-    answers = [proc.communicate(timeout=DISTURB_S + 60)[0].strip() for proc in procs]
+    state = robot.bus_state_observer()
+    reports = []  # (asked at, took s, violated) while it lasts
+    while any(proc.poll() is None for proc in procs):
+        asked = time.monotonic()
+        report = robot.status()
+        reports.append((round(asked - t0, 2), round(time.monotonic() - asked, 2),
+                        None if report is None else report.get("violated", [])))
+        time.sleep(max(0.0, asked + REPORT_EVERY_S - time.monotonic()))
+    answers = [proc.communicate(timeout=60)[0].strip() for proc in procs]
     each = [json.loads(out.splitlines()[-1]) for out in answers if out]
     sent = {"senders": len(procs), "sent": sum(a["sent"] for a in each),
             "errors": sum(a["errors"] for a in each), "rate": sum(a["rate"] for a in each)}
     time.sleep(AFTER_S)  # a diagnosis still due comes, and counts
-    seen = any(e["event"] == "violated" for e in robot.events(t0))
+    events = robot.events(t0)
+    seen = any(e["event"] == "violated" and (not flood or e["observer"] == state)
+               for e in events)
+    reported = not flood or any(state in (violated or ()) for _, _, violated in reports)
     healthy = robot.wait_healthy(RECOVER_S)
+    extra: dict = {"sent": sent, "reports": reports}
+    if flood:
+        taken = flood_frames(robot.status())
+        if taken is not None and before is not None:
+            extra["taken"] = {"frames": taken - before,
+                              "share": round((taken - before) / max(1, sent["sent"]), 3)}
+        now_dropped = socket_drops(robot.agent.pid) if robot.agent is not None else None
+        if now_dropped is not None and dropped is not None:
+            extra["dropped_at_agent"] = now_dropped - dropped
     why = " ".join(w for w, bad in (("nothing noticed;", not seen),
+                                    ("no report during it said so;", not reported),
                                     (f"not healthy {RECOVER_S:g} s after;", not healthy),
                                     (f"{len(procs) - len(each)} transmitters said nothing;",
                                      len(each) < len(procs))) if bad)
-    return trial(robot, scenario, t0, seen and healthy, why, sent=sent)
+    return trial(robot, scenario, t0, seen and reported and healthy, why, **extra)
 
 
 def run_mqtt(robot: AgentRobot, scenario: Scenario) -> dict:
@@ -746,6 +857,9 @@ def summarize(name: str, answers: list[dict]) -> dict:
     rates = [t["sent"]["rate"] for t in trials if t.get("sent", {}).get("rate")]
     if rates:
         out["frames_per_s"] = {"min": min(rates), "max": max(rates)}
+    shares = [t["taken"]["share"] for t in trials if "taken" in t]
+    if shares:
+        out["taken_share"] = {"min": min(shares), "max": max(shares)}
     return out
 
 
@@ -756,7 +870,8 @@ def print_table(summaries: list[dict], failures: list[str]) -> None:
         note = ", ".join(s["wrongly_repaired"])
         if "frames_per_s" in s:
             note = f"{s['frames_per_s']['min']:,.0f}-{s['frames_per_s']['max']:,.0f} frames/s" + \
-                (f"; {note}" if note else "")
+                (f", the agent took {s['taken_share']['min']:.0%}-{s['taken_share']['max']:.0%}"
+                 if "taken_share" in s else "") + (f"; {note}" if note else "")
         if s["errors"]:
             note = "; ".join(s["errors"])
         lines.append((s["scenario"], str(s["tried"]), str(s["handled"]), str(s["wrong_repairs"]),
@@ -771,7 +886,7 @@ def print_table(summaries: list[dict], failures: list[str]) -> None:
     print(f"\n{total['handled']} of {total['tried']} trials handled; "
           f"{total['wrong_repairs']} wrong "
           f"repairs, {total['crashes']} agent crashes (goals: 0 and 0); note: what was wrongly "
-          f"repaired, the flood's rate reached (goal {FLOOD_RATE:,})")
+          f"repaired, the flood's rate reached (goal {FLOOD_GOAL:,})")
     for s in summaries:
         for why in s["why"]:
             print(f"  {s['scenario']}: {why}")

@@ -4,6 +4,7 @@ themselves are the scripts' business, not the tests')."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -91,3 +92,41 @@ def test_fault_matrix_runs_two_cheap_scenarios():
         assert counts == (1, 1, 0, 0), row
     assert rows["mqtt-malformed"]["trials"][0]["malformed"] > 0  # the junk reached the tap
     assert rows["safe-state-missing"]["trials"][0]["events"]["safe state failed"] == 1
+
+
+_RECEIVE_FLOOD = """\
+import json, subprocess, sys
+import can
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[2])
+spec = {"interface": "udp_multicast", "channel": sys.argv[2], "id": 0x7F0, "span": 4, "dlc": 8,
+        "rate": 500, "seconds": 0.5}
+sender = subprocess.run([sys.executable, sys.argv[1], "--transmit", json.dumps(spec)],
+                        capture_output=True, text=True, timeout=60)
+frames = []
+while (msg := bus.recv(1.0)) is not None:
+    frames.append([msg.arbitration_id, msg.dlc, msg.data.hex(), msg.is_extended_id,
+                   msg.is_remote_frame, msg.is_error_frame, msg.is_fd])
+bus.shutdown()
+print(json.dumps({"sent": json.loads(sender.stdout), "frames": frames}))
+"""
+
+
+@pytest.mark.skipif(_NO_NETNS is not None, reason=_NO_NETNS or "")
+def test_the_flood_s_prepacked_datagrams_are_frames_to_python_can():
+    """The flood's transmitter packs each frame once and sends the datagrams
+    itself: python-can's udp_multicast Bus (as the agent reads the bus)
+    receives every one as the frame it was, ids in turn."""
+    from candiag.demo.environment import MULTICAST_GROUP
+
+    proc = subprocess.run(netns_helper.wrap([sys.executable, "-c", _RECEIVE_FLOOD,
+                                             str(ROOT / "benchmarks" / "faults.py"),
+                                             MULTICAST_GROUP]),
+                          capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          env={**os.environ, netns_helper.NETNS_ENV: "1"})
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.splitlines()[-1])
+    sent = out["sent"]
+    assert sent["errors"] == 0 and 200 <= sent["sent"] <= 251, sent
+    assert len(out["frames"]) == sent["sent"]  # 250 datagrams fit the receiver's buffer
+    assert out["frames"] == [[0x7F0 + i % 4, 8, "00" * 8, False, False, False, False]
+                             for i in range(sent["sent"])]
