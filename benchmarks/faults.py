@@ -135,10 +135,13 @@ START_S = 60.0
 #: The flood's goal, and the rate its transmitters aim at (above the goal,
 #: so that a machine a little busier still reaches it)
 FLOOD_GOAL, FLOOD_RATE = 50_000, 55_000
-#: The flood's transmitter processes: one sent over 300,000 prepacked
-#: frames/s here (:func:`frame_sender`; python-can's Bus reached about
-#: 22,000 beside the robot)
-FLOOD_SENDERS = 1
+#: The flood's transmitter processes. One sent over 300,000 prepacked
+#: frames/s here to sockets that did not read (:func:`frame_sender`;
+#: python-can's Bus reached about 22,000 beside the robot); beside it, 55,000
+#: cost about a quarter of a core, most of it the kernel's copy to each
+#: reader (sendmmsg through ctypes saved nothing), and one alone fell to
+#: 51,369 once at machine load 6: two share the machine's cores better.
+FLOOD_SENDERS = 2
 #: The most frames a transmitter sends at once when it is behind
 BURST = 256
 #: The flood's ids: none the model knows
@@ -552,7 +555,7 @@ def child_transmit(spec: dict) -> int:
         close()
     wall = time.monotonic() - start
     print(json.dumps({"sent": sent, "errors": errors, "seconds": round(wall, 3),
-                      "rate": round(sent / wall, 1)}))
+                      "rate": round(sent / wall, 1), "cpu_s": round(time.process_time(), 2)}))
     return 0
 
 
@@ -608,7 +611,8 @@ def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
     answers = [proc.communicate(timeout=60)[0].strip() for proc in procs]
     each = [json.loads(out.splitlines()[-1]) for out in answers if out]
     sent = {"senders": len(procs), "sent": sum(a["sent"] for a in each),
-            "errors": sum(a["errors"] for a in each), "rate": sum(a["rate"] for a in each)}
+            "errors": sum(a["errors"] for a in each), "rate": sum(a["rate"] for a in each),
+            "cpu_s": round(sum(a["cpu_s"] for a in each), 2)}
     time.sleep(AFTER_S)  # a diagnosis still due comes, and counts
     events = robot.events(t0)
     seen = any(e["event"] == "violated" and (not flood or e["observer"] == state)
