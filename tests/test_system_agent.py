@@ -617,12 +617,13 @@ def test_an_agent_started_again_adopts_the_broker_and_services_the_killed_one_la
         pytest.skip("no mosquitto binary: apt-get install mosquitto")
     broker = MosquittoBroker(free_port(), tmp_path / "broker")
     broker.write_config()
-    sleeper = [sys.executable, "-c", "import time; time.sleep(600)", f"candiag-{tmp_path.name}"]
+    sleeper = tmp_path / "sleeper.py"
+    sleeper.write_text("import time\ntime.sleep(600)\n")
     model = tmp_path / "adopt.yaml"
     model.write_text(yaml.safe_dump({
         "name": "adopt", "settle_ms": 200,
         "brokers": {"mqtt": {"port": broker.port, "run": broker.argv()}},
-        "services": {"Sleeper": {"run": sleeper}},
+        "services": {"Sleeper": {"run": [sys.executable, str(sleeper)]}},
         "observers": {"sleeper_alive": {"type": "alive", "service": "Sleeper"}}}))
     log, sock = tmp_path / "events.jsonl", tmp_path / "agent.sock"
 
@@ -660,23 +661,19 @@ def test_an_agent_started_again_adopts_the_broker_and_services_the_killed_one_la
         proc = candiag("status", "--json", "--socket", str(sock))
         report = json.loads(proc.stdout)
         assert {s["id"]: s.get("pid") for s in report["services"]}["Sleeper"] == pids["Sleeper"]
+        second.send_signal(signal.SIGINT)
+        assert second.wait(timeout=30) == 0, (tmp_path / "agent.err").read_text()
+        # it stopped both at its exit (--stop-on-exit): it had taken them for its own
+        assert wait_until(lambda: not any(map(psutil.pid_exists, pids.values())), 10)
     finally:
         for agent_proc in (first, second):
             if agent_proc is not None and agent_proc.poll() is None:
-                agent_proc.send_signal(signal.SIGINT)
-                try:
-                    agent_proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    agent_proc.kill()
-                    agent_proc.wait(timeout=10)
-        for pid in launched().values():  # what the killed agent left, if the second did not stop it
+                _stop_agent(agent_proc, sleeper)
+        for pid in launched().values():  # what a failed test left: the broker
             try:
                 psutil.Process(pid).kill()
             except psutil.NoSuchProcess:
                 pass
-    assert second.returncode == 0, (tmp_path / "agent.err").read_text()
-    # the second agent stopped both at its exit: it had taken them for its own
-    assert wait_until(lambda: not any(map(psutil.pid_exists, pids.values())), 10)
 
 
 def _record(line: bytes) -> dict | None:
