@@ -75,8 +75,9 @@ def find_process(processes: Iterable[ProcInfo], *, argv: Sequence[str] | None = 
                  launched: int | None = None) -> ProcInfo | None:
     """The process that is the service: by ``match`` if given, else by
     ``argv``, else by ``name`` (exact process name), and, with ``uids``,
-    run by one of them or the one whose pid is ``launched``. Of several, the one whose parent does not match too (the
-    service, not its children), then the lowest pid."""
+    run by one of them or the one whose pid is ``launched``. Of several,
+    the one whose parent does not match too (the service, not its
+    children), then the lowest pid."""
     found = []
     for info in _hits(processes, argv, match, name):
         if uids is not None and info.uid not in uids and info.pid != launched:
