@@ -555,7 +555,8 @@ def child_transmit(spec: dict) -> int:
         close()
     wall = time.monotonic() - start
     print(json.dumps({"sent": sent, "errors": errors, "seconds": round(wall, 3),
-                      "rate": round(sent / wall, 1), "cpu_s": round(time.process_time(), 2)}))
+                      "rate": round(sent / wall, 1), "cpu_s": round(time.process_time(), 2),
+                      "start": start}))
     return 0
 
 
@@ -605,7 +606,7 @@ def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
     while any(proc.poll() is None for proc in procs):
         asked = time.monotonic()
         report = robot.status()
-        reports.append((round(asked - t0, 2), round(time.monotonic() - asked, 2),
+        reports.append((asked, round(time.monotonic() - asked, 2),
                         None if report is None else report.get("violated", [])))
         time.sleep(max(0.0, asked + REPORT_EVERY_S - time.monotonic()))
     answers = [proc.communicate(timeout=60)[0].strip() for proc in procs]
@@ -615,11 +616,17 @@ def run_disturbance(robot: AgentRobot, scenario: Scenario) -> dict:
             "cpu_s": round(sum(a["cpu_s"] for a in each), 2)}
     time.sleep(AFTER_S)  # a diagnosis still due comes, and counts
     events = robot.events(t0)
-    seen = any(e["event"] == "violated" and (not flood or e["observer"] == state)
-               for e in events)
+    seen_at = [e.get("at", e["t"]) for e in events
+               if e["event"] == "violated" and (not flood or e["observer"] == state)]
+    seen = bool(seen_at)
     reported = not flood or any(state in (violated or ()) for _, _, violated in reports)
     healthy = robot.wait_healthy(RECOVER_S)
-    extra: dict = {"sent": sent, "reports": reports}
+    # times from the first transmitter's first frame (the clock is the same: monotonic)
+    begun = min((a["start"] for a in each), default=t0)
+    extra: dict = {"sent": sent, "reports": [(round(at - begun, 2), took, violated)
+                                             for at, took, violated in reports]}
+    if seen_at:
+        extra["violated_after_s"] = round(min(seen_at) - begun, 2)
     if flood:
         taken = flood_frames(robot.status())
         if taken is not None and before is not None:
