@@ -75,25 +75,6 @@ def test_fault_matrix_refuses_an_unknown_scenario_with_the_known_ones():
 
 
 _NO_NETNS = netns_helper.unavailable()
-
-
-@pytest.mark.skipif(_NO_NETNS is not None, reason=_NO_NETNS or "")
-def test_fault_matrix_runs_two_cheap_scenarios():
-    """Junk on every watched MQTT topic, and a safe-state command that does
-    not exist: each handled, no wrong repair, no crash."""
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "faults.py"), "--quick",
-                           "--json", "--scenarios", "mqtt-malformed,safe-state-missing"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    rows = {row["scenario"]: row for row in map(json.loads, proc.stdout.splitlines())}
-    assert set(rows) == {"mqtt-malformed", "safe-state-missing"}
-    for row in rows.values():
-        counts = (row["tried"], row["handled"], row["wrong_repairs"], row["crashes"])
-        assert counts == (1, 1, 0, 0), row
-    assert rows["mqtt-malformed"]["trials"][0]["malformed"] > 0  # the junk reached the tap
-    assert rows["safe-state-missing"]["trials"][0]["events"]["safe state failed"] == 1
-
-
 _RECEIVE_FLOOD = """\
 import json, subprocess, sys
 import can
@@ -130,3 +111,21 @@ def test_the_flood_s_prepacked_datagrams_are_frames_to_python_can():
     assert len(out["frames"]) == sent["sent"]  # 250 datagrams fit the receiver's buffer
     assert out["frames"] == [[0x7F0 + i % 4, 8, "00" * 8, False, False, False, False]
                              for i in range(sent["sent"])]
+
+
+@pytest.mark.skipif(_NO_NETNS is not None, reason=_NO_NETNS or "")
+def test_fault_matrix_runs_two_cheap_scenarios():
+    """Junk on every watched MQTT topic, and a safe-state command that does
+    not exist: each handled, no wrong repair, no crash."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "faults.py"), "--quick",
+                           "--json", "--scenarios", "mqtt-malformed,safe-state-missing"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = {row["scenario"]: row for row in map(json.loads, proc.stdout.splitlines())}
+    assert set(rows) == {"mqtt-malformed", "safe-state-missing"}
+    for row in rows.values():
+        counts = (row["tried"], row["handled"], row["wrong_repairs"], row["crashes"])
+        assert counts == (1, 1, 0, 0), row
+    assert rows["mqtt-malformed"]["trials"][0]["malformed"] > 0  # the junk reached the tap
+    assert rows["safe-state-missing"]["trials"][0]["events"]["safe state failed"] == 1
+
