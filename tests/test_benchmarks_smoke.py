@@ -128,4 +128,3 @@ def test_fault_matrix_runs_two_cheap_scenarios():
         assert counts == (1, 1, 0, 0), row
     assert rows["mqtt-malformed"]["trials"][0]["malformed"] > 0  # the junk reached the tap
     assert rows["safe-state-missing"]["trials"][0]["events"]["safe state failed"] == 1
-
