@@ -6,10 +6,10 @@
    them (ReplayEngine.feed). Side by side: a bare python-can receive loop on
    a virtual bus (the Python limit of getting frames at all), and the ratio.
 2. Replay of a log file: 400,000 of those frames written with python-can's
-   writers (candump .log, BLF), `candiag replay`'s path (reading with
+   writers (candump .log, BLF, ASC), `candiag replay`'s path (reading with
    candiag.buslog, the engine, the summary) side by side with a bare
    `can.LogReader` loop over the same file, alternately, the best of three
-   each; the ratio (goal <= 2 for the .log).
+   each; the ratio (goal <= 2). `--only logs` runs this part alone.
 3. Live: a sender thread on a python-can virtual bus at a full 1 Mbit/s
    classic CAN load (about 8,500 frames/s) for a few seconds, our FrameSource
    + observers on the other end: frames lost and CPU of the receiving side
@@ -26,7 +26,8 @@
    message only its cycle observer watches, and frames whose signals an
    observer decodes.
 
-Usage: python benchmarks/frames.py [--frames N] [--log-frames N] [--live-s S] [--buses 1,2,4] [--json]
+Usage: python benchmarks/frames.py [--frames N] [--log-frames N] [--live-s S] [--buses 1,2,4]
+       [--only PART,...] [--json]   (parts: engine, logs, live, dbc, buses)
 """
 
 from __future__ import annotations
@@ -335,38 +336,61 @@ def _thread_cpu(tid: int | None) -> float:
         return -1.0
 
 
+PARTS = ("engine", "logs", "live", "dbc", "buses")
+LOG_FORMATS = (".log", ".blf", ".asc")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1_000_000)
     parser.add_argument("--log-frames", type=int, default=400_000)
     parser.add_argument("--live-s", type=float, default=5.0)
     parser.add_argument("--buses", default="1,2,4", help="bus counts of the scale run ('' skips)")
+    parser.add_argument("--only", default=",".join(PARTS),
+                        help=f"the parts to run, comma-separated (default: all: {','.join(PARTS)})")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    replay = bench_replay(args.frames)
-    bare = bench_bare(min(args.frames, 300_000))
-    logs = [bench_replay_log(args.log_frames, suffix) for suffix in (".log", ".blf")]
-    live = bench_live(args.live_s)
-    batched = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
-    dbc = bench_dbc(min(args.frames, 100_000))
-    scale = [bench_buses(int(n), args.live_s) for n in args.buses.split(",") if n]
-    result = {"replay": replay, "bare_python_can": bare, "replay_logs": logs,
-              "live": live, "live_batched": batched, "dbc": dbc,
-              "ratio_engine_to_bare": round(replay["frames_per_s"] / bare["frames_per_s"], 2),
-              "buses": scale}
+    only = set(args.only.split(","))
+    if not only <= set(PARTS):
+        parser.error(f"--only {args.only}: expected parts of {','.join(PARTS)}")
+    result: dict = {}
+    if "engine" in only:
+        result["replay"] = bench_replay(args.frames)
+        result["bare_python_can"] = bench_bare(min(args.frames, 300_000))
+        result["ratio_engine_to_bare"] = round(result["replay"]["frames_per_s"]
+                                               / result["bare_python_can"]["frames_per_s"], 2)
+    if "logs" in only:
+        result["replay_logs"] = [bench_replay_log(args.log_frames, suffix) for suffix in LOG_FORMATS]
+    if "live" in only:
+        result["live"] = bench_live(args.live_s)
+        result["live_batched"] = bench_live(args.live_s, coalesce_s=0.1)  # the agent's frame reader
+    if "dbc" in only:
+        result["dbc"] = bench_dbc(min(args.frames, 100_000))
+    if "buses" in only:
+        result["buses"] = [bench_buses(int(n), args.live_s) for n in args.buses.split(",") if n]
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"replay engine: {replay['frames']} frames through {replay['observers']} observers: "
-          f"{replay['frames_per_s']:,} frames/s (goal >= 200,000)  "
-          f"[{'pass' if replay['frames_per_s'] >= 200_000 else 'FAIL'}]")
-    print(f"bare python-can virtual send+recv loop: {bare['frames_per_s']:,} frames/s; "
-          f"engine/bare = {result['ratio_engine_to_bare']}")
-    for log in logs:
-        goal = "  (goal <= 2)  [" + ("pass" if log["ratio"] <= 2 else "FAIL") + "]" if log["format"] == ".log" else ""
+    _print(result)
+    return 0
+
+
+def _print(result: dict) -> None:
+    if "replay" in result:
+        replay, bare = result["replay"], result["bare_python_can"]
+        print(f"replay engine: {replay['frames']} frames through {replay['observers']} observers: "
+              f"{replay['frames_per_s']:,} frames/s (goal >= 200,000)  "
+              f"[{'pass' if replay['frames_per_s'] >= 200_000 else 'FAIL'}]")
+        print(f"bare python-can virtual send+recv loop: {bare['frames_per_s']:,} frames/s; "
+              f"engine/bare = {result['ratio_engine_to_bare']}")
+    for log in result.get("replay_logs", ()):
         print(f"replay of a {log['format']} file of {log['frames']:,} frames: {log['replay_s']} s, a bare "
-              f"can.LogReader loop {log['bare_s']} s: replay/bare = {log['ratio']}{goal}")
-    for run, how in ((live, "a wake-up per frame"), (batched, "batches, 100 ms apart at most (the agent's)")):
+              f"can.LogReader loop {log['bare_s']} s: replay/bare = {log['ratio']}  (goal <= 2)  "
+              f"[{'pass' if log['ratio'] <= 2 else 'FAIL'}]")
+    runs = [(result[key], how) for key, how in (("live", "a wake-up per frame"),
+                                                ("live_batched", "batches, 100 ms apart at most (the agent's)"))
+            if key in result]
+    for run, how in runs:
         print(f"live at {run['rate_fps']:,} frames/s on a virtual bus, {how}: sent {run['sent']}, "
               f"received {run['received']}, lost {run['lost']} (goal 0)  "
               f"[{'pass' if run['lost'] == 0 else 'FAIL'}]")
@@ -375,11 +399,13 @@ def main() -> int:
               f"[{'pass' if both < 15 else 'FAIL'}]: reader thread (receive, route, feed) "
               f"{run['reader_cpu_percent']} %, observer ticks (100 Hz) {run['ticker_cpu_percent']} %; "
               f"whole process incl. the sender: {run['process_cpu_percent_incl_sender']} %")
-    print(f"DBC (abs.dbc, {dbc['observers']} observers), router ns per frame: unwatched id "
-          f"{dbc['unwatched_ns_without_dbc']} without the DBC, {dbc['unwatched_ns_with_dbc']} with it; "
-          f"a message its cycle observer alone watches {dbc['cycle_observer_only_ns']}; "
-          f"one with two signals decoded {dbc['two_signals_decoded_ns']}")
-    for run in scale:
+    dbc = result.get("dbc")
+    if dbc is not None:
+        print(f"DBC (abs.dbc, {dbc['observers']} observers), router ns per frame: unwatched id "
+              f"{dbc['unwatched_ns_without_dbc']} without the DBC, {dbc['unwatched_ns_with_dbc']} with it; "
+              f"a message its cycle observer alone watches {dbc['cycle_observer_only_ns']}; "
+              f"one with two signals decoded {dbc['two_signals_decoded_ns']}")
+    for run in result.get("buses", ()):
         goal = "" if run["buses"] != 4 else (
             f" (goal < 25)  [{'pass' if run['readers_and_ticks_cpu_percent'] < 25 else 'FAIL'}]")
         print(f"{run['buses']} bus(es) at {run['rate_fps_per_bus']:,} frames/s each, "
@@ -387,7 +413,6 @@ def main() -> int:
               f"[{'pass' if run['lost'] == 0 else 'FAIL'}]; readers + ticks "
               f"{run['readers_and_ticks_cpu_percent']} % of one core{goal} "
               f"(ticks {run['ticks_cpu_percent']} %)")
-    return 0
 
 
 if __name__ == "__main__":

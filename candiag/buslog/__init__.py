@@ -177,10 +177,10 @@ class BusLog:
             reader = LineASCReader(self._raw, self.bad_line)
             self._position = lambda: reader.lines
         elif self.format == "blf":
-            from .blf import BoundedBLFReader
+            from .blf import BLFReader
 
             self._position = lambda: 0  # the file header
-            reader = BoundedBLFReader(self._raw)
+            reader = BLFReader(self._raw, self.bad_line)
             self._position = lambda: reader.objects
         elif self.format in ("csv", "trc"):
             lines = TextLines(self._raw)

@@ -1,89 +1,284 @@
-"""Vector's BLF, read by python-can's :class:`can.io.BLFReader` with every
-size bounded: the file header, an object and an inflated container may
-take at most :data:`MAX_OBJECT` bytes, whatever their headers declare (a
-header declaring 1 GB is an error, not an allocation)."""
+"""Vector's BLF, read by a reader of our own with every size bounded.
+python-can's ``can/io/blf.py`` is the reference for the format (its
+structs and constants are used here) and for what a frame reads as: the
+same timestamps, ids, flags, DLCs and data, as :class:`~.frame.Frame`
+(half the cost of a ``can.Message``, and no ``Decimal`` a frame).
+
+- The file header, an object and an inflated container may take at most
+  :data:`MAX_OBJECT` bytes, whatever their headers declare (a header
+  declaring 1 GB is an error, not an allocation).
+- What a container holds is read apart from the file's framing: a
+  container that does not inflate, an object in it whose size or header
+  makes no sense, an object cut short by the end of the file are each told
+  to ``bad`` with where they are (the container's number and byte in the
+  file, the object's byte in the container) and skipped; the reading goes
+  on at the next object it finds. A file header or an object header of the
+  file itself that is broken ends the reading (:class:`BLFError`).
+- Objects read: CAN_MESSAGE, CAN_MESSAGE2, CAN_FD_MESSAGE,
+  CAN_FD_MESSAGE_64, CAN_ERROR_EXT (an error frame: its class bits the id,
+  its data kept); others are passed over, as python-can does. A frame
+  whose id carries SocketCAN's CAN_ERR_FLAG is an error frame too (python-can
+  drops the flag).
+- The header's stop time is the recording's end (:attr:`BLFReader.end`).
+"""
 
 from __future__ import annotations
 
 import struct
 import zlib
-from typing import Any, BinaryIO, Iterator
+from typing import BinaryIO, Callable, Generator, Iterator
 
 from can.io.blf import (
-    LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION, OBJ_HEADER_BASE_STRUCT, ZLIB_DEFLATE, BLFReader,
+    CAN_ERROR_EXT, CAN_ERROR_EXT_STRUCT, CAN_FD_MESSAGE, CAN_FD_MESSAGE_64, CAN_FD_MSG_64_STRUCT,
+    CAN_FD_MSG_STRUCT, CAN_MESSAGE, CAN_MESSAGE2, CAN_MSG_EXT, CAN_MSG_STRUCT, BRS, DIR, EDL, ESI,
+    FILE_HEADER_STRUCT, LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION, OBJ_HEADER_BASE_STRUCT,
+    OBJ_HEADER_V1_STRUCT, OBJ_HEADER_V2_STRUCT, REMOTE_FLAG, ZLIB_DEFLATE, systemtime_to_timestamp,
 )
 
+from .frame import CAN_ERR_FLAG, CAN_ERR_MASK, Frame
 
 #: python-can's writer makes containers of 128 KiB; Vector's are as small
 MAX_OBJECT = 16 << 20
+#: the data lengths of CAN FD's DLCs 0..15 (python-can's ``dlc2len``; 64 above)
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+_BASE = OBJ_HEADER_BASE_STRUCT.size
+#: an object's base header and its version 1 header, read at once
+_HEADER_V1 = struct.Struct("<4sHHLLLHHQ")
+_V1_END = _HEADER_V1.size
+_V2_END = _BASE + OBJ_HEADER_V2_STRUCT.size
+#: a CAN_MESSAGE object with a version 1 header, whole: the fast run's
+_CAN_MESSAGE_V1 = struct.Struct(_HEADER_V1.format + CAN_MSG_STRUCT.format[1:])
+_RUN = _CAN_MESSAGE_V1.size
+#: the least body each frame object needs
+_BODY = {CAN_MESSAGE: CAN_MSG_STRUCT.size, CAN_MESSAGE2: CAN_MSG_STRUCT.size,
+         CAN_FD_MESSAGE: CAN_FD_MSG_STRUCT.size, CAN_FD_MESSAGE_64: CAN_FD_MSG_64_STRUCT.size,
+         CAN_ERROR_EXT: CAN_ERROR_EXT_STRUCT.size}
+#: an object header's flags for timestamps in 10 us (any other: in 1 ns)
+_TEN_MICS = 1
 
 
 class BLFError(ValueError):
     """A BLF that cannot be read on (the reading stops there)."""
 
 
-class _Bounded:
-    """A binary stream whose reads are bounded by MAX_OBJECT."""
+def _bounded(size: int, offset: int) -> None:
+    if not 0 <= size <= MAX_OBJECT:
+        raise BLFError(f"an object of {size} bytes at byte {offset} (at most {MAX_OBJECT} are read)")
 
-    def __init__(self, raw: BinaryIO) -> None:
+
+class BLFReader:
+    """The frames of a BLF stream, in file order; ``bad(number, text,
+    reason)`` is told of each part skipped (``number``: the container's);
+    ``objects`` counts the file's objects read, ``end`` is the header's stop
+    time (None where the header has none)."""
+
+    def __init__(self, raw: BinaryIO, bad: Callable[[int, str, str], None]) -> None:
         self._raw = raw
-        self.offset = 0
-
-    def read(self, size: int) -> bytes:
-        if not 0 <= size <= MAX_OBJECT:
-            raise BLFError(f"an object of {size} bytes at byte {self.offset} "
-                           f"(at most {MAX_OBJECT} are read)")
-        data = self._raw.read(size)
-        self.offset += len(data)
-        return data
-
-    def close(self) -> None:
-        self._raw.close()
-
-
-class BoundedBLFReader(BLFReader):
-    """python-can's reader, its object loop bounded; the header's stop time
-    is the recording's end (``end``, None where the header has none)."""
-
-    def __init__(self, raw: BinaryIO) -> None:
+        self._bad = bad
+        self.objects = 0
+        self._cut = False  # the file ends inside an object (told once)
+        data = raw.read(FILE_HEADER_STRUCT.size)
         try:
-            super().__init__(_Bounded(raw))
+            header = FILE_HEADER_STRUCT.unpack(data)
         except struct.error as exc:
             raise BLFError(f"a file header cut short ({exc})") from exc
-        self.objects = 0
+        if header[0] != b"LOGG":
+            raise BLFError(f"not a BLF file: it starts with {header[0]!r}, not b'LOGG'")
+        _bounded(header[1] - FILE_HEADER_STRUCT.size, FILE_HEADER_STRUCT.size)
+        raw.read(header[1] - FILE_HEADER_STRUCT.size)
+        self.offset = header[1]
+        self.start_timestamp = systemtime_to_timestamp(header[14:22])
+        self.stop_timestamp = systemtime_to_timestamp(header[22:30])
         start, stop = self.start_timestamp, self.stop_timestamp
         self.end: float | None = stop if start and stop and stop >= start else None
 
-    def __iter__(self) -> Iterator[Any]:
-        header_size = OBJ_HEADER_BASE_STRUCT.size
+    # -- the file's objects ------------------------------------------------------
+    def __iter__(self) -> Iterator[Frame]:
+        tail = b""
+        lost = False  # the container before was skipped: look for the next object
+        for number, offset, data in self._containers():
+            if data is None:  # skipped: an object spanning into it is lost too
+                tail, lost = b"", True
+                continue
+            if tail:
+                data = tail + data
+            tail, lost = yield from self._frames(data, number, offset, lost)
+        if not self._cut and tail.find(b"LOBJ") >= 0:
+            self._bad(self.objects, "", f"an object cut short at the end of the file "
+                                        f"({len(tail)} bytes of it in the last container)")
+
+    def _containers(self) -> Iterator[tuple[int, int, bytes | None]]:
+        """(object number, byte in the file, its data inflated or None where
+        skipped) for each container of the file."""
+        read = self._raw.read
         while True:
-            offset = self.file.offset
-            data = self.file.read(header_size)
+            offset = self.offset
+            data = read(_BASE)
             if not data:
                 return
-            if len(data) < header_size:
+            if len(data) < _BASE:
                 raise BLFError(f"an object header cut short at byte {offset}")
-            signature, _, _, obj_size, obj_type = OBJ_HEADER_BASE_STRUCT.unpack(data)
+            signature, _, _, size, kind = OBJ_HEADER_BASE_STRUCT.unpack(data)
             if signature != b"LOBJ":
                 raise BLFError(f"no object at byte {offset}")
-            obj_data = self.file.read(obj_size - header_size)
-            self.file.read(obj_size % 4)
+            _bounded(size - _BASE, offset)
+            body = read(size - _BASE)
+            read(size % 4)  # padding
+            self.offset += size + size % 4
             self.objects += 1
-            if obj_type != LOG_CONTAINER:
+            number = self.objects
+            if len(body) < size - _BASE:
+                self._cut = True
+                self._bad(number, "", f"an object at byte {offset} cut short by the end of the file "
+                                      f"({_BASE + len(body)} of its {size} bytes)")
+            if kind != LOG_CONTAINER:
                 continue
-            method, _ = LOG_CONTAINER_STRUCT.unpack_from(obj_data)
-            container = obj_data[LOG_CONTAINER_STRUCT.size:]
-            if method == ZLIB_DEFLATE:
-                inflate = zlib.decompressobj()
-                data = inflate.decompress(container, MAX_OBJECT)
-                if inflate.unconsumed_tail:
-                    raise BLFError(f"a container at byte {offset} inflates past {MAX_OBJECT} bytes")
-            elif method == NO_COMPRESSION:
-                data = container
-            else:
-                continue  # python-can skips an unknown compression too
-            # python-can keeps 29 bits of a frame's id: no CAN_ERR_FLAG to look
-            # for; its error frames (CAN_ERROR_EXT) keep the classes as their id
-            yield from self._parse_container(data)
-            if len(self._tail) > MAX_OBJECT:
-                raise BLFError(f"an object spanning more than {MAX_OBJECT} bytes at byte {offset}")
+            yield number, offset, self._inflate(body, number, offset)
+
+    def _inflate(self, body: bytes, number: int, offset: int) -> bytes | None:
+        where = f"a container at byte {offset}"
+        if len(body) < LOG_CONTAINER_STRUCT.size:
+            self._bad(number, "", f"{where}: {len(body)} bytes, not even its header")
+            return None
+        method, _ = LOG_CONTAINER_STRUCT.unpack_from(body)
+        if method == NO_COMPRESSION:
+            return body[LOG_CONTAINER_STRUCT.size:]
+        if method != ZLIB_DEFLATE:
+            self._bad(number, "", f"{where}: an unknown compression method {method}")
+            return None
+        inflate = zlib.decompressobj()
+        try:
+            data = inflate.decompress(memoryview(body)[LOG_CONTAINER_STRUCT.size:], MAX_OBJECT)
+        except zlib.error as exc:
+            self._bad(number, "", f"{where}: does not inflate ({exc})")
+            return None
+        if inflate.unconsumed_tail:
+            self._bad(number, "", f"{where} inflates past {MAX_OBJECT} bytes")
+            return None
+        return data
+
+    # -- the objects of a container --------------------------------------------------
+    def _frames(self, data: bytes, number: int, offset: int,
+                lost: bool) -> Generator[Frame, None, tuple[bytes, bool]]:
+        """The frames of one container's ``data`` (after the tail of the one
+        before); returns (the tail: an object going on in the next
+        container, whether the next object is still to be looked for)."""
+        size = len(data)
+        view = memoryview(data)
+        start = self.start_timestamp
+        pos = 0
+        slow = False  # the object at pos is not one for the fast run
+        while True:
+            if not (slow or lost) and size - pos >= _RUN:
+                # the common case in one struct a frame: CAN_MESSAGE objects of
+                # 48 bytes with a version 1 header, one after the other
+                run = pos
+                for (signature, _, version, obj_size, kind, flags, _, _, stamp, channel, msg_flags, dlc,
+                     can_id, payload) in _CAN_MESSAGE_V1.iter_unpack(view[pos:pos + (size - pos) // _RUN * _RUN]):
+                    if signature != b"LOBJ" or obj_size != _RUN or version != 1 \
+                            or (kind != CAN_MESSAGE and kind != CAN_MESSAGE2):
+                        break
+                    frame = Frame((stamp / 100_000 if flags == _TEN_MICS else stamp / 1_000_000_000) + start,
+                                  can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
+                                  channel - 1, None, False, msg_flags & REMOTE_FLAG != 0)
+                    if can_id & CAN_ERR_FLAG or msg_flags & DIR:
+                        _flag(frame, can_id, not msg_flags & DIR)
+                    yield frame
+                    run += _RUN
+                slow = run == pos
+                pos = run
+                continue
+            if lost or data[pos:pos + 4] != b"LOBJ":
+                # padding (python-can looks 8 bytes on), or a search after a broken part
+                found = data.find(b"LOBJ", pos) if lost else data.find(b"LOBJ", pos, pos + 8)
+                if found < 0:
+                    if lost:
+                        return data[max(pos, size - 3):], True
+                    if pos + 8 > size:
+                        return data[pos:], False
+                    self._skipped(number, offset, pos, "no object where one was due")
+                    lost = True
+                    continue
+                pos, lost, slow = found, False, False
+                continue
+            if pos + _V1_END > size:
+                return data[pos:], False
+            _, header_size, version, obj_size, kind, flags, _, _, stamp = _HEADER_V1.unpack_from(data, pos)
+            end = pos + obj_size
+            if obj_size < _BASE or obj_size > MAX_OBJECT:
+                self._skipped(number, offset, pos, f"an object of {obj_size} bytes")
+                pos, lost = pos + 4, True
+                continue
+            if end > size:
+                return data[pos:], False
+            frame = self._frame(data, pos, end, header_size, version, kind, flags, stamp, number, offset)
+            if frame is not None:
+                yield frame
+            slow = False  # the object after it may be one for the fast run again
+            pos = end
+
+    def _frame(self, data: bytes, pos: int, end: int, header_size: int, version: int, kind: int,
+               flags: int, stamp: int, number: int, offset: int) -> Frame | None:
+        """The frame of the object at ``pos`` (python-can's reading of each
+        kind), None for an object that is not a frame or is skipped."""
+        if version == 1:
+            body = pos + _V1_END
+        elif version == 2:
+            flags, _, _, stamp = OBJ_HEADER_V2_STRUCT.unpack_from(data, pos + _BASE)
+            body = pos + _V2_END
+        else:  # python-can passes over an unknown header version
+            return None
+        need = _BODY.get(kind)
+        if need is None:  # not a frame
+            return None
+        if body + need > end:
+            self._skipped(number, offset, pos, f"an object of type {kind} of {end - pos} bytes, "
+                                               f"too short for its {body - pos + need}")
+            return None
+        # an int divided by an int is exact, rounded once: python-can's Decimal
+        timestamp = (stamp / 100_000 if flags == _TEN_MICS else stamp / 1_000_000_000) + self.start_timestamp
+        rx = True
+        if kind == CAN_MESSAGE or kind == CAN_MESSAGE2:
+            channel, msg_flags, dlc, can_id, payload = CAN_MSG_STRUCT.unpack_from(data, body)
+            frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
+                          channel - 1, None, False, msg_flags & REMOTE_FLAG != 0)
+            rx = not msg_flags & DIR
+        elif kind == CAN_ERROR_EXT:
+            channel, _, _, _, _, dlc, _, can_id, _, payload = CAN_ERROR_EXT_STRUCT.unpack_from(data, body)
+            frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
+                          channel - 1, None, True)
+        elif kind == CAN_FD_MESSAGE:
+            channel, msg_flags, dlc, can_id, _, _, fd_flags, valid, payload = \
+                CAN_FD_MSG_STRUCT.unpack_from(data, body)
+            frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:valid],
+                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False,
+                          msg_flags & REMOTE_FLAG != 0, fd_flags & EDL != 0, fd_flags & BRS != 0,
+                          fd_flags & ESI != 0)
+            rx = not msg_flags & DIR
+        else:  # CAN_FD_MESSAGE_64
+            channel, dlc, valid, _, can_id, _, fd_flags, _, _, _, _, _, direction, ext_offset, _ = \
+                CAN_FD_MSG_64_STRUCT.unpack_from(data, body)
+            # python-can's issue 1905: valid bytes past the data field are zeros
+            first = body + CAN_FD_MSG_64_STRUCT.size
+            length = min(valid, (ext_offset or end - pos) - header_size - CAN_FD_MSG_64_STRUCT.size)
+            payload = data[first:min(first + length, end)].ljust(valid, b"\x00")
+            frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload,
+                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False,
+                          fd_flags & 0x0010 != 0, fd_flags & 0x1000 != 0, fd_flags & 0x2000 != 0,
+                          fd_flags & 0x4000 != 0)
+            rx = not direction
+        if can_id & CAN_ERR_FLAG or not rx:
+            _flag(frame, can_id, rx)
+        return frame
+
+    def _skipped(self, number: int, offset: int, pos: int, what: str) -> None:
+        self._bad(number, "", f"{what} at byte {pos} of the container at byte {offset}: skipped")
+
+
+def _flag(frame: Frame, can_id: int, rx: bool) -> None:
+    """What is rare: an error frame by SocketCAN's CAN_ERR_FLAG in the id, a
+    frame sent (not received)."""
+    if can_id & CAN_ERR_FLAG:
+        frame.is_error_frame = True
+    frame.is_rx = rx

@@ -1,6 +1,6 @@
 """A frame read from a log: python-can's ``Message`` attributes (what the
-frame router reads), plus the line it came from; and the SocketCAN error
-frame convention every reader follows."""
+frame router reads), plus the line it came from (None in a binary log);
+and the SocketCAN error frame convention every reader follows."""
 
 from __future__ import annotations
 
@@ -13,15 +13,15 @@ CAN_ERR_MASK = 0x1FFFFFFF
 
 
 class Frame:
-    """One frame of a text log. Slots, not ``can.Message``: a log of
-    millions of lines builds one a line, and this costs half as much."""
+    """One frame of a log. Slots, not ``can.Message``: a log of millions
+    of frames builds one a frame, and this costs half as much."""
 
     __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "data", "dlc", "channel", "line",
                  "is_error_frame", "is_remote_frame", "is_fd", "bitrate_switch", "error_state_indicator",
                  "is_rx")
 
     def __init__(self, timestamp: float, arbitration_id: int, is_extended_id: bool, data: bytes,
-                 dlc: int, channel: Any, line: int, is_error_frame: bool = False,
+                 dlc: int, channel: Any, line: int | None, is_error_frame: bool = False,
                  is_remote_frame: bool = False, is_fd: bool = False, bitrate_switch: bool = False,
                  error_state_indicator: bool = False) -> None:
         self.timestamp = timestamp
