@@ -23,6 +23,19 @@ def test_frames_benchmark_runs():
     assert [run["buses"] for run in json.loads(proc.stdout)["buses"]] == [1, 2]
 
 
+def test_frames_benchmark_runs_the_log_replays_alone():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "frames.py"), "--only", "logs",
+                           "--log-frames", "2000", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert list(result) == ["replay_logs"]
+    assert [run["format"] for run in result["replay_logs"]] == [".log", ".blf", ".asc"]
+    assert all(run["frames"] == 2000 and run["ratio"] > 0 for run in result["replay_logs"])
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "frames.py"), "--only", "logs,nope"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--only logs,nope: expected parts of engine,logs,live,dbc,buses" in bad.stderr
+
+
 def test_learn_benchmark_runs():
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "learn.py"), "--minutes", "0.5"],
                           capture_output=True, text=True, timeout=120)

@@ -181,9 +181,9 @@ class BLFReader:
                         break
                     frame = Frame((stamp / 100_000 if flags == _TEN_MICS else stamp / 1_000_000_000) + start,
                                   can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
-                                  channel - 1, None, False, msg_flags & REMOTE_FLAG != 0)
-                    if can_id & CAN_ERR_FLAG or msg_flags & DIR:
-                        _flag(frame, can_id, not msg_flags & DIR)
+                                  channel - 1, None)
+                    if msg_flags or can_id & CAN_ERR_FLAG:
+                        _flag(frame, can_id, msg_flags & REMOTE_FLAG, not msg_flags & DIR)
                     yield frame
                     run += _RUN
                 slow = run == pos
@@ -238,12 +238,12 @@ class BLFReader:
             return None
         # an int divided by an int is exact, rounded once: python-can's Decimal
         timestamp = (stamp / 100_000 if flags == _TEN_MICS else stamp / 1_000_000_000) + self.start_timestamp
-        rx = True
+        remote, rx = False, True
         if kind == CAN_MESSAGE or kind == CAN_MESSAGE2:
             channel, msg_flags, dlc, can_id, payload = CAN_MSG_STRUCT.unpack_from(data, body)
             frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
-                          channel - 1, None, False, msg_flags & REMOTE_FLAG != 0)
-            rx = not msg_flags & DIR
+                          channel - 1, None)
+            remote, rx = msg_flags & REMOTE_FLAG != 0, not msg_flags & DIR
         elif kind == CAN_ERROR_EXT:
             channel, _, _, _, _, dlc, _, can_id, _, payload = CAN_ERROR_EXT_STRUCT.unpack_from(data, body)
             frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:dlc], dlc,
@@ -252,10 +252,9 @@ class BLFReader:
             channel, msg_flags, dlc, can_id, _, _, fd_flags, valid, payload = \
                 CAN_FD_MSG_STRUCT.unpack_from(data, body)
             frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload[:valid],
-                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False,
-                          msg_flags & REMOTE_FLAG != 0, fd_flags & EDL != 0, fd_flags & BRS != 0,
-                          fd_flags & ESI != 0)
-            rx = not msg_flags & DIR
+                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False, False,
+                          fd_flags & EDL != 0, fd_flags & BRS != 0, fd_flags & ESI != 0)
+            remote, rx = msg_flags & REMOTE_FLAG != 0, not msg_flags & DIR
         else:  # CAN_FD_MESSAGE_64
             channel, dlc, valid, _, can_id, _, fd_flags, _, _, _, _, _, direction, ext_offset, _ = \
                 CAN_FD_MSG_64_STRUCT.unpack_from(data, body)
@@ -264,21 +263,24 @@ class BLFReader:
             length = min(valid, (ext_offset or end - pos) - header_size - CAN_FD_MSG_64_STRUCT.size)
             payload = data[first:min(first + length, end)].ljust(valid, b"\x00")
             frame = Frame(timestamp, can_id & CAN_ERR_MASK, can_id >= CAN_MSG_EXT, payload,
-                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False,
-                          fd_flags & 0x0010 != 0, fd_flags & 0x1000 != 0, fd_flags & 0x2000 != 0,
-                          fd_flags & 0x4000 != 0)
-            rx = not direction
-        if can_id & CAN_ERR_FLAG or not rx:
-            _flag(frame, can_id, rx)
+                          FD_LENGTHS[dlc] if dlc <= 15 else 64, channel - 1, None, False, False,
+                          fd_flags & 0x1000 != 0, fd_flags & 0x2000 != 0, fd_flags & 0x4000 != 0)
+            remote, rx = fd_flags & 0x0010 != 0, not direction
+        if remote or not rx or can_id & CAN_ERR_FLAG:
+            _flag(frame, can_id, remote, rx)
         return frame
 
     def _skipped(self, number: int, offset: int, pos: int, what: str) -> None:
         self._bad(number, "", f"{what} at byte {pos} of the container at byte {offset}: skipped")
 
 
-def _flag(frame: Frame, can_id: int, rx: bool) -> None:
-    """What is rare: an error frame by SocketCAN's CAN_ERR_FLAG in the id, a
-    frame sent (not received)."""
+def _flag(frame: Frame, can_id: int, remote: int | bool, rx: bool) -> None:
+    """What is rare: a remote frame (no data, as python-can's Message has
+    none), a frame sent (not received), an error frame by SocketCAN's
+    CAN_ERR_FLAG in the id."""
+    if remote:
+        frame.is_remote_frame = True
+        frame.data = b""
+    frame.is_rx = rx
     if can_id & CAN_ERR_FLAG:
         frame.is_error_frame = True
-    frame.is_rx = rx
