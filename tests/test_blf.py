@@ -260,6 +260,18 @@ def test_a_broken_object_in_a_container_is_skipped_and_the_rest_read(tmp_path, w
     assert log.bad[0].reason == f"{reason} of the container at byte {FILE_HEADER_SIZE}: skipped"
 
 
+def test_a_container_inflating_past_the_bound_is_skipped_not_inflated(tmp_path):
+    path = tmp_path / "bomb.blf"
+    bomb = zlib.compress(bytes(MAX_OBJECT + 1), 9)  # 16 KB that would inflate to 16 MB and a byte
+    size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(bomb)
+    blf_file(path, [OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", 16, 1, size, LOG_CONTAINER)
+                    + LOG_CONTAINER_STRUCT.pack(2, MAX_OBJECT + 1) + bomb + bytes(size % 4),
+                    container(frames_of(4))])
+    frames, log = read(path)
+    assert len(frames) == 4 and log.skipped == 1
+    assert log.bad[0].reason == f"a container at byte {FILE_HEADER_SIZE} inflates past {MAX_OBJECT} bytes"
+
+
 def test_an_unknown_compression_is_skipped_and_reported(tmp_path):
     path = tmp_path / "method.blf"
     blf_file(path, [container(frames_of(3), method=7), container(frames_of(3, 3))])

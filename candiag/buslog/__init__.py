@@ -9,8 +9,11 @@ python-can reads, opened safely and read to the end whatever is in them.
   own (:mod:`.candump`; :mod:`.asc` over python-can's line parsing), a
   ``.csv`` by python-can's reader, a new one after a line it fails on: a
   line that cannot be read is counted and skipped, the first
-  :data:`MAX_REPORTED` kept with their numbers, the rest is read on. Other
-  formats (BLF, TRC, ...) stop at their first broken record
+  :data:`MAX_REPORTED` kept with their numbers, the rest is read on. A BLF
+  is read by a reader of our own (:mod:`.blf`): a container or an object
+  in one that cannot be read is counted and skipped the same way (its
+  number the file's object, the container). Other formats (TRC, ...), and
+  a BLF whose own framing breaks, stop at their first broken record
   (:attr:`BusLog.error`).
 - An id with SocketCAN's CAN_ERR_FLAG is an error frame in every format,
   its class bits and data kept.

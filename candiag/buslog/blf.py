@@ -44,7 +44,7 @@ FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 _BASE = OBJ_HEADER_BASE_STRUCT.size
 #: an object's base header and its version 1 header, read at once
-_HEADER_V1 = struct.Struct("<4sHHLLLHHQ")
+_HEADER_V1 = struct.Struct(OBJ_HEADER_BASE_STRUCT.format + OBJ_HEADER_V1_STRUCT.format[1:])
 _V1_END = _HEADER_V1.size
 _V2_END = _BASE + OBJ_HEADER_V2_STRUCT.size
 #: a CAN_MESSAGE object with a version 1 header, whole: the fast run's
