@@ -6,8 +6,11 @@ the rest read)."""
 
 from __future__ import annotations
 
+import io
 import json
+import random
 import zlib
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -294,16 +297,73 @@ def test_a_file_cut_short_reads_what_it_has_and_says_so(tmp_path, compress):
     assert "cut short by the end of the file" in log.bad[0].reason and log.bad[0].line == 2
 
 
-def test_a_broken_file_header_or_object_header_stops_the_reading(tmp_path):
-    path = tmp_path / "stop.blf"
-    blf_file(path, [container(frames_of(5)), b"JUNK" + bytes(12), container(frames_of(5, 5))])
+def test_the_files_objects_losing_their_framing_are_read_on_at_the_next_container(tmp_path):
+    path = tmp_path / "framing.blf"
+    first = container(frames_of(5))
+    blf_file(path, [first, b"JUNK" + bytes(12) + b"LOBJ" + bytes(30), container(frames_of(5, 5))])
+    frames, log = read(path)
+    assert [int.from_bytes(f.data, "little") for f in frames] == list(range(10)) and log.error is None
+    offset = FILE_HEADER_SIZE + len(first)
+    assert (log.skipped, log.bad[0].line) == (1, 2)
+    assert log.bad[0].reason == f"no object at byte {offset}: 50 bytes skipped to the next container"
+    # a container whose size was made larger: what follows its data is read on
+    second = bytearray(container(frames_of(5, 5)))
+    size = OBJ_HEADER_BASE_STRUCT.unpack_from(second)[3]
+    assert size % 4, "the test wants padding after the container, where no object is"
+    second[8:12] = (size + 200).to_bytes(4, "little")
+    blf_file(path, [first, bytes(second), container(frames_of(5, 10)), container(frames_of(5, 15))])
+    frames, log = read(path)
+    assert [int.from_bytes(f.data, "little") for f in frames] == list(range(20))
+    assert [(b.line, b.reason) for b in log.bad] == [
+        (3, f"no object at byte {offset + size}: {size % 4} bytes skipped to the next container")]
+    # a size out of bounds, and junk to the end of the file
+    blf_file(path, [first, OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", 16, 1, 2 ** 31, LOG_CONTAINER) + bytes(99)])
     frames, log = read(path)
     assert len(frames) == 5
-    offset = FILE_HEADER_SIZE + len(container(frames_of(5)))
-    assert log.error == f"{path}: broken at record 1: BLFError: no object at byte {offset}"
+    assert log.bad[0].reason == f"an object of {2 ** 31} bytes at byte {offset}: 115 bytes skipped to the end of the file"
+
+
+def test_a_broken_file_header_stops_the_reading(tmp_path):
+    path = tmp_path / "stop.blf"
     path.write_bytes(b"LOGX" + bytes(200))
     with pytest.raises(BLFError, match="not a BLF file: it starts with b'LOGX'"), open(path, "rb") as f:
         BLFReader(f, lambda *a: None)
+    path.write_bytes(b"LOGG" + bytes(20))
+    frames, log = read(path)
+    assert frames == [] and log.error == f"{path}: broken at record 0: BLFError: a file header cut short " \
+                                         "(unpack requires a buffer of 72 bytes)"
+
+
+def test_mutated_files_are_read_on_or_stop_with_a_blf_error(tmp_path):
+    """Bytes changed, cut out and put in anywhere in a file of uncompressed
+    1,000-byte containers (the object parser sees every mutation): only
+    BLFError ends a reading, and no object is read twice (a size of 0 made
+    python-can's reader yield one frame for ever)."""
+    rng = random.Random(13)
+    path = tmp_path / "clean.blf"
+    write_blf(path, variety(300), compression_level=0, max_container_size=1000)
+    clean = path.read_bytes()
+    outcomes: Counter = Counter()
+    for case in range(300):
+        data = bytearray(clean)
+        for _ in range(rng.randint(1, 6)):
+            i = rng.randrange(len(data))
+            op = rng.random()
+            if op < 0.6:
+                data[i] = rng.randrange(256)
+            elif op < 0.8:
+                del data[i:i + rng.randint(1, 40)]
+            else:
+                data[i:i] = rng.randbytes(rng.randint(1, 40))
+        bad: list = []
+        frames = []
+        try:
+            frames.extend(BLFReader(io.BytesIO(bytes(data)), lambda *a: bad.append(a)))
+            outcomes["read, skipping" if bad else "read"] += 1
+        except BLFError:
+            outcomes["stopped"] += 1
+        assert len(frames) <= len(data) // OBJ_HEADER_BASE_STRUCT.size, case
+    assert outcomes["read, skipping"] > 200 and outcomes["read"] > 10, outcomes
 
 
 def test_replay_judges_what_comes_after_a_broken_container(tmp_path, capsys):

@@ -7,13 +7,13 @@ same timestamps, ids, flags, DLCs and data, as :class:`~.frame.Frame`
 - The file header, an object and an inflated container may take at most
   :data:`MAX_OBJECT` bytes, whatever their headers declare (a header
   declaring 1 GB is an error, not an allocation).
-- What a container holds is read apart from the file's framing: a
-  container that does not inflate, an object in it whose size or header
-  makes no sense, an object cut short by the end of the file are each told
-  to ``bad`` with where they are (the container's number and byte in the
-  file, the object's byte in the container) and skipped; the reading goes
-  on at the next object it finds. A file header or an object header of the
-  file itself that is broken ends the reading (:class:`BLFError`).
+- What cannot be read is told to ``bad`` with where it is (the number of
+  the file's object, a container, its byte in the file, an object's byte
+  in the container) and skipped, the reading going on at the next object
+  found: a container that does not inflate, an object in it whose size or
+  header makes no sense, the file's objects losing their framing (read on
+  at the next container header), an object cut short by the end of the
+  file. Only a broken file header ends the reading (:class:`BLFError`).
 - Objects read: CAN_MESSAGE, CAN_MESSAGE2, CAN_FD_MESSAGE,
   CAN_FD_MESSAGE_64, CAN_ERROR_EXT (an error frame: its class bits the id,
   its data kept); others are passed over, as python-can does. A frame
@@ -36,6 +36,7 @@ from can.io.blf import (
 )
 
 from .frame import CAN_ERR_FLAG, CAN_ERR_MASK, Frame
+from .lines import CHUNK
 
 #: python-can's writer makes containers of 128 KiB; Vector's are as small
 MAX_OBJECT = 16 << 20
@@ -62,9 +63,54 @@ class BLFError(ValueError):
     """A BLF that cannot be read on (the reading stops there)."""
 
 
-def _bounded(size: int, offset: int) -> None:
-    if not 0 <= size <= MAX_OBJECT:
-        raise BLFError(f"an object of {size} bytes at byte {offset} (at most {MAX_OBJECT} are read)")
+def _container_header(size: int, kind: int) -> bool:
+    """Whether an object's base header can be a container's."""
+    return kind == LOG_CONTAINER and _BASE + LOG_CONTAINER_STRUCT.size <= size <= _BASE + MAX_OBJECT
+
+
+class _Stream:
+    """The file read in order, with what a search read too far put back;
+    ``offset``: the byte of the file the next read starts at."""
+
+    def __init__(self, raw: BinaryIO) -> None:
+        self._raw = raw
+        self._back = b""
+        self.offset = 0
+
+    def read(self, size: int) -> bytes:
+        if self._back:
+            data, self._back = self._back[:size], self._back[size:]
+            if len(data) < size:
+                data += self._raw.read(size - len(data))
+        else:
+            data = self._raw.read(size)
+        self.offset += len(data)
+        return data
+
+    def unread(self, data: bytes) -> None:
+        """``data`` is read again next."""
+        self._back = data + self._back
+        self.offset -= len(data)
+
+    def skip_to_container(self) -> tuple[int, bool]:
+        """Reads on to the next base header that can be a container's (put
+        back, to be read next) or to the end of the file, CHUNK bytes at a
+        time; (the bytes passed over, whether a header was found)."""
+        skipped, keep = 0, b""
+        while True:
+            chunk = self.read(CHUNK)
+            if not chunk:
+                return skipped + len(keep), False
+            data = keep + chunk
+            at = data.find(b"LOBJ")
+            while 0 <= at <= len(data) - _BASE:
+                _, _, _, size, kind = OBJ_HEADER_BASE_STRUCT.unpack_from(data, at)
+                if _container_header(size, kind):
+                    self.unread(data[at:])
+                    return skipped + at, True
+                at = data.find(b"LOBJ", at + 1)
+            cut = at if at >= 0 else max(0, len(data) - _BASE + 1)  # a header may go on in the next chunk
+            skipped, keep = skipped + cut, data[cut:]
 
 
 class BLFReader:
@@ -74,20 +120,22 @@ class BLFReader:
     time (None where the header has none)."""
 
     def __init__(self, raw: BinaryIO, bad: Callable[[int, str, str], None]) -> None:
-        self._raw = raw
+        self._stream = _Stream(raw)
         self._bad = bad
         self.objects = 0
         self._cut = False  # the file ends inside an object (told once)
-        data = raw.read(FILE_HEADER_STRUCT.size)
+        data = self._stream.read(FILE_HEADER_STRUCT.size)
         try:
             header = FILE_HEADER_STRUCT.unpack(data)
         except struct.error as exc:
             raise BLFError(f"a file header cut short ({exc})") from exc
         if header[0] != b"LOGG":
             raise BLFError(f"not a BLF file: it starts with {header[0]!r}, not b'LOGG'")
-        _bounded(header[1] - FILE_HEADER_STRUCT.size, FILE_HEADER_STRUCT.size)
-        raw.read(header[1] - FILE_HEADER_STRUCT.size)
-        self.offset = header[1]
+        rest = header[1] - FILE_HEADER_STRUCT.size
+        if not 0 <= rest <= MAX_OBJECT:
+            raise BLFError(f"an object of {rest} bytes at byte {FILE_HEADER_STRUCT.size} "
+                           f"(at most {MAX_OBJECT} are read)")
+        self._stream.read(rest)
         self.start_timestamp = systemtime_to_timestamp(header[14:22])
         self.stop_timestamp = systemtime_to_timestamp(header[22:30])
         start, stop = self.start_timestamp, self.stop_timestamp
@@ -110,53 +158,65 @@ class BLFReader:
 
     def _containers(self) -> Iterator[tuple[int, int, bytes | None]]:
         """(object number, byte in the file, its data inflated or None where
-        skipped) for each container of the file."""
-        read = self._raw.read
+        skipped) for each container of the file. Where the file's objects
+        lose their framing (no object header where one was due, a size out
+        of bounds), the bytes up to the next container header are skipped."""
+        stream = self._stream
         while True:
-            offset = self.offset
-            data = read(_BASE)
+            offset = stream.offset
+            data = stream.read(_BASE)
             if not data:
                 return
-            if len(data) < _BASE:
-                raise BLFError(f"an object header cut short at byte {offset}")
-            signature, _, _, size, kind = OBJ_HEADER_BASE_STRUCT.unpack(data)
-            if signature != b"LOBJ":
-                raise BLFError(f"no object at byte {offset}")
-            _bounded(size - _BASE, offset)
-            body = read(size - _BASE)
-            read(size % 4)  # padding
-            self.offset += size + size % 4
             self.objects += 1
             number = self.objects
+            if len(data) < _BASE:
+                self._bad(number, "", f"an object header cut short at byte {offset} by the end of the file")
+                return
+            signature, _, _, size, kind = OBJ_HEADER_BASE_STRUCT.unpack(data)
+            if signature != b"LOBJ" or not _BASE <= size <= _BASE + MAX_OBJECT:
+                what = "no object" if signature != b"LOBJ" else f"an object of {size} bytes"
+                stream.unread(data[1:])
+                skipped, found = stream.skip_to_container()
+                self._bad(number, "", f"{what} at byte {offset}: {1 + skipped} bytes skipped to "
+                                      f"{'the next container' if found else 'the end of the file'}")
+                yield number, offset, None
+                continue
+            body = stream.read(size - _BASE)
+            padding = stream.read(size % 4)
             if len(body) < size - _BASE:
                 self._cut = True
                 self._bad(number, "", f"an object at byte {offset} cut short by the end of the file "
                                       f"({_BASE + len(body)} of its {size} bytes)")
             if kind != LOG_CONTAINER:
                 continue
-            yield number, offset, self._inflate(body, number, offset)
+            data, unused = self._inflate(body, number, offset)
+            if b"LOBJ" in unused:  # its size is wrong: the objects after its data are read on
+                stream.unread(unused + padding)
+            yield number, offset, data
 
-    def _inflate(self, body: bytes, number: int, offset: int) -> bytes | None:
+    def _inflate(self, body: bytes, number: int, offset: int) -> tuple[bytes | None, bytes]:
+        """A container's objects (None where it cannot be read), and what
+        its body holds past its compressed data."""
         where = f"a container at byte {offset}"
         if len(body) < LOG_CONTAINER_STRUCT.size:
             self._bad(number, "", f"{where}: {len(body)} bytes, not even its header")
-            return None
+            return None, b""
         method, _ = LOG_CONTAINER_STRUCT.unpack_from(body)
         if method == NO_COMPRESSION:
-            return body[LOG_CONTAINER_STRUCT.size:]
+            return body[LOG_CONTAINER_STRUCT.size:], b""
         if method != ZLIB_DEFLATE:
             self._bad(number, "", f"{where}: an unknown compression method {method}")
-            return None
+            return None, b""
         inflate = zlib.decompressobj()
         try:
             data = inflate.decompress(memoryview(body)[LOG_CONTAINER_STRUCT.size:], MAX_OBJECT)
         except zlib.error as exc:
             self._bad(number, "", f"{where}: does not inflate ({exc})")
-            return None
+            return None, b""
         if inflate.unconsumed_tail:
             self._bad(number, "", f"{where} inflates past {MAX_OBJECT} bytes")
-            return None
-        return data
+            return None, b""
+        return data, inflate.unused_data
 
     # -- the objects of a container --------------------------------------------------
     def _frames(self, data: bytes, number: int, offset: int,
