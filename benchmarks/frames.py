@@ -9,7 +9,9 @@
    writers (candump .log, BLF, ASC), `candiag replay`'s path (reading with
    candiag.buslog, the engine, the summary) side by side with a bare
    `can.LogReader` loop over the same file, alternately, the best of three
-   each; the ratio (goal <= 2). `--only logs` runs this part alone.
+   each; the ratio (goal <= 2), of the wall time and of the CPU time (which
+   other load on the machine does not count). `--only logs` runs this part
+   alone.
 3. Live: a sender thread on a python-can virtual bus at a full 1 Mbit/s
    classic CAN load (about 8,500 frames/s) for a few seconds, our FrameSource
    + observers on the other end: frames lost and CPU of the receiving side
@@ -124,18 +126,23 @@ def bench_replay_log(n: int, suffix: str, runs: int = 3) -> dict:
             for msg in frames:
                 logger.on_message_received(msg)
         del frames
-        bare, ours = [], []
+        bare, ours, bare_cpu, ours_cpu = [], [], [], []
         for _ in range(runs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             count = sum(1 for _ in can.LogReader(path))
             bare.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
+            bare_cpu.append(time.process_time() - c0)
+            t0, c0 = time.perf_counter(), time.process_time()
             _, engine, error = replay_frames(model, read_log(path))
             engine.summary()
             ours.append(time.perf_counter() - t0)
+            ours_cpu.append(time.process_time() - c0)
             assert error is None and engine.frames == count == n, (error, engine.frames, count)
+    # the CPU time beside the wall time: on a shared machine the wall time
+    # also counts the waits for a core that other processes hold
     return {"format": suffix, "frames": n, "bare_s": round(min(bare), 3), "replay_s": round(min(ours), 3),
-            "ratio": round(min(ours) / min(bare), 2)}
+            "ratio": round(min(ours) / min(bare), 2), "bare_cpu_s": round(min(bare_cpu), 3),
+            "replay_cpu_s": round(min(ours_cpu), 3), "cpu_ratio": round(min(ours_cpu) / min(bare_cpu), 2)}
 
 
 ABS_DBC = Path(__file__).resolve().parents[1] / "tests" / "data" / "abs.dbc"
@@ -386,7 +393,8 @@ def _print(result: dict) -> None:
     for log in result.get("replay_logs", ()):
         print(f"replay of a {log['format']} file of {log['frames']:,} frames: {log['replay_s']} s, a bare "
               f"can.LogReader loop {log['bare_s']} s: replay/bare = {log['ratio']}  (goal <= 2)  "
-              f"[{'pass' if log['ratio'] <= 2 else 'FAIL'}]")
+              f"[{'pass' if log['ratio'] <= 2 else 'FAIL'}]; CPU time {log['replay_cpu_s']} s against "
+              f"{log['bare_cpu_s']} s: {log['cpu_ratio']}")
     runs = [(result[key], how) for key, how in (("live", "a wake-up per frame"),
                                                 ("live_batched", "batches, 100 ms apart at most (the agent's)"))
             if key in result]
