@@ -196,7 +196,7 @@ def test_objects_python_cans_writer_does_not_make_read_as_python_can_reads_them(
         assert got[7].data == bytes(range(16)) + bytes(4) and got[7].dlc == 20
 
 
-def test_the_real_blf_from_python_cans_tests(tmp_path):
+def test_the_real_blf_from_python_cans_tests():
     """Two CAN_ERROR_EXT objects and an object of a kind neither reader
     takes, in one uncompressed container; the header has no times."""
     got = assert_same_frames(DATA / "test_CanErrorFrameExt.blf")
