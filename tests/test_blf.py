@@ -388,3 +388,14 @@ def test_replay_judges_what_comes_after_a_broken_container(tmp_path, capsys):
     main(["replay", ROBOT, str(path)])
     assert f"skipped 1 unreadable object(s) of {summary['lines']}: object {number}: a container at byte" \
         in capsys.readouterr().out
+
+
+def test_learn_names_a_blfs_skipped_container(tmp_path, capsys):
+    """As replay does: the rest is learned from, the skipped object named."""
+    broken = bytearray(container(frames_of(10, 10)))
+    broken[40:60] = b"\xff" * 20
+    path = tmp_path / "broken.blf"
+    blf_file(path, [container(frames_of(10)), bytes(broken), container(frames_of(10, 20))])
+    assert main(["model", "learn", str(path), "-o", str(tmp_path / "learned.yaml")]) == 0
+    assert "broken.blf: 1 unreadable object skipped (the first: object 2: a container at byte " \
+        f"{FILE_HEADER_SIZE + len(container(frames_of(10)))}: does not inflate" in capsys.readouterr().err

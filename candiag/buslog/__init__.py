@@ -117,6 +117,12 @@ class BusLog:
             self.bad.append(BadLine(line, text[:120], reason))
 
     @property
+    def unit(self) -> str:
+        """What ``lines`` and a bad line's number count: lines, or a BLF's
+        own objects (its containers)."""
+        return "object" if self.format == "blf" else "line"
+
+    @property
     def unreadable(self) -> bool:
         """Some part of the log could not be read."""
         return bool(self.skipped or self.error)

@@ -66,7 +66,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(TimelineEvent(summary["judged_to_s"], "summary", extra=summary).to_json()))
     else:
-        _print_summary(engine, summary, log.format)
+        _print_summary(engine, summary, log.unit)
     if engine.faults:
         return 1
     unreadable = log.unreadable or engine.timestamps.counts["not_a_time"] or engine.frames == 0
@@ -86,7 +86,7 @@ def _line(event: TimelineEvent) -> str:
     return f"{t}  {event.event:<10}  {event.observer}: {event.detail}"
 
 
-def _print_summary(engine: ReplayEngine, summary: dict, fmt: str) -> None:
+def _print_summary(engine: ReplayEngine, summary: dict, unit: str) -> None:
     print(f"{engine.frames} frames over {engine.last_frame:.3f} s, settle {engine.monitor.settle_s * 1e3:g} ms")
     if summary["end_from"] is not None:
         print(f"judged to {summary['judged_to_s']:.3f} s, the end of the recording ({summary['end_from']})")
@@ -96,7 +96,6 @@ def _print_summary(engine: ReplayEngine, summary: dict, fmt: str) -> None:
     if summary["waiting"]:
         print(f"still waiting when the log ended: {', '.join(summary['waiting'])}")
     if summary["skipped_lines"]:
-        unit = "object" if fmt == "blf" else "line"  # a BLF's: the file's objects (its containers)
         first = "; ".join(f"{unit} {b['line']}: {b['reason']}" for b in summary["bad_lines"])
         print(f"skipped {summary['skipped_lines']} unreadable {unit}(s) of {summary['lines']}: {first}")
     stamps = summary["timestamps"]

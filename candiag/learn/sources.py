@@ -47,10 +47,10 @@ def learn_logs(learner: BusLearner, paths: Sequence[str]) -> None:
         if log.error:  # the reading stopped early: what came after is not known
             raise AdapterError(log.error)
         if log.skipped:  # as replay does: the rest is learned from, the skipped named
-            first = log.bad[0]
+            first, unit = log.bad[0], log.unit
             learner.read_notes.append(
-                f"{path}: {log.skipped} unreadable line{'s' if log.skipped != 1 else ''} skipped "
-                f"(the first: line {first.line}: {first.reason})")
+                f"{path}: {log.skipped} unreadable {unit}{'s' if log.skipped != 1 else ''} skipped "
+                f"(the first: {unit} {first.line}: {first.reason})")
 
 
 def open_bus(interface: str, channel: str, bitrate: int | None = None):  # -> can.BusABC
