@@ -6,9 +6,12 @@ the rest read)."""
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import random
+import subprocess
+import sys
 import zlib
 from collections import Counter
 from pathlib import Path
@@ -399,3 +402,19 @@ def test_learn_names_a_blfs_skipped_container(tmp_path, capsys):
     assert main(["model", "learn", str(path), "-o", str(tmp_path / "learned.yaml")]) == 0
     assert "broken.blf: 1 unreadable object skipped (the first: object 2: a container at byte " \
         f"{FILE_HEADER_SIZE + len(container(frames_of(10)))}: does not inflate" in capsys.readouterr().err
+
+
+def test_a_gzipped_blf_and_one_on_standard_input_read_the_same(tmp_path):
+    """Neither can seek: the reader only reads on (and puts back what a
+    search read too far)."""
+    path = tmp_path / "variety.blf"
+    write_blf(path, variety(500), max_container_size=1000)
+    expected = [fields(f) for f in theirs(path)]
+    packed = tmp_path / "variety.blf.gz"
+    packed.write_bytes(gzip.compress(path.read_bytes()))
+    log = read_log(str(packed))
+    assert [fields(f) for f in log] == expected and log.error is None and log.skipped == 0
+    proc = subprocess.run([sys.executable, "-m", "candiag", "replay", ROBOT, "-", "--format", "blf", "--json"],
+                          input=path.read_bytes(), capture_output=True, timeout=60)
+    summary = json.loads(proc.stdout.decode().splitlines()[-1])
+    assert summary["frames"] == len(expected) and summary["read_error"] is None, proc.stderr
