@@ -319,6 +319,15 @@ def test_the_files_objects_losing_their_framing_are_read_on_at_the_next_containe
     assert [int.from_bytes(f.data, "little") for f in frames] == list(range(20))
     assert [(b.line, b.reason) for b in log.bad] == [
         (3, f"no object at byte {offset + size}: {size % 4} bytes skipped to the next container")]
+    # an uncompressed container whose size took in the next: not read, but said
+    third = container(frames_of(5, 5), False)
+    size = OBJ_HEADER_BASE_STRUCT.unpack_from(third)[3]
+    second = container(frames_of(5, 10))
+    third = third[:8] + (size + len(second)).to_bytes(4, "little") + third[12:]
+    blf_file(path, [first, third, second])
+    frames, log = read(path)
+    assert len(frames) == 10
+    assert log.bad[0].reason == f"a container inside a container at byte 240 of the container at byte {offset}: skipped"
     # a size out of bounds, and junk to the end of the file
     blf_file(path, [first, OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", 16, 1, 2 ** 31, LOG_CONTAINER) + bytes(99)])
     frames, log = read(path)

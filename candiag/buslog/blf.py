@@ -291,6 +291,8 @@ class BLFReader:
             return None
         need = _BODY.get(kind)
         if need is None:  # not a frame
+            if kind == LOG_CONTAINER:  # the size of the one it is in took in the next
+                self._skipped(number, offset, pos, "a container inside a container")
             return None
         if body + need > end:
             self._skipped(number, offset, pos, f"an object of type {kind} of {end - pos} bytes, "
