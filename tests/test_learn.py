@@ -101,7 +101,7 @@ def test_heartbeat_period_is_its_round_setting():
 def test_the_robot_bus_becomes_the_robots_bus_observers(tmp_path, capsys):
     path, model = learned_model(tmp_path, robot_bus(seconds=5))
     obs = model.observers
-    assert {o: obs[o].type.value for o in obs} == {
+    assert {o: obs[o].type.value for o in obs if not obs[o].params.get("implicit")} == {
         "sync": "periodic_frame", "node2_tpdo1": "periodic_frame",
         "node2_tpdo1_after_sync": "conditional_frame", "node3_tpdo1": "periodic_frame",
         "node3_tpdo1_after_sync": "conditional_frame", "node2_heartbeat": "heartbeat",
@@ -175,7 +175,7 @@ def test_event_driven_ids_get_no_periodic_bound(tmp_path, capsys):
     frames.sort(key=lambda m: m.timestamp)
     path, model = learned_model(tmp_path, frames)
     text = path.read_text()
-    assert set(model.observers) == {"frame_0x100", "can0_state"}
+    assert {o for o, spec in model.observers.items() if not spec.params.get("implicit")} == {"frame_0x100", "can0_state"}
     assert "frame_0x300 (0x300): event-driven, no periodic bound" in text
     assert "frame_0x400 (0x400): too rare to judge" in text
     log = tmp_path / "bus.log"
