@@ -1,0 +1,312 @@
+"""The diagnosis kernel of two trees side by side, on the same problems.
+
+    .venv/bin/python benchmarks/diagnosis_compare.py BEFORE [--after AFTER]
+        [--rounds N] [--repeats N] [--seeds N] [--sizes ...] [--families ...]
+        [--max-k K] [--limit 1.10] [--json]
+
+BEFORE and AFTER are git revisions of this repository (extracted with
+``git archive`` into a temporary directory) or directories holding a
+checkout; AFTER defaults to this checkout as it is on disk. Each tree
+builds its own problems with its own ``benchmarks/generators.py`` from the
+same seeds (the seeds, the fault draws and the cells of
+``benchmarks/diagnosis.py``), so a model the two trees describe
+differently (say with and without fault modes) is diagnosed by each the
+way that tree would.
+
+A worker process per tree (this script with ``--worker TREE``, the tree
+first on ``sys.path``) times, per problem, the kernel end to end as
+``diagnosis.py`` does (``Kernel.diagnose``, ``r.conflicts``, ``r.first()``;
+best of ``--repeats`` calls), and per model ``Kernel(model)`` (the compile
+step; best of ``--repeats``). The two workers take turns model by model,
+``--rounds`` times each, in the order before, after, after, before, ... so
+that the machine's load falls on both alike; per problem the best of all
+rounds counts. Per cell (n, family, k) the ratio after/before of the p50 and of
+the p99 over the seeds is printed, the worst cell first, and per (n,
+family) the ratio of the median compile time. The problems' faults and
+cardinalities are compared too (they should be the same; a difference is
+counted, not hidden).
+
+Exit status: 0 every ratio within ``--limit``, 1 some ratio over it (or a
+problem differs between the trees), 2 a usage error or a worker that failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import io
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+#: the cells of diagnosis.py --quick, with more seeds at 10,000
+DEFAULT_SEEDS = {15: 10, 100: 10, 1000: 10, 10000: 5}
+#: calls per problem in a run (the best counts): many where a call takes
+#: microseconds, so that one preemption does not decide
+DEFAULT_REPEATS = {15: 25, 100: 25, 1000: 9, 10000: 3}
+
+
+# -- the worker: one tree, serving one model at a time ---------------------
+
+def worker(tree: str, max_k: int) -> None:
+    """Read ``family n seed repeats`` lines; for each, print the model's
+    compile time and per problem its end-to-end time, faults and
+    cardinality (one JSON object a line), then ``{"what": "done"}``. The
+    last model is kept: the next round on it generates nothing."""
+    sys.path.insert(0, os.path.join(tree, "benchmarks"))
+    sys.path.insert(0, tree)
+    import candiag
+    from candiag.diagnosis.kernel import Kernel
+    from generators import generate, problem
+
+    if not os.path.abspath(candiag.__file__).startswith(os.path.abspath(tree) + os.sep):
+        raise SystemExit(f"error: candiag imported from {candiag.__file__}, not from {tree}")
+    out = sys.stdout
+    last: tuple | None = None
+    for line in sys.stdin:
+        family, n_text, seed_text, repeats_text = line.split()
+        n, seed, repeats = int(n_text), int(seed_text), int(repeats_text)
+        if last is None or last[0] != (family, n, seed):
+            model = generate(family, n, seed)
+            last = ((family, n, seed), model,
+                    [(k, problem(family, n, seed, k, model)) for k in range(1, max_k + 1)])
+        _, model, problems = last
+        gc.collect()
+        best = None
+        for _ in range(repeats):
+            t0 = time.perf_counter_ns()
+            kernel = Kernel(model)
+            t = time.perf_counter_ns() - t0
+            best = t if best is None or t < best else best
+        out.write(json.dumps({"what": "compile", "n": n, "family": family, "seed": seed,
+                              "ms": best / 1e6}) + "\n")
+        for k, found in problems:
+            if found is None:
+                continue
+            obs = found.observations
+            best = None
+            for _ in range(repeats):
+                t0 = time.perf_counter_ns()
+                r = kernel.diagnose(obs)
+                r.conflicts
+                r.first()
+                t = time.perf_counter_ns() - t0
+                best = t if best is None or t < best else best
+            out.write(json.dumps({"what": "e2e", "n": n, "family": family, "seed": seed, "k": k,
+                                  "ms": best / 1e6, "faults": list(found.faults),
+                                  "cardinality": r.cardinality}) + "\n")
+        out.write('{"what": "done"}\n')
+        out.flush()
+
+
+# -- the trees ------------------------------------------------------------------
+
+def checkout(rev: str, into: str) -> str:
+    """A directory with ``rev``'s tree: ``rev`` itself if it is a directory,
+    else ``git archive rev`` unpacked under ``into``."""
+    if os.path.isdir(rev):
+        if not os.path.isdir(os.path.join(rev, "candiag")):
+            raise SystemExit(f"error: {rev} holds no candiag checkout (no candiag/ in it)")
+        return os.path.abspath(rev)
+    proc = subprocess.run(["git", "-C", ROOT, "archive", "--format=tar", rev, "candiag", "benchmarks"],
+                          capture_output=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"error: git archive {rev}: {proc.stderr.decode(errors='replace').strip()}")
+    dest = os.path.join(into, rev.replace("/", "_"))
+    with tarfile.open(fileobj=io.BytesIO(proc.stdout)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest
+
+
+class Worker:
+    """A worker process on one tree."""
+
+    def __init__(self, tree: str, max_k: int) -> None:
+        self.tree = tree
+        self.proc = subprocess.Popen(
+            [sys.executable, os.path.abspath(__file__), "--worker", tree, "--max-k", str(max_k)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+
+    def run(self, family: str, n: int, seed: int, repeats: int) -> list[dict]:
+        self.proc.stdin.write(f"{family} {n} {seed} {repeats}\n")
+        self.proc.stdin.flush()
+        records = []
+        for line in self.proc.stdout:
+            rec = json.loads(line)
+            if rec["what"] == "done":
+                return records
+            records.append(rec)
+        raise SystemExit(f"error: the worker on {self.tree} exited {self.proc.wait()} "
+                         f"at family={family} n={n} seed={seed}")
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+# -- the comparison ----------------------------------------------------------------
+
+def best_of(runs: list[list[dict]]) -> dict[tuple, dict]:
+    """Per problem (and per model's compile), the record of its best round."""
+    best: dict[tuple, dict] = {}
+    for records in runs:
+        for rec in records:
+            key = (rec["what"], rec["n"], rec["family"], rec["seed"], rec.get("k"))
+            if key not in best or rec["ms"] < best[key]["ms"]:
+                best[key] = rec
+    return best
+
+
+def compare(before: dict[tuple, dict], after: dict[tuple, dict], percentile) -> tuple[list[dict], list[dict], list[str]]:
+    """Rows per cell (n, family, k) and per (n, family) compile, and the
+    problems that differ between the trees."""
+    cells: dict[tuple, tuple[list[float], list[float]]] = {}
+    compiles: dict[tuple, tuple[list[float], list[float]]] = {}
+    differ: list[str] = []
+    for key, b in before.items():
+        a = after.get(key)
+        if a is None:
+            differ.append(f"{key}: only in before")
+            continue
+        what, n, family, seed, k = key
+        if what == "compile":
+            pair = compiles.setdefault((n, family), ([], []))
+        else:
+            pair = cells.setdefault((n, family, k), ([], []))
+            if a["faults"] != b["faults"] or a["cardinality"] != b["cardinality"]:
+                differ.append(f"n={n} family={family} k={k} seed={seed}: before faults={b['faults']} "
+                              f"cardinality {b['cardinality']}, after faults={a['faults']} "
+                              f"cardinality {a['cardinality']}")
+        pair[0].append(b["ms"])
+        pair[1].append(a["ms"])
+    differ.extend(f"{key}: only in after" for key in after if key not in before)
+
+    cell_rows = []
+    for (n, family, k), (b, a) in cells.items():
+        b50, a50, b99, a99 = percentile(b, 0.5), percentile(a, 0.5), percentile(b, 0.99), percentile(a, 0.99)
+        cell_rows.append({"n": n, "family": family, "k": k, "problems": len(b),
+                          "before_p50_ms": b50, "after_p50_ms": a50, "p50_ratio": a50 / b50,
+                          "before_p99_ms": b99, "after_p99_ms": a99, "p99_ratio": a99 / b99})
+    cell_rows.sort(key=lambda r: -max(r["p50_ratio"], r["p99_ratio"]))
+    compile_rows = []
+    for (n, family), (b, a) in compiles.items():
+        b50, a50 = percentile(b, 0.5), percentile(a, 0.5)
+        compile_rows.append({"n": n, "family": family, "models": len(b), "before_ms": b50,
+                             "after_ms": a50, "ratio": a50 / b50})
+    compile_rows.sort(key=lambda r: -r["ratio"])
+    return cell_rows, compile_rows, differ
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("before", nargs="?", help="git revision or directory of the tree before")
+    ap.add_argument("--after", default=ROOT, help="git revision or directory of the tree after "
+                                                  "(default: this checkout, as on disk)")
+    ap.add_argument("--rounds", type=int, default=3, help="runs of each tree, interleaved (default 3)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="calls per problem (and per compile) in a run, the best counts "
+                         "(default 25 up to 100 components, 9 at 1,000, 3 at 10,000)")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="seeds a cell (default 10; 5 at 10,000)")
+    ap.add_argument("--sizes", type=str, default=None, help="comma-separated sizes (default 15,100,1000,10000)")
+    ap.add_argument("--families", type=str, default=None, help="comma-separated (default all five)")
+    ap.add_argument("--max-k", type=int, default=5, help="most simultaneous faults (default 5)")
+    ap.add_argument("--limit", type=float, default=1.10, help="the ratio after/before allowed (default 1.10)")
+    ap.add_argument("--json", action="store_true", help="one JSON object a line instead of tables")
+    ap.add_argument("--worker", metavar="TREE", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.rounds < 1 or (args.repeats is not None and args.repeats < 1) or (args.seeds is not None and args.seeds < 1):
+        ap.error("--rounds, --repeats and --seeds take a number >= 1")
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(DEFAULT_SEEDS)
+    except ValueError:
+        ap.error(f"--sizes: expected comma-separated integers, got {args.sizes!r}")
+    if args.worker is not None:
+        worker(args.worker, args.max_k)
+        return 0
+    if args.before is None:
+        ap.error("the tree before (a git revision or a directory) is required")
+
+    sys.path.insert(0, HERE)
+    from diagnosis import percentile
+    from generators import FAMILIES
+
+    args.families = args.families.split(",") if args.families else list(FAMILIES)
+    unknown = [f for f in args.families if f not in FAMILIES]
+    if unknown:
+        ap.error(f"unknown family {', '.join(unknown)}; known: {', '.join(FAMILIES)}")
+    args.seeds_for = lambda n: args.seeds if args.seeds is not None else DEFAULT_SEEDS.get(n, 10)
+    args.repeats_for = lambda n: args.repeats if args.repeats is not None else DEFAULT_REPEATS.get(n, 3)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="candiag-compare-") as tmp:
+        trees = (checkout(args.before, tmp), checkout(args.after, tmp))
+        workers = [Worker(tree, args.max_k) for tree in trees]
+        runs: tuple[list, list] = ([], [])
+        turn = 0
+        try:
+            for n in sizes:
+                t_size = time.perf_counter()
+                for family in args.families:
+                    for seed in range(args.seeds_for(n)):
+                        for _ in range(args.rounds):  # before, after, after, before, ...
+                            for side in ((0, 1) if turn % 2 == 0 else (1, 0)):
+                                runs[side].append(workers[side].run(family, n, seed, args.repeats_for(n)))
+                            turn += 1
+                log(f"# n={n}: {time.perf_counter() - t_size:.1f} s")
+        finally:
+            for w in workers:
+                w.close()
+    cell_rows, compile_rows, differ = compare(best_of(runs[0]), best_of(runs[1]), percentile)
+    over = [r for r in cell_rows if max(r["p50_ratio"], r["p99_ratio"]) > args.limit]
+    over_compile = [r for r in compile_rows if r["ratio"] > args.limit]
+    if args.json:
+        for r in cell_rows + compile_rows:
+            print(json.dumps({key: round(v, 4) if isinstance(v, float) else v for key, v in r.items()}))
+    else:
+        print(f"before {args.before}, after {args.after}; best of {args.rounds} interleaved rounds x "
+              f"{', '.join(f'{args.repeats_for(n)} at n={n}' for n in sizes)} calls per problem; "
+              f"ratio = after / before, the worst first")
+        head = (f"{'n':>6} {'family':<10} {'k':>2} {'probs':>5} {'p50_before':>10} {'p50_after':>10} "
+                f"{'p50_x':>6} {'p99_before':>10} {'p99_after':>10} {'p99_x':>6}")
+        print(head)
+        print("-" * len(head))
+        for r in cell_rows:
+            print(f"{r['n']:>6} {r['family']:<10} {r['k']:>2} {r['problems']:>5} "
+                  f"{r['before_p50_ms']:>10.4f} {r['after_p50_ms']:>10.4f} {r['p50_ratio']:>6.3f} "
+                  f"{r['before_p99_ms']:>10.4f} {r['after_p99_ms']:>10.4f} {r['p99_ratio']:>6.3f}")
+        print()
+        print("Kernel(model) compile, median over the models (ms), the worst first:")
+        for r in compile_rows:
+            print(f"{r['n']:>6} {r['family']:<10} {r['models']:>3} models {r['before_ms']:>10.3f} "
+                  f"{r['after_ms']:>10.3f} {r['ratio']:>6.3f}")
+        print()
+        if cell_rows:
+            worst50 = max(cell_rows, key=lambda r: r["p50_ratio"])
+            worst99 = max(cell_rows, key=lambda r: r["p99_ratio"])
+            print(f"worst p50 ratio {worst50['p50_ratio']:.3f} (n={worst50['n']} {worst50['family']} "
+                  f"k={worst50['k']}), worst p99 ratio {worst99['p99_ratio']:.3f} (n={worst99['n']} "
+                  f"{worst99['family']} k={worst99['k']})")
+        if compile_rows:
+            worst = compile_rows[0]
+            print(f"worst compile ratio {worst['ratio']:.3f} (n={worst['n']} {worst['family']})")
+        print(f"cells over {args.limit:g}x: {len(over)} of {len(cell_rows)}; compile over: "
+              f"{len(over_compile)} of {len(compile_rows)}; problems that differ: {len(differ)}; "
+              f"total {time.perf_counter() - t0:.1f} s")
+    for line in differ[:20]:
+        log("!!! " + line)
+    return 1 if over or over_compile or differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
