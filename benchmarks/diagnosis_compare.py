@@ -20,14 +20,16 @@ best of ``--repeats`` calls), and per model ``Kernel(model)`` (the compile
 step; best of ``--repeats``). The two workers take turns model by model,
 ``--rounds`` times each, in the order before, after, after, before, ... so
 that the machine's load falls on both alike; per problem the best of all
-rounds counts. Per cell (n, family, k) the ratio after/before of the p50 and of
-the p99 over the seeds is printed, the worst cell first, and per (n,
-family) the ratio of the median compile time. The problems' faults and
-cardinalities are compared too (they should be the same; a difference is
-counted, not hidden).
+rounds counts. The ratio after/before of the p50 and of the p99 is
+printed per (n, family) over every k and seed, then per cell (n, family,
+k) over the seeds, the worst first, and per (n, family) the ratio of the
+median compile time. The problems' faults and cardinalities are compared
+too (they should be the same; a difference is counted, not hidden).
 
-Exit status: 0 every ratio within ``--limit``, 1 some ratio over it (or a
-problem differs between the trees), 2 a usage error or a worker that failed.
+Exit status: 0 every (n, family) ratio (p50, p99, compile) within
+``--limit``, 1 some over it (or a problem that differs between the trees),
+2 a usage error or a worker that failed. A cell of 10 seeds and one k is
+shown, not judged: on a shared machine its p99 is one problem.
 """
 
 from __future__ import annotations
@@ -164,9 +166,22 @@ def best_of(runs: list[list[dict]]) -> dict[tuple, dict]:
     return best
 
 
-def compare(before: dict[tuple, dict], after: dict[tuple, dict], percentile) -> tuple[list[dict], list[dict], list[str]]:
-    """Rows per cell (n, family, k) and per (n, family) compile, and the
-    problems that differ between the trees."""
+def _ratio_row(n: int, family: str, k: int | None, b: list[float], a: list[float], percentile) -> dict:
+    b50, a50, b99, a99 = percentile(b, 0.5), percentile(a, 0.5), percentile(b, 0.99), percentile(a, 0.99)
+    return {"n": n, "family": family, "k": k, "problems": len(b),
+            "before_p50_ms": b50, "after_p50_ms": a50, "p50_ratio": a50 / b50,
+            "before_p99_ms": b99, "after_p99_ms": a99, "p99_ratio": a99 / b99}
+
+
+def _worst_first(rs: list[dict]) -> list[dict]:
+    return sorted(rs, key=lambda r: -max(r["p50_ratio"], r["p99_ratio"]))
+
+
+def compare(before: dict[tuple, dict], after: dict[tuple, dict],
+            percentile) -> tuple[list[dict], list[dict], list[dict], list[str]]:
+    """Rows per (n, family) over every k (``k`` None), per cell (n,
+    family, k) and per (n, family) compile, and the problems that differ
+    between the trees."""
     cells: dict[tuple, tuple[list[float], list[float]]] = {}
     compiles: dict[tuple, tuple[list[float], list[float]]] = {}
     differ: list[str] = []
@@ -188,20 +203,32 @@ def compare(before: dict[tuple, dict], after: dict[tuple, dict], percentile) -> 
         pair[1].append(a["ms"])
     differ.extend(f"{key}: only in after" for key in after if key not in before)
 
-    cell_rows = []
-    for (n, family, k), (b, a) in cells.items():
-        b50, a50, b99, a99 = percentile(b, 0.5), percentile(a, 0.5), percentile(b, 0.99), percentile(a, 0.99)
-        cell_rows.append({"n": n, "family": family, "k": k, "problems": len(b),
-                          "before_p50_ms": b50, "after_p50_ms": a50, "p50_ratio": a50 / b50,
-                          "before_p99_ms": b99, "after_p99_ms": a99, "p99_ratio": a99 / b99})
-    cell_rows.sort(key=lambda r: -max(r["p50_ratio"], r["p99_ratio"]))
+    families: dict[tuple, tuple[list[float], list[float]]] = {}
+    for (n, family, _k), (b, a) in cells.items():
+        pair = families.setdefault((n, family), ([], []))
+        pair[0].extend(b)
+        pair[1].extend(a)
+    family_rows = _worst_first([_ratio_row(n, f, None, b, a, percentile) for (n, f), (b, a) in families.items()])
+    cell_rows = _worst_first([_ratio_row(n, f, k, b, a, percentile) for (n, f, k), (b, a) in cells.items()])
     compile_rows = []
     for (n, family), (b, a) in compiles.items():
         b50, a50 = percentile(b, 0.5), percentile(a, 0.5)
         compile_rows.append({"n": n, "family": family, "models": len(b), "before_ms": b50,
                              "after_ms": a50, "ratio": a50 / b50})
     compile_rows.sort(key=lambda r: -r["ratio"])
-    return cell_rows, compile_rows, differ
+    return family_rows, cell_rows, compile_rows, differ
+
+
+def _table(rs: list[dict]) -> list[str]:
+    head = (f"{'n':>6} {'family':<10} {'k':>3} {'probs':>5} {'p50_before':>10} {'p50_after':>10} "
+            f"{'p50_x':>6} {'p99_before':>10} {'p99_after':>10} {'p99_x':>6}")
+    lines = [head, "-" * len(head)]
+    for r in rs:
+        lines.append(f"{r['n']:>6} {r['family']:<10} {r['k'] if r['k'] is not None else 'all':>3} "
+                     f"{r['problems']:>5} {r['before_p50_ms']:>10.4f} {r['after_p50_ms']:>10.4f} "
+                     f"{r['p50_ratio']:>6.3f} {r['before_p99_ms']:>10.4f} {r['after_p99_ms']:>10.4f} "
+                     f"{r['p99_ratio']:>6.3f}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -267,40 +294,39 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             for w in workers:
                 w.close()
-    cell_rows, compile_rows, differ = compare(best_of(runs[0]), best_of(runs[1]), percentile)
-    over = [r for r in cell_rows if max(r["p50_ratio"], r["p99_ratio"]) > args.limit]
+    family_rows, cell_rows, compile_rows, differ = compare(best_of(runs[0]), best_of(runs[1]), percentile)
+    over = [r for r in family_rows if max(r["p50_ratio"], r["p99_ratio"]) > args.limit]
     over_compile = [r for r in compile_rows if r["ratio"] > args.limit]
     if args.json:
-        for r in cell_rows + compile_rows:
+        for r in family_rows + cell_rows + compile_rows:
             print(json.dumps({key: round(v, 4) if isinstance(v, float) else v for key, v in r.items()}))
     else:
         print(f"before {args.before}, after {args.after}; best of {args.rounds} interleaved rounds x "
               f"{', '.join(f'{args.repeats_for(n)} at n={n}' for n in sizes)} calls per problem; "
               f"ratio = after / before, the worst first")
-        head = (f"{'n':>6} {'family':<10} {'k':>2} {'probs':>5} {'p50_before':>10} {'p50_after':>10} "
-                f"{'p50_x':>6} {'p99_before':>10} {'p99_after':>10} {'p99_x':>6}")
-        print(head)
-        print("-" * len(head))
-        for r in cell_rows:
-            print(f"{r['n']:>6} {r['family']:<10} {r['k']:>2} {r['problems']:>5} "
-                  f"{r['before_p50_ms']:>10.4f} {r['after_p50_ms']:>10.4f} {r['p50_ratio']:>6.3f} "
-                  f"{r['before_p99_ms']:>10.4f} {r['after_p99_ms']:>10.4f} {r['p99_ratio']:>6.3f}")
+        print()
+        print("Per (n, family), every k (ms):")
+        print("\n".join(_table(family_rows)))
+        print()
+        print("Per cell (n, family, k) (ms):")
+        print("\n".join(_table(cell_rows)))
         print()
         print("Kernel(model) compile, median over the models (ms), the worst first:")
         for r in compile_rows:
             print(f"{r['n']:>6} {r['family']:<10} {r['models']:>3} models {r['before_ms']:>10.3f} "
                   f"{r['after_ms']:>10.3f} {r['ratio']:>6.3f}")
         print()
-        if cell_rows:
-            worst50 = max(cell_rows, key=lambda r: r["p50_ratio"])
-            worst99 = max(cell_rows, key=lambda r: r["p99_ratio"])
-            print(f"worst p50 ratio {worst50['p50_ratio']:.3f} (n={worst50['n']} {worst50['family']} "
-                  f"k={worst50['k']}), worst p99 ratio {worst99['p99_ratio']:.3f} (n={worst99['n']} "
-                  f"{worst99['family']} k={worst99['k']})")
+        for what, rs in (("(n, family)", family_rows), ("cell", cell_rows)):
+            if rs:
+                w50 = max(rs, key=lambda r: r["p50_ratio"])
+                w99 = max(rs, key=lambda r: r["p99_ratio"])
+                print(f"worst {what}: p50 x{w50['p50_ratio']:.3f} (n={w50['n']} {w50['family']}"
+                      f"{'' if w50['k'] is None else ' k=%d' % w50['k']}), p99 x{w99['p99_ratio']:.3f} "
+                      f"(n={w99['n']} {w99['family']}{'' if w99['k'] is None else ' k=%d' % w99['k']})")
         if compile_rows:
             worst = compile_rows[0]
-            print(f"worst compile ratio {worst['ratio']:.3f} (n={worst['n']} {worst['family']})")
-        print(f"cells over {args.limit:g}x: {len(over)} of {len(cell_rows)}; compile over: "
+            print(f"worst compile: x{worst['ratio']:.3f} (n={worst['n']} {worst['family']})")
+        print(f"(n, family) over {args.limit:g}x: {len(over)} of {len(family_rows)}; compile over: "
               f"{len(over_compile)} of {len(compile_rows)}; problems that differ: {len(differ)}; "
               f"total {time.perf_counter() - t0:.1f} s")
     for line in differ[:20]:

@@ -48,11 +48,8 @@ class CompiledModel:
 
         #: the cone of a connection whose inputs are all observed ok
         self.conn_cone0: list[frozenset[int]] = [frozenset(c) for c in self.conn_comps]
-        modes = [model.components[cid].fault_modes for cid in self.comp_ids]
         #: components whose one mode fails every output (one ok output exonerates)
-        self.strong_fault: list[bool] = [
-            len(m) == 1 and m[0].outputs_fail and not m[0].seen_by for m in modes]
-        self.strong_fault_comps: list[int] = [c for c, s in enumerate(self.strong_fault) if s]
+        self.strong_fault: list[bool] = []
         #: per component: its best mode's score and name (the ranking where
         #: no observation refutes a mode)
         self.score: list[int] = []
@@ -62,21 +59,28 @@ class CompiledModel:
         #: None where it is not seen by any),
         #: best first; which of them the observations leave decides the
         #: component's score and mode in a diagnosis
-        self.moded: list[tuple[int, tuple[tuple[int, str, bool, tuple[int, ...] | None], ...]]] = []
-        seen_obs: dict[str, list[tuple[int, ObserverType]]] = {}
-        for i, oid in enumerate(model.observers):
-            obs = model.observers[oid]
-            if obs.connection is None and obs.component is not None:
-                seen_obs.setdefault(obs.component, []).append((i, obs.type))
-        for c, (cid, comp_modes) in enumerate(zip(self.comp_ids, modes)):
+        self.moded: list[tuple[int, tuple[tuple[int, str, bool, frozenset[int] | None], ...]]] = []
+        seen_obs: dict[str, list[tuple[int, ObserverType]]] | None = None
+        components = model.components
+        for c, cid in enumerate(self.comp_ids):
+            comp_modes = components[cid].fault_modes
+            if len(comp_modes) == 1 and not comp_modes[0].seen_by:  # nothing to choose from
+                mode = comp_modes[0]
+                self.score.append(_score(mode.prior))
+                self.mode_name.append(mode.name)
+                self.strong_fault.append(mode.outputs_fail)
+                continue
+            if seen_obs is None:
+                seen_obs = _own_observers(model)
             scored = sorted(((_score(m.prior), m) for m in comp_modes), key=lambda sm: -sm[0])
             self.score.append(scored[0][0])
             self.mode_name.append(scored[0][1].name)
-            if len(comp_modes) > 1 or comp_modes[0].seen_by:
-                self.moded.append((c, tuple(
-                    (sc, m.name, m.outputs_fail,
-                     tuple(o for o, t in seen_obs.get(cid, ()) if t in m.seen_by) if m.seen_by else None)
-                    for sc, m in scored)))
+            self.strong_fault.append(False)
+            self.moded.append((c, tuple(
+                (sc, m.name, m.outputs_fail,
+                 frozenset([o for o, t in seen_obs.get(cid, ()) if t in m.seen_by]) if m.seen_by else None)
+                for sc, m in scored)))
+        self.strong_fault_comps: list[int] = [c for c, s in enumerate(self.strong_fault) if s]
         self.mode_by_id: dict[str, str] = dict(zip(self.comp_ids, self.mode_name))
 
         self.obs_ids: list[str] = list(model.observers)
@@ -86,13 +90,24 @@ class CompiledModel:
         #: per observer: component index (component observers) or -1
         self.obs_comp: list[int] = []
         self.obs_extra: list[tuple[int, ...]] = []
-        for oid in self.obs_ids:
-            obs = model.observers[oid]
+        #: per observer: components its violation also blames (Observer.suspects)
+        self.obs_suspects: list[frozenset[int]] = []
+        self.obs_types: list[ObserverType] = []
+        none: frozenset[int] = frozenset()
+        for obs in model.observers.values():
             self.obs_conn.append(conn_index[obs.connection] if obs.connection is not None else -1)
             self.obs_comp.append(comp_index[obs.component] if obs.component is not None else -1)
-            self.obs_extra.append(tuple(comp_index[x] for x in obs.extra))
-        #: per observer: components its violation also blames (Observer.suspects)
-        self.obs_suspects: list[frozenset[int]] = [
-            frozenset(comp_index[x] for x in model.observers[o].suspects) for o in self.obs_ids]
+            self.obs_extra.append(tuple([comp_index[x] for x in obs.extra]) if obs.extra else ())
+            self.obs_suspects.append(frozenset([comp_index[x] for x in obs.suspects]) if obs.suspects
+                                     else none)
+            self.obs_types.append(obs.type)
         self.has_suspects = any(self.obs_suspects)
-        self.obs_types: list[ObserverType] = [model.observers[o].type for o in self.obs_ids]
+
+
+def _own_observers(model: Model) -> dict[str, list[tuple[int, ObserverType]]]:
+    """Component id -> (index, type) of the observers of the component itself."""
+    own: dict[str, list[tuple[int, ObserverType]]] = {}
+    for i, obs in enumerate(model.observers.values()):
+        if obs.connection is None and obs.component is not None:
+            own.setdefault(obs.component, []).append((i, obs.type))
+    return own

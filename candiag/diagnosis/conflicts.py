@@ -126,20 +126,23 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
 
     modes: dict[int, tuple[int, str]] | None = None
     direct_outputs = cm.direct_outputs
-    get = states.get
     for c, comp_modes in cm.moded:
+        own = comp_violated.get(c)  # its own observers that are violated, mostly none
+        ok_output = -1  # an output observed ok: 1, none: 0, not looked for yet: -1
         rank = 0
         for score, name, outputs_fail, seen in comp_modes:
-            refuted = False
             if outputs_fail:  # an ok output refutes it
-                for j in direct_outputs[c]:
-                    if status[j] == OK:
-                        refuted = True
-                        break
-            if not refuted and seen is not None:  # it shows there, and none is violated
-                refuted = VIOLATED not in [get(o) for o in seen]
-            if refuted:
-                rank += 1
+                if ok_output < 0:
+                    ok_output = 0
+                    for j in direct_outputs[c]:
+                        if status[j] == OK:
+                            ok_output = 1
+                            break
+                if ok_output:
+                    rank += 1
+                    continue
+            if seen is not None and (own is None or seen.isdisjoint(own)):
+                rank += 1  # it shows there, and none is violated
                 continue
             if rank:
                 if modes is None:

@@ -10,7 +10,7 @@ import gc
 from dataclasses import dataclass, field
 from math import prod
 from types import MappingProxyType
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping, TypeVar
 
 from ..errors import ObservationError
 from ..model.types import Model, ObserverState
@@ -25,6 +25,9 @@ _CODES: dict[object, int] = {"ok": cf.OK, "violated": cf.VIOLATED, "unknown": cf
 
 
 _NONE: Mapping[str, str] = MappingProxyType({})
+
+_A = TypeVar("_A")
+_R = TypeVar("_R")
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ class Kernel:
 
     def __init__(self, model: Model) -> None:
         self.model = model
-        self.compiled = CompiledModel(model)
+        self.compiled = _collector_paused(CompiledModel, model)
 
     # -- observations -------------------------------------------------------
     def _states(self, observations: Mapping[str, ObserverState | str]) -> dict[int, int]:
@@ -163,15 +166,7 @@ class Kernel:
 
     # -- diagnosis ----------------------------------------------------------
     def diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
-        # the kernel makes many small objects at once: a collection in the
-        # middle would cost more than the diagnosis, so it waits until after
-        paused = gc.isenabled()
-        gc.disable()
-        try:
-            return self._diagnose(observations)
-        finally:
-            if paused:
-                gc.enable()
+        return _collector_paused(self._diagnose, observations)
 
     def _diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
         cm = self.compiled
@@ -266,6 +261,21 @@ class Kernel:
                 combos = [c + (cm.comp_ids[m],) for c in combos for m in classes.members[cls]]
             found.update(tuple(sorted(c)) for c in combos)
         return sorted(found, key=lambda s: (len(s), s))
+
+
+def _collector_paused(fn: Callable[[_A], _R], arg: _A) -> _R:
+    """``fn(arg)`` with the cyclic garbage collector paused: the kernel
+    (compiling a model, diagnosing) makes many small objects at once and no
+    cycles, and a collection in the middle would cost more than the work
+    (at 1,000 components it was a third of the compile), so it waits until
+    after."""
+    paused = gc.isenabled()
+    gc.disable()
+    try:
+        return fn(arg)
+    finally:
+        if paused:
+            gc.enable()
 
 
 def _group_list(per_part: list[list[tuple[int, ...]]], members: Mapping[int, tuple[str, ...]],
