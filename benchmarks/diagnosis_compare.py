@@ -82,7 +82,9 @@ def worker(tree: str, max_k: int) -> None:
         _, model, problems = last
         gc.collect()
         best = None
+        kernel = None
         for _ in range(repeats):
+            kernel = None  # the last one freed before the clock starts, not timed with this one
             t0 = time.perf_counter_ns()
             kernel = Kernel(model)
             t = time.perf_counter_ns() - t0

@@ -284,3 +284,76 @@ def test_kernel_and_peer_match_brute_force_with_degraded_buses() -> None:
         checked += 1
         degraded += any(m == "degraded" for d in r.diagnoses(None) for m in d.modes)
     assert checked >= 10 and degraded >= 5, (checked, degraded)
+
+
+# -- the modes a diagnosis names, against the brute force ---------------------------
+
+_BUS_MODES = (  # (name, prior factor, outputs_fail, seen by the bus state), in the model's order
+    (("dead", 1.0, True, False), ("degraded", 0.5, False, True)),  # the default
+    (("dead", 1.0, True, False), ("degraded", 3.0, False, True)),  # degraded the likelier
+    (("degraded", 2.0, False, True), ("dead", 1.0, True, False), ("flaky", 0.1, False, False)),
+    (("degraded", 1.0, False, True),),  # only seen: exonerated unless its bus state is violated
+    (("dead", 1.0, True, True), ("dead_quiet", 0.5, True, False)),  # fails everything and is seen
+)
+
+
+def _with_bus_modes(model: Model, variant: int) -> Model:
+    import dataclasses
+
+    from candiag.model.types import Mode, ObserverType
+
+    components = dict(model.components)
+    for cid, comp in model.components.items():
+        if comp.kind is Kind.BUS:
+            components[cid] = dataclasses.replace(comp, modes=tuple(
+                Mode(name, comp.prior * factor, fail, frozenset({ObserverType.BUS_STATE}) if seen else frozenset())
+                for name, factor, fail, seen in _BUS_MODES[variant]))
+    return dataclasses.replace(model, components=components)
+
+
+def _best_mode_left(model: Model, obs: dict[str, str], c: str, ok: set[str]):
+    left = [m for m in model.components[c].fault_modes if _mode_left(model, obs, c, ok, m)]
+    return max(left, key=lambda m: m.prior)  # the first of equals, as the kernel
+
+
+def test_each_diagnosis_names_the_best_mode_the_observations_leave() -> None:
+    """Buses with their modes in every order the kernel treats apart (the
+    likeliest refuted by an ok frame or by a quiet bus state, a weak mode
+    after them, a mode only seen, one that fails and is seen), the bus
+    states violated, ok or unknown: the diagnoses, each one's modes and its
+    log-odds are the brute force's."""
+    import math
+    import random
+
+    rng = random.Random(13)
+    checked = renamed = 0
+    for family, n, seed, k in SMALL:
+        if family not in ("canhub", "canhub_bus", "fleet") or n > 10:
+            continue
+        base = gen.generate(family, n, seed)
+        problem = gen.problem(family, n, seed, k, base)
+        assert problem is not None
+        for variant in range(len(_BUS_MODES)):
+            model = _with_bus_modes(base, variant)
+            obs = dict(problem.observations)
+            for o, spec in model.observers.items():
+                if spec.type.value == "bus_state":
+                    obs[o] = rng.choice(("violated", "ok", "unknown"))
+            try:
+                card, expected = brute_force(model, obs)
+            except AssertionError:  # nothing explains it: the kernel says so
+                assert Kernel(model).diagnose(obs).unexplained
+                continue
+            r = Kernel(model).diagnose(obs)
+            assert (r.cardinality, r.count) == (card, len(expected)), (family, n, seed, k, variant)
+            facts = {model.observers[o].connection for o, s in obs.items()
+                     if s == "ok" and model.observers[o].connection is not None}
+            for d in r.diagnoses(None):
+                ok = _predicted_ok(model, set(d.components), facts)
+                best = [_best_mode_left(model, obs, c, ok) for c in d.components]
+                assert d.modes == tuple(m.name for m in best), (family, n, seed, k, variant, d)
+                assert d.log_odds == pytest.approx(sum(math.log(m.prior / (1 - m.prior)) for m in best))
+                renamed += any(m.name != model.components[c].best_mode.name
+                               for c, m in zip(d.components, best))
+            checked += 1
+    assert checked >= 60 and renamed >= 5, (checked, renamed)

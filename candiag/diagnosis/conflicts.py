@@ -126,8 +126,23 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
 
     modes: dict[int, tuple[int, str]] | None = None
     direct_outputs = cm.direct_outputs
-    for c, comp_modes in cm.moded:
+    for c, comp_modes, quiet in cm.moded:
         own = comp_violated.get(c)  # its own observers that are violated, mostly none
+        if own is None and quiet is not None:
+            # its modes seen by observers are refuted, those that fail every
+            # output by an ok output: where there is one, all are refuted
+            for j in direct_outputs[c]:
+                if status[j] == OK:
+                    exonerated.add(c)
+                    break
+            else:
+                if quiet < 0:
+                    exonerated.add(c)
+                elif quiet:
+                    if modes is None:
+                        modes = {}
+                    modes[c] = comp_modes[quiet][:2]
+            continue
         ok_output = -1  # an output observed ok: 1, none: 0, not looked for yet: -1
         rank = 0
         for score, name, outputs_fail, seen in comp_modes:
