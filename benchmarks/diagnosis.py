@@ -231,6 +231,7 @@ def run(sizes, families, seeds_for, max_k: int, quick: bool, solver: str,
         for family in families:
             for seed in range(seeds_for(n, family)):
                 model = generate(family, n, seed)
+                kernel = None  # the last model's freed before the clock starts, not timed with this one
                 gc.collect()
                 t0 = time.perf_counter_ns()
                 kernel = Kernel(model)

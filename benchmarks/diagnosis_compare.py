@@ -44,6 +44,7 @@ import sys
 import tarfile
 import tempfile
 import time
+from typing import NoReturn
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -55,6 +56,11 @@ DEFAULT_SEEDS = {15: 10, 100: 10, 1000: 10, 10000: 5}
 DEFAULT_REPEATS = {15: 25, 100: 25, 1000: 9, 10000: 3}
 
 
+def _fail(message: str) -> NoReturn:
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
 # -- the worker: one tree, serving one model at a time ---------------------
 
 def worker(tree: str, max_k: int) -> None:
@@ -64,12 +70,15 @@ def worker(tree: str, max_k: int) -> None:
     last model is kept: the next round on it generates nothing."""
     sys.path.insert(0, os.path.join(tree, "benchmarks"))
     sys.path.insert(0, tree)
-    import candiag
     from candiag.diagnosis.kernel import Kernel
     from generators import generate, problem
 
-    if not os.path.abspath(candiag.__file__).startswith(os.path.abspath(tree) + os.sep):
-        raise SystemExit(f"error: candiag imported from {candiag.__file__}, not from {tree}")
+    inside = os.path.abspath(tree) + os.sep
+    elsewhere = sorted(f"{name} ({module.__file__})" for name, module in sys.modules.items()
+                       if (name == "candiag" or name.startswith("candiag.") or name == "generators")
+                       and not os.path.abspath(module.__file__ or "").startswith(inside))
+    if elsewhere:  # an editable install's finder fills in what the tree lacks
+        _fail(f"error: imported from outside {tree}: {', '.join(elsewhere)}")
     out = sys.stdout
     last: tuple | None = None
     for line in sys.stdin:
@@ -117,12 +126,12 @@ def checkout(rev: str, into: str) -> str:
     else ``git archive rev`` unpacked under ``into``."""
     if os.path.isdir(rev):
         if not os.path.isdir(os.path.join(rev, "candiag")):
-            raise SystemExit(f"error: {rev} holds no candiag checkout (no candiag/ in it)")
+            _fail(f"error: {rev} holds no candiag checkout (no candiag/ in it)")
         return os.path.abspath(rev)
     proc = subprocess.run(["git", "-C", ROOT, "archive", "--format=tar", rev, "candiag", "benchmarks"],
                           capture_output=True)
     if proc.returncode != 0:
-        raise SystemExit(f"error: git archive {rev}: {proc.stderr.decode(errors='replace').strip()}")
+        _fail(f"error: git archive {rev}: {proc.stderr.decode(errors='replace').strip()}")
     dest = os.path.join(into, rev.replace("/", "_"))
     with tarfile.open(fileobj=io.BytesIO(proc.stdout)) as tar:
         tar.extractall(dest, filter="data")
@@ -147,11 +156,14 @@ class Worker:
             if rec["what"] == "done":
                 return records
             records.append(rec)
-        raise SystemExit(f"error: the worker on {self.tree} exited {self.proc.wait()} "
-                         f"at family={family} n={n} seed={seed}")
+        _fail(f"error: the worker on {self.tree} exited {self.proc.wait()} "
+              f"at family={family} n={n} seed={seed}")
 
     def close(self) -> None:
-        self.proc.stdin.close()
+        try:
+            self.proc.stdin.close()  # its end of input: the worker returns
+        except BrokenPipeError:  # it is gone already
+            pass
         self.proc.wait()
 
 

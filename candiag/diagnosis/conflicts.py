@@ -118,19 +118,19 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
         status[j] = VIOLATED
 
     exonerated: set[int] = set()
+    direct_outputs = cm.direct_outputs
     for c in cm.strong_fault_comps:
-        for j in cm.direct_outputs[c]:
+        for j in direct_outputs[c]:
             if status[j] == OK:
                 exonerated.add(c)
                 break
 
     modes: dict[int, tuple[int, str]] | None = None
-    direct_outputs = cm.direct_outputs
     for c, comp_modes, quiet in cm.moded:
-        own = comp_violated.get(c)  # its own observers that are violated, mostly none
-        if own is None and quiet is not None:
-            # its modes seen by observers are refuted, those that fail every
-            # output by an ok output: where there is one, all are refuted
+        if quiet is not None and c not in comp_violated:
+            # none of its own observers is violated, which refutes its modes
+            # seen by observers; an ok output refutes those that fail every
+            # output: where there is one, all are refuted
             for j in direct_outputs[c]:
                 if status[j] == OK:
                     exonerated.add(c)
@@ -143,6 +143,7 @@ def propagate(cm: CompiledModel, states: dict[int, int]) -> Propagation:
                         modes = {}
                     modes[c] = comp_modes[quiet][:2]
             continue
+        own = comp_violated.get(c)  # its own observers that are violated
         ok_output = -1  # an output observed ok: 1, none: 0, not looked for yet: -1
         rank = 0
         for score, name, outputs_fail, seen in comp_modes:

@@ -178,8 +178,8 @@ class Kernel:
         conflicts = tuple(Conflict(comps, (obs_ids[observers[0]],) if len(observers) == 1
                                    else tuple(sorted([obs_ids[o] for o in observers])))
                           for _, comps, observers in named)
-        unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
-        exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
+        unexplained = tuple(sorted([obs_ids[o] for o in prop.unexplained])) if prop.unexplained else ()
+        exonerated = tuple(sorted([ids[c] for c in prop.exonerated])) if prop.exonerated else ()
         score = cm.score
         modes, overrides = cm.mode_by_id, _NONE
         if prop.modes:  # some best modes refuted: the components rank by the modes left
@@ -226,7 +226,8 @@ class Kernel:
             best_names.extend(choice[1])
         best_names.sort()
         best = Diagnosis(tuple(best_names), best_score / SCORE_SCALE,
-                         tuple([overrides.get(c) or modes[c] for c in best_names]))
+                         tuple([overrides.get(c) or modes[c] for c in best_names]) if overrides
+                         else tuple(map(modes.__getitem__, best_names)))
         all_members = classes.members
 
         def make_stream() -> Stream:
