@@ -13,17 +13,18 @@ same seeds (the seeds, the fault draws and the cells of
 differently (say with and without fault modes) is diagnosed by each the
 way that tree would.
 
-A worker process per tree (this script with ``--worker TREE``, the tree
-first on ``sys.path``) times, per problem, the kernel end to end as
-``diagnosis.py`` does (``Kernel.diagnose``, ``r.conflicts``, ``r.first()``;
-best of ``--repeats`` calls), and per model ``Kernel(model)`` (the compile
-step; best of ``--repeats``). The two workers take turns model by model,
-``--rounds`` times each, in the order before, after, after, before, ... so
-that the machine's load falls on both alike; per problem the best of all
-rounds counts. The ratio after/before of the p50 and of the p99 is
-printed per (n, family) over every k and seed, then per cell (n, family,
-k) over the seeds, the worst first, and per (n, family) the ratio of the
-median compile time. The problems' faults and cardinalities are compared
+One worker process (this script with ``--worker TREE`` for each tree)
+imports both trees' kernels and generators, each apart from the other,
+and times per problem the kernel end to end as ``diagnosis.py`` does
+(``Kernel.diagnose``, ``r.conflicts``, ``r.first()``), and per model
+``Kernel(model)`` (the compile step, without freeing the last kernel). The
+two trees take turns call by call (before, after, after, before, ...), so
+that whatever load the machine has falls on both alike, ``--repeats``
+calls each, and that ``--rounds`` times over every model; per problem the
+best of all its calls counts. The ratio after/before of the p50 and of
+the p99 is printed per (n, family) over every k and seed, then per cell
+(n, family, k) over the seeds, the worst first, and per (n, family) the
+ratio of the median compile time. The problems' faults and cardinalities are compared
 too (they should be the same; a difference is counted, not hidden).
 
 Exit status: 0 every (n, family) ratio (p50, p99, compile) within
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib
 import io
 import json
 import os
@@ -61,60 +63,103 @@ def _fail(message: str) -> NoReturn:
     raise SystemExit(2)
 
 
-# -- the worker: one tree, serving one model at a time ---------------------
+# -- the worker: both trees in one process, one model at a time -------------
 
-def worker(tree: str, max_k: int) -> None:
-    """Read ``family n seed repeats`` lines; for each, print the model's
-    compile time and per problem its end-to-end time, faults and
-    cardinality (one JSON object a line), then ``{"what": "done"}``. The
-    last model is kept: the next round on it generates nothing."""
-    sys.path.insert(0, os.path.join(tree, "benchmarks"))
-    sys.path.insert(0, tree)
-    from candiag.diagnosis.kernel import Kernel
-    from generators import generate, problem
+def _ours(name: str) -> bool:
+    return name in ("candiag", "generators") or name.startswith("candiag.")
 
+
+def load_tree(tree: str):
+    """``Kernel``, ``generate`` and ``problem`` of ``tree``, imported apart
+    from any other tree's: its modules leave ``sys.modules`` again (each
+    keeps its own globals, and none of them imports at call time)."""
+    sys.path[:0] = [tree, os.path.join(tree, "benchmarks")]
+    try:
+        kernel = importlib.import_module("candiag.diagnosis.kernel")
+        generators = importlib.import_module("generators")
+    finally:
+        del sys.path[:2]
+    loaded = [name for name in sys.modules if _ours(name)]
     inside = os.path.abspath(tree) + os.sep
-    elsewhere = sorted(f"{name} ({module.__file__})" for name, module in sys.modules.items()
-                       if (name == "candiag" or name.startswith("candiag.") or name == "generators")
-                       and not os.path.abspath(module.__file__ or "").startswith(inside))
+    elsewhere = sorted(f"{name} ({sys.modules[name].__file__})" for name in loaded
+                       if not os.path.abspath(sys.modules[name].__file__ or "").startswith(inside))
     if elsewhere:  # an editable install's finder fills in what the tree lacks
         _fail(f"error: imported from outside {tree}: {', '.join(elsewhere)}")
+    for name in loaded:
+        del sys.modules[name]
+    return kernel.Kernel, generators.generate, generators.problem
+
+
+def _best_of_turns(calls: list, repeats: int) -> list[tuple[int, object]]:
+    """Per call, its best time (ns) over ``repeats`` turns and its last
+    result; a call times itself and returns (ns, result). In a turn every
+    call runs once, the order turned round each turn."""
+    best: list[tuple[int, object] | None] = [None] * len(calls)
+    order = list(range(len(calls)))
+    for _ in range(repeats):
+        for side in order:
+            t, result = calls[side]()
+            if best[side] is None or t < best[side][0]:
+                best[side] = (t, result)
+        order.reverse()
+    return best  # type: ignore[return-value]
+
+
+def worker(trees: list[str], max_k: int) -> None:
+    """Read ``family n seed repeats`` lines; for each, print per tree
+    (``side``: its index) the model's compile time and per problem its
+    end-to-end time, faults and cardinality (one JSON object a line), then
+    ``{"what": "done"}``. The trees take turns call by call. The last model
+    is kept: the next round on it generates nothing."""
+    sides = [load_tree(tree) for tree in trees]
     out = sys.stdout
     last: tuple | None = None
     for line in sys.stdin:
         family, n_text, seed_text, repeats_text = line.split()
         n, seed, repeats = int(n_text), int(seed_text), int(repeats_text)
         if last is None or last[0] != (family, n, seed):
-            model = generate(family, n, seed)
-            last = ((family, n, seed), model,
-                    [(k, problem(family, n, seed, k, model)) for k in range(1, max_k + 1)])
-        _, model, problems = last
+            last = None  # the last models freed first
+            models = [generate(family, n, seed) for _, generate, _ in sides]
+            last = ((family, n, seed), models,
+                    [[(k, problem(family, n, seed, k, model)) for k in range(1, max_k + 1)]
+                     for (_, _, problem), model in zip(sides, models)])
+        _, models, problems = last
         gc.collect()
-        best = None
-        kernel = None
-        for _ in range(repeats):
-            kernel = None  # the last one freed before the clock starts, not timed with this one
-            t0 = time.perf_counter_ns()
-            kernel = Kernel(model)
-            t = time.perf_counter_ns() - t0
-            best = t if best is None or t < best else best
-        out.write(json.dumps({"what": "compile", "n": n, "family": family, "seed": seed,
-                              "ms": best / 1e6}) + "\n")
-        for k, found in problems:
-            if found is None:
-                continue
-            obs = found.observations
-            best = None
-            for _ in range(repeats):
+        kernels: list = [None] * len(sides)
+
+        def compile_on(side: int):
+            def call():
+                kernels[side] = None  # the last one freed before the clock starts, not timed with this one
                 t0 = time.perf_counter_ns()
-                r = kernel.diagnose(obs)
-                r.conflicts
-                r.first()
-                t = time.perf_counter_ns() - t0
-                best = t if best is None or t < best else best
-            out.write(json.dumps({"what": "e2e", "n": n, "family": family, "seed": seed, "k": k,
-                                  "ms": best / 1e6, "faults": list(found.faults),
-                                  "cardinality": r.cardinality}) + "\n")
+                kernels[side] = sides[side][0](models[side])
+                return time.perf_counter_ns() - t0, None
+            return call
+
+        compiled = _best_of_turns([compile_on(side) for side in range(len(sides))], repeats)
+        for side, (t, _) in enumerate(compiled):
+            out.write(json.dumps({"what": "compile", "n": n, "family": family, "seed": seed, "side": side,
+                                  "ms": t / 1e6}) + "\n")
+        for i in range(max_k):
+            found = [problems[side][i][1] for side in range(len(sides))]
+            if any(f is None for f in found):
+                continue
+
+            def e2e_on(side: int):
+                kernel, obs = kernels[side], found[side].observations
+
+                def call():
+                    t0 = time.perf_counter_ns()
+                    r = kernel.diagnose(obs)
+                    r.conflicts
+                    r.first()
+                    return time.perf_counter_ns() - t0, r
+                return call
+
+            timed = _best_of_turns([e2e_on(side) for side in range(len(sides))], repeats)
+            for side, (t, r) in enumerate(timed):
+                out.write(json.dumps({"what": "e2e", "n": n, "family": family, "seed": seed, "side": side,
+                                      "k": i + 1, "ms": t / 1e6, "faults": list(found[side].faults),
+                                      "cardinality": r.cardinality}) + "\n")
         out.write('{"what": "done"}\n')
         out.flush()
 
@@ -139,12 +184,13 @@ def checkout(rev: str, into: str) -> str:
 
 
 class Worker:
-    """A worker process on one tree."""
+    """The worker process, on both trees."""
 
-    def __init__(self, tree: str, max_k: int) -> None:
-        self.tree = tree
+    def __init__(self, trees: tuple[str, ...], max_k: int) -> None:
+        self.trees = trees
         self.proc = subprocess.Popen(
-            [sys.executable, os.path.abspath(__file__), "--worker", tree, "--max-k", str(max_k)],
+            [sys.executable, os.path.abspath(__file__), "--max-k", str(max_k)]
+            + [arg for tree in trees for arg in ("--worker", tree)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
 
     def run(self, family: str, n: int, seed: int, repeats: int) -> list[dict]:
@@ -156,8 +202,7 @@ class Worker:
             if rec["what"] == "done":
                 return records
             records.append(rec)
-        _fail(f"error: the worker on {self.tree} exited {self.proc.wait()} "
-              f"at family={family} n={n} seed={seed}")
+        _fail(f"error: the worker exited {self.proc.wait()} at family={family} n={n} seed={seed}")
 
     def close(self) -> None:
         try:
@@ -261,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-k", type=int, default=5, help="most simultaneous faults (default 5)")
     ap.add_argument("--limit", type=float, default=1.10, help="the ratio after/before allowed (default 1.10)")
     ap.add_argument("--json", action="store_true", help="one JSON object a line instead of tables")
-    ap.add_argument("--worker", metavar="TREE", help=argparse.SUPPRESS)
+    ap.add_argument("--worker", metavar="TREE", action="append", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.rounds < 1 or (args.repeats is not None and args.repeats < 1) or (args.seeds is not None and args.seeds < 1):
         ap.error("--rounds, --repeats and --seeds take a number >= 1")
@@ -292,22 +337,20 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="candiag-compare-") as tmp:
         trees = (checkout(args.before, tmp), checkout(args.after, tmp))
-        workers = [Worker(tree, args.max_k) for tree in trees]
+        work = Worker(trees, args.max_k)
         runs: tuple[list, list] = ([], [])
-        turn = 0
         try:
             for n in sizes:
                 t_size = time.perf_counter()
                 for family in args.families:
                     for seed in range(args.seeds_for(n)):
-                        for _ in range(args.rounds):  # before, after, after, before, ...
-                            for side in ((0, 1) if turn % 2 == 0 else (1, 0)):
-                                runs[side].append(workers[side].run(family, n, seed, args.repeats_for(n)))
-                            turn += 1
+                        for _ in range(args.rounds):
+                            records = work.run(family, n, seed, args.repeats_for(n))
+                            for side in (0, 1):
+                                runs[side].append([r for r in records if r["side"] == side])
                 log(f"# n={n}: {time.perf_counter() - t_size:.1f} s")
         finally:
-            for w in workers:
-                w.close()
+            work.close()
     family_rows, cell_rows, compile_rows, differ = compare(best_of(runs[0]), best_of(runs[1]), percentile)
     over = [r for r in family_rows if max(r["p50_ratio"], r["p99_ratio"]) > args.limit]
     over_compile = [r for r in compile_rows if r["ratio"] > args.limit]

@@ -152,4 +152,4 @@ def test_compare_refuses_a_tree_whose_kernel_would_come_from_elsewhere(tmp_path)
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert f"error: imported from outside {tmp_path}: candiag.diagnosis (" in proc.stderr
-    assert f"error: the worker on {tmp_path} exited 2 at family=tree n=15 seed=0" in proc.stderr
+    assert "error: the worker exited 2 at family=tree n=15 seed=0" in proc.stderr
