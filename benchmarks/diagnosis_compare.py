@@ -55,7 +55,7 @@ ROOT = os.path.dirname(HERE)
 DEFAULT_SEEDS = {15: 10, 100: 10, 1000: 10, 10000: 5}
 #: calls per problem in a run (the best counts): many where a call takes
 #: microseconds, so that one preemption does not decide
-DEFAULT_REPEATS = {15: 25, 100: 25, 1000: 9, 10000: 3}
+DEFAULT_REPEATS = {15: 25, 100: 25, 1000: 15, 10000: 5}
 
 
 def _fail(message: str) -> NoReturn:
@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="runs of each tree, interleaved (default 3)")
     ap.add_argument("--repeats", type=int, default=None,
                     help="calls per problem (and per compile) in a run, the best counts "
-                         "(default 25 up to 100 components, 9 at 1,000, 3 at 10,000)")
+                         "(default 25 up to 100 components, 15 at 1,000, 5 at 10,000)")
     ap.add_argument("--seeds", type=int, default=None,
                     help="seeds a cell (default 10; 5 at 10,000)")
     ap.add_argument("--sizes", type=str, default=None, help="comma-separated sizes (default 15,100,1000,10000)")
