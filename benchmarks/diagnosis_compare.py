@@ -118,7 +118,7 @@ def worker(trees: list[str], max_k: int) -> None:
         family, n_text, seed_text, repeats_text = line.split()
         n, seed, repeats = int(n_text), int(seed_text), int(repeats_text)
         if last is None or last[0] != (family, n, seed):
-            last = None  # the last models freed first
+            last = models = problems = None  # the last models freed first
             models = [generate(family, n, seed) for _, generate, _ in sides]
             last = ((family, n, seed), models,
                     [[(k, problem(family, n, seed, k, model)) for k in range(1, max_k + 1)]
@@ -267,7 +267,8 @@ def compare(before: dict[tuple, dict], after: dict[tuple, dict],
         pair = families.setdefault((n, family), ([], []))
         pair[0].extend(b)
         pair[1].extend(a)
-    family_rows = _worst_first([_ratio_row(n, f, None, b, a, percentile) for (n, f), (b, a) in families.items()])
+    family_rows = _worst_first([_ratio_row(n, f, None, b, a, percentile)
+                                for (n, f), (b, a) in families.items()])
     cell_rows = _worst_first([_ratio_row(n, f, k, b, a, percentile) for (n, f, k), (b, a) in cells.items()])
     compile_rows = []
     for (n, family), (b, a) in compiles.items():
@@ -308,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object a line instead of tables")
     ap.add_argument("--worker", metavar="TREE", action="append", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.rounds < 1 or (args.repeats is not None and args.repeats < 1) or (args.seeds is not None and args.seeds < 1):
+    if args.rounds < 1 or any(v is not None and v < 1 for v in (args.repeats, args.seeds)):
         ap.error("--rounds, --repeats and --seeds take a number >= 1")
     try:
         sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(DEFAULT_SEEDS)

@@ -14,7 +14,8 @@ from .conftest import ROOT
 def _compare_module():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("diagnosis_compare", ROOT / "benchmarks" / "diagnosis_compare.py")
+    spec = importlib.util.spec_from_file_location("diagnosis_compare",
+                                                  ROOT / "benchmarks" / "diagnosis_compare.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -305,8 +305,9 @@ def _with_bus_modes(model: Model, variant: int) -> Model:
     components = dict(model.components)
     for cid, comp in model.components.items():
         if comp.kind is Kind.BUS:
+            seen_by = frozenset({ObserverType.BUS_STATE})
             components[cid] = dataclasses.replace(comp, modes=tuple(
-                Mode(name, comp.prior * factor, fail, frozenset({ObserverType.BUS_STATE}) if seen else frozenset())
+                Mode(name, comp.prior * factor, fail, seen_by if seen else frozenset())
                 for name, factor, fail, seen in _BUS_MODES[variant]))
     return dataclasses.replace(model, components=components)
 
