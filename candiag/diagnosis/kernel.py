@@ -10,7 +10,7 @@ import gc
 from dataclasses import dataclass, field
 from math import prod
 from types import MappingProxyType
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping, TypeVar
 
 from ..errors import ObservationError
 from ..model.types import Model, ObserverState
@@ -25,6 +25,9 @@ _CODES: dict[object, int] = {"ok": cf.OK, "violated": cf.VIOLATED, "unknown": cf
 
 
 _NONE: Mapping[str, str] = MappingProxyType({})
+
+_A = TypeVar("_A")
+_R = TypeVar("_R")
 
 
 @dataclass(frozen=True)
@@ -133,7 +136,7 @@ class Kernel:
 
     def __init__(self, model: Model) -> None:
         self.model = model
-        self.compiled = CompiledModel(model)
+        self.compiled = _collector_paused(CompiledModel, model)
 
     # -- observations -------------------------------------------------------
     def _states(self, observations: Mapping[str, ObserverState | str]) -> dict[int, int]:
@@ -163,15 +166,7 @@ class Kernel:
 
     # -- diagnosis ----------------------------------------------------------
     def diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
-        # the kernel makes many small objects at once: a collection in the
-        # middle would cost more than the diagnosis, so it waits until after
-        paused = gc.isenabled()
-        gc.disable()
-        try:
-            return self._diagnose(observations)
-        finally:
-            if paused:
-                gc.enable()
+        return _collector_paused(self._diagnose, observations)
 
     def _diagnose(self, observations: Mapping[str, ObserverState | str]) -> DiagnosisResult:
         cm = self.compiled
@@ -183,8 +178,8 @@ class Kernel:
         conflicts = tuple(Conflict(comps, (obs_ids[observers[0]],) if len(observers) == 1
                                    else tuple(sorted([obs_ids[o] for o in observers])))
                           for _, comps, observers in named)
-        unexplained = tuple(sorted(obs_ids[o] for o in prop.unexplained))
-        exonerated = tuple(sorted(ids[c] for c in prop.exonerated))
+        unexplained = tuple(sorted([obs_ids[o] for o in prop.unexplained])) if prop.unexplained else ()
+        exonerated = tuple(sorted([ids[c] for c in prop.exonerated])) if prop.exonerated else ()
         score = cm.score
         modes, overrides = cm.mode_by_id, _NONE
         if prop.modes:  # some best modes refuted: the components rank by the modes left
@@ -231,7 +226,8 @@ class Kernel:
             best_names.extend(choice[1])
         best_names.sort()
         best = Diagnosis(tuple(best_names), best_score / SCORE_SCALE,
-                         tuple([overrides.get(c) or modes[c] for c in best_names]))
+                         tuple([overrides.get(c) or modes[c] for c in best_names]) if overrides
+                         else tuple(map(modes.__getitem__, best_names)))
         all_members = classes.members
 
         def make_stream() -> Stream:
@@ -266,6 +262,21 @@ class Kernel:
                 combos = [c + (cm.comp_ids[m],) for c in combos for m in classes.members[cls]]
             found.update(tuple(sorted(c)) for c in combos)
         return sorted(found, key=lambda s: (len(s), s))
+
+
+def _collector_paused(fn: Callable[[_A], _R], arg: _A) -> _R:
+    """``fn(arg)`` with the cyclic garbage collector paused: the kernel
+    (compiling a model, diagnosing) makes many small objects at once and no
+    cycles, and a collection in the middle would cost more than the work
+    (at 1,000 components it was a third of the compile), so it waits until
+    after."""
+    paused = gc.isenabled()
+    gc.disable()
+    try:
+        return fn(arg)
+    finally:
+        if paused:
+            gc.enable()
 
 
 def _group_list(per_part: list[list[tuple[int, ...]]], members: Mapping[int, tuple[str, ...]],
