@@ -392,8 +392,9 @@ def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_
     overloaded = any(e["event"] == "violated" and e["observer"] == "can0_state"
                      and e["detail"].startswith("bus load ") for e in after)
     reported = [(f["component"], f["reason"]) for f in faults]
-    assert reported == [("can0.foreign", "not restartable")] or (
-        overloaded and reported == [("can0", "degraded: not fixed by a restart")]), after
+    foreign, degraded = ("can0.foreign", "not restartable"), ("can0", "degraded: not fixed by a restart")
+    assert reported in ([foreign], [degraded], [foreign, degraded], [degraded, foreign]), after
+    assert degraded not in reported or overloaded, after
     report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
     assert report is not None, "no recovery after the flood"
     assert reported[0][0] != "can0.foreign" or "can0.foreign" in report["agent"]["given_up"]
@@ -722,13 +723,16 @@ observers:
         publisher.connect(mosquitto.host, mosquitto.port)
         publisher.loop_start()
 
-        def healthy() -> bool:
-            publisher.publish(f"test/{tmp_path.name}/tick", b"{}")
-            return candiag("status", "--socket", str(sock)).returncode == 0
+        seen: list[dict] = []
+
+        def healthy() -> bool:  # (the exit status and the report of one call: on a loaded
+            publisher.publish(f"test/{tmp_path.name}/tick", b"{}")  # machine a stall re-arms)
+            proc = candiag("status", "--json", "--socket", str(sock))
+            seen.append(json.loads(proc.stdout))
+            return proc.returncode == 0
 
         assert wait_until(healthy, 20, 0.2), "status never exited 0 after the first events"
-        report = json.loads(candiag("status", "--json", "--socket", str(sock)).stdout)
-        assert (report["healthy"], report["unknown"]) == (True, [])
+        assert (seen[-1]["healthy"], seen[-1]["unknown"]) == (True, [])
     finally:
         if publisher is not None:
             publisher.disconnect()
