@@ -6,7 +6,7 @@ python-can reads, opened safely and read to the end whatever is in them.
 - Text formats are read in bounded lines (:mod:`.lines`), binary objects
   with bounded sizes (:mod:`.blf`): memory stays flat in the log's length.
 - candump ``.log`` and ``.asc`` are read line by line by readers of our
-  own (:mod:`.candump`; :mod:`.asc` over python-can's line parsing), a
+  own (:mod:`.candump`, :mod:`.asc`), a
   ``.csv`` by python-can's reader, a new one after a line it fails on: a
   line that cannot be read is counted and skipped, the first
   :data:`MAX_REPORTED` kept with their numbers, the rest is read on. A BLF
@@ -181,9 +181,9 @@ class BusLog:
         reader: Any
         count = 0
         if self.format == "asc":
-            from .asc import LineASCReader
+            from .asc import ASCReader
 
-            reader = LineASCReader(self._raw, self.bad_line)
+            reader = ASCReader(self._raw, self.bad_line)
             self._position = lambda: reader.lines
         elif self.format == "blf":
             from .blf import BLFReader

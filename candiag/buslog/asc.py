@@ -1,32 +1,130 @@
-"""Vector's ASC format, read line by line with python-can's parsing of a
-frame line (:class:`can.io.ASCReader`): a line that fails is skipped and
-counted, not the end of the log; the last timestamped line (a frame or
-any other event) is the recording's end."""
+"""Vector's ASC format, read line by line by a reader of our own.
+python-can's ``can/io/asc.py`` is the reference: a line reads as the frame
+its ``ASCReader`` makes of it (the same timestamps, channels, ids, DLCs,
+data and flags), as :class:`~.frame.Frame` (no ``can.Message`` a line)::
+
+    date Sam Sep 30 15:06:13.191 2017                          header lines
+    base hex  timestamps absolute                              (base dec: ids, DLCs, data)
+    Begin Triggerblock Sam Sep 30 15:06:13.191 2017
+       3.098426 1  18EBFF00x       Rx   d 8 01 A0 0F A6 60 3B D1 40   29-bit id
+       2.584921 4  300             Tx   r 8                      remote frame
+       2.501000 1  ErrorFrame                                    error frame
+       0.045522 CANFD   1 Rx  7d  Name  1 0 8  8 01 1b ...        CAN FD: BRS ESI DLC length data
+      17.876707 CAN 1 Status:chip status error passive          other events: their time only
+    End TriggerBlock
+
+- Timestamps are the lines' own (the seconds since the measurement's
+  start, as python-can reads them by default: neither the date nor the
+  trigger block's start is added).
+- A frame line whose id carries SocketCAN's CAN_ERR_FLAG is an error frame,
+  its class bits the id and its data kept (an ``ErrorFrame`` line has
+  neither: class 0, no data).
+- A line that cannot be read (python-can's reader would raise on it, or
+  it is no ASC line at all, or longer than :data:`~.lines.MAX_LINE`) is
+  told to ``bad`` with its number and skipped.
+- The last timestamped line's time, a frame's or any other event's, is
+  the recording's end (:attr:`ASCReader.end`).
+
+The usual classic data frame (a hex id, ``Rx``/``Tx``, ``d``, a DLC 0..8 and
+as many two-digit bytes, spaces between) is read by one regular expression;
+every other line by the general path, python-can's steps one by one.
+"""
 
 from __future__ import annotations
 
 import re
-from typing import Any, Callable, Iterator
+from typing import BinaryIO, Callable, Iterator
 
-from can.io.asc import ASC_MESSAGE_REGEX, ASC_TRIGGER_REGEX, ASCReader
+from can.io.asc import ASC_MESSAGE_REGEX, ASC_TRIGGER_REGEX
+from can.util import dlc2len
 
-from .frame import as_error_frame, from_message
-from .lines import OVERLONG, numbered_lines
+from .frame import CAN_ERR_FLAG, CAN_ERR_MASK, Frame
+from .lines import MAX_LINE, OVERLONG, numbered_lines
 
 _TIMESTAMPED = re.compile(r"\d+\.\d+\s")
 #: first words of the header and block lines, which carry no event
 _KEYWORDS = frozenset(("date", "base", "internal", "no", "begin", "end"))
+#: a classic data frame that python-can's general steps read the same way
+#: (every group is a whole word: see the tests' line-by-line comparison)
+_CLASSIC = re.compile(r"\s*(\d+\.\d+) +(\d+) +([0-9A-Za-z]{1,9}) +([RT]x) +d +([0-8])(?!\S)"
+                      r"((?: [0-9A-Fa-f]{2}(?!\S))*)", re.ASCII)
+_BAD_STEP = (ValueError, IndexError, TypeError, OverflowError)
 
 
-class LineASCReader(ASCReader):
-    """``bad(line, text, reason)`` is told of each line that is not read;
-    ``end`` is the timestamp of the last timestamped line."""
+class ASCReader:
+    """The frames of an ASC stream, in file order; ``bad(line, text,
+    reason)`` is told of each line that is not read; ``lines`` counts the
+    lines read, ``end`` is the timestamp of the last timestamped line."""
 
-    def __init__(self, raw: Any, bad: Callable[[int, str, str], None]) -> None:
-        super().__init__(raw)
+    def __init__(self, raw: BinaryIO, bad: Callable[[int, str, str], None]) -> None:
+        self._raw = raw
         self._bad = bad
+        self.base = 16
         self.end: float | None = None
         self.lines = 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        classic = _CLASSIC.match
+        for number, text in numbered_lines(self._raw):
+            self.lines = number
+            match = classic(text) if text is not OVERLONG and self.base == 16 else None
+            if match is not None:
+                stamp, channel, ident, direction, dlc, data = match.groups()
+                size = int(dlc)
+                extended = ident[-1] in "xX"
+                try:
+                    can_id = int(ident[:-1] if extended else ident, 16)
+                except ValueError:
+                    can_id = -1  # not hex ("x", "1G3"): the general path says so
+                if can_id >= 0 and len(data) >= 3 * size:
+                    timestamp = float(stamp)
+                    end = self.end
+                    if end is None or timestamp > end:
+                        self.end = timestamp
+                    frame = Frame(timestamp, can_id, extended, bytes.fromhex(data[:3 * size]), size,
+                                  int(channel) - 1, number)
+                    if can_id & CAN_ERR_FLAG:
+                        frame.is_error_frame = True
+                        frame.arbitration_id = can_id & CAN_ERR_MASK
+                    if direction == "Tx":
+                        frame.is_rx = False
+                    yield frame
+                    continue
+            frame = self._line(number, text)
+            if frame is not None:
+                yield frame
+
+    # -- the general path: python-can's steps ---------------------------------------
+    def _line(self, number: int, raw: str | None) -> Frame | None:
+        """The frame of any line (None for none), ``end`` moved on; a line
+        not read is told to ``bad``."""
+        if raw is OVERLONG:
+            self._bad(number, "", f"longer than {MAX_LINE} characters")
+            return None
+        text = raw.strip()
+        if not text or ASC_TRIGGER_REGEX.match(text):
+            return None  # relative timestamps: the block's start time is not added
+        if not _TIMESTAMPED.match(text):
+            if not self._header(text):
+                self._bad(number, text, "not an ASC line")
+            return None
+        try:
+            stamp, channel, rest = text.split(None, 2)
+            timestamp = float(stamp)
+            self.end = timestamp if self.end is None else max(self.end, timestamp)
+            if not ASC_MESSAGE_REGEX.match(text):
+                return None  # another event (statistics, chip state, a comment): its time only
+            if channel == "CANFD":
+                frame = self._fd(rest, timestamp, number)
+            else:
+                frame = self._classic(rest, timestamp, int(channel) - 1, number)
+        except _BAD_STEP as exc:
+            self._bad(number, text, f"{type(exc).__name__}: {exc}")
+            return None
+        if frame.arbitration_id & CAN_ERR_FLAG:
+            frame.is_error_frame = True
+            frame.arbitration_id &= CAN_ERR_MASK
+        return frame
 
     def _header(self, text: str) -> bool:
         """Reads a header line (base, date); True if it was one."""
@@ -34,40 +132,61 @@ class LineASCReader(ASCReader):
         if lower.startswith("base"):
             words = lower.split()
             if len(words) > 1 and words[1] in ("hex", "dec"):
-                self.base = words[1]
-                self._converted_base = self._check_base(self.base)
+                self.base = 16 if words[1] == "hex" else 10
             return True
         return lower.split(None, 1)[0] in _KEYWORDS or lower.startswith("//")
 
-    def __iter__(self) -> Iterator[Any]:
-        for number, raw_line in numbered_lines(self.file):
-            self.lines = number
-            if raw_line is OVERLONG:
-                self._bad(number, "", "an overlong line")
-                continue
-            text = raw_line.strip()
-            if not text:
-                continue
-            if ASC_TRIGGER_REGEX.match(text):
-                continue  # relative timestamps: the block's start time is not added
-            if not _TIMESTAMPED.match(text):
-                if not self._header(text):
-                    self._bad(number, text, "not an ASC line")
-                continue
-            try:
-                stamp, channel, rest = text.split(None, 2)
-                timestamp = float(stamp)
-                self.end = timestamp if self.end is None else max(self.end, timestamp)
-                if not ASC_MESSAGE_REGEX.match(text):
-                    continue  # another event (statistics, chip state, a comment): its time only
-                kwargs: dict[str, Any] = {"timestamp": timestamp}
-                if channel == "CANFD":
-                    kwargs["is_fd"] = True
-                    msg = self._process_fd_can_frame(rest, kwargs)
-                else:
-                    kwargs["channel"] = int(channel) - 1
-                    msg = self._process_classic_can_frame(rest, kwargs)
-            except (ValueError, IndexError, TypeError, OverflowError) as exc:
-                self._bad(number, text, f"{type(exc).__name__}: {exc}")
-                continue
-            yield as_error_frame(from_message(msg, number))
+    def _can_id(self, text: str) -> tuple[int, bool]:
+        if text[-1:].lower() == "x":
+            return int(text[:-1], self.base), True
+        return int(text, self.base), False
+
+    def _data(self, text: str, size: int) -> bytes:
+        data = bytearray()
+        for byte in text.split()[:size]:
+            data.append(int(byte, self.base))
+        return bytes(data)
+
+    def _classic(self, rest: str, timestamp: float, channel: int, number: int) -> Frame:
+        if rest[0:10].lower() == "errorframe":
+            return Frame(timestamp, 0, True, b"", 0, channel, number, is_error_frame=True)
+        ident, direction, rest = rest.split(None, 2)
+        can_id, extended = self._can_id(ident)
+        if rest[0].lower() == "r":
+            words = rest.split()
+            dlc = int(words[1], self.base) if len(words) > 1 and words[1].isdigit() else 0
+            frame = Frame(timestamp, can_id, extended, b"", dlc, channel, number, is_remote_frame=True)
+        else:
+            words = rest.split(None, 2)
+            if len(words) < 2:
+                raise ValueError(f"not enough values to unpack (expected 2, got {len(words)})")
+            dlc = dlc2len(int(words[1], self.base))
+            data = self._data(words[2], min(8, dlc)) if len(words) > 2 else b""
+            frame = Frame(timestamp, can_id, extended, data, dlc, channel, number)
+        frame.is_rx = direction == "Rx"
+        return frame
+
+    def _fd(self, rest: str, timestamp: float, number: int) -> Frame:
+        channel_text, direction, rest = rest.split(None, 2)
+        channel = int(channel_text) - 1
+        if rest[:10].lower() == "errorframe":
+            frame = Frame(timestamp, 0, True, b"", 0, channel, number, is_error_frame=True, is_fd=True)
+        else:
+            ident, name_or_brs, rest = rest.split(None, 2)
+            if name_or_brs.isdigit():
+                brs = name_or_brs
+                esi, dlc_text, size_text, data = rest.split(None, 3)
+            else:
+                brs, esi, dlc_text, size_text, data = rest.split(None, 4)
+            can_id, extended = self._can_id(ident)
+            dlc = int(dlc_text, self.base)
+            size = int(size_text)
+            remote = size == 0
+            if not remote:
+                dlc2len(dlc)  # python-can's reader fails on a DLC below -16 here
+            payload = b"" if remote else self._data(data, size)
+            frame = Frame(timestamp, can_id, extended, payload, dlc if remote else size, channel, number,
+                          is_remote_frame=remote, is_fd=True, bitrate_switch=brs == "1",
+                          error_state_indicator=esi == "1")
+        frame.is_rx = direction == "Rx"
+        return frame
