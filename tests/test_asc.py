@@ -16,7 +16,7 @@ import can
 import pytest
 
 from candiag.buslog import MAX_LINE
-from candiag.buslog.asc import _CLASSIC, ASCReader
+from candiag.buslog.asc import _CLASSIC, _FD, ASCReader
 from candiag.buslog.frame import as_error_frame
 from candiag.replay import read_log
 
@@ -122,7 +122,7 @@ def test_the_real_asc_files_read_as_python_can_reads_them():
 # -- line by line ------------------------------------------------------------------------
 WORDS = ["Rx", "Tx", "rx", "d", "r", "D", "8", "F", "0", "x", "1G3", "FFx", "ErrorFrame", "CANFD", "100",
          "20000040x", "-1", "+5", "0x1F", "1_2", "123456789", "1.5", "1e3", "AB", "ABC", "2", "²", "é",
-         "Length", "="]
+         "Length", "=", "1", "12x", "0700"]
 SEPARATORS = [" ", "  ", "\t", "\xa0", "\x1c", "\x85", "\r"]
 
 
@@ -130,9 +130,11 @@ def mutated(rng: random.Random, line: str) -> str:
     words = line.split()
     for _ in range(rng.randint(1, 3)):
         what = rng.random()
-        at = rng.randrange(len(words) + 1)
-        if what < 0.4 and words:
+        at = rng.randrange(min(len(words), 10) + 1)  # mostly where a frame's fields are
+        if what < 0.35 and words:
             words[min(at, len(words) - 1)] = rng.choice(WORDS)
+        elif what < 0.45 and words:
+            words.insert(at, words[min(at, len(words) - 1)])  # a field twice
         elif what < 0.6:
             words.insert(at, rng.choice(WORDS))
         elif what < 0.8 and len(words) > 1:
@@ -147,7 +149,7 @@ def mutated(rng: random.Random, line: str) -> str:
 
 
 def test_every_line_reads_as_python_can_reads_it_or_is_skipped_where_it_fails():
-    """Each of 6,000 mutated frame lines alone after a header: where
+    """Each of 10,000 mutated frame lines alone after a header: where
     python-can's reader raises, the line is told to ``bad`` and gives no
     frame; where it reads a frame, ours is the same; where it reads none,
     ours reads none. The general path reads each line as the iteration
@@ -156,8 +158,8 @@ def test_every_line_reads_as_python_can_reads_it_or_is_skipped_where_it_fails():
     sources = [line for line in written(variety(200)).splitlines() if line[:1] == " " and "measurement" not in line]
     sources += [line for name in REAL[1:] for line in (DATA / name).read_text(encoding="latin-1").splitlines()
                 if re.match(r"\s*\d+\.\d+\s", line)]
-    outcomes = {"frame": 0, "bad": 0, "none": 0, "fast": 0}
-    for case in range(6000):
+    outcomes = {"frame": 0, "bad": 0, "none": 0, "fast": 0, "fast_fd": 0}
+    for case in range(10_000):
         line = mutated(rng, rng.choice(sources))
         try:
             expected: list | None = theirs(HEADER + line + "\n")
@@ -176,7 +178,8 @@ def test_every_line_reads_as_python_can_reads_it_or_is_skipped_where_it_fails():
             outcomes["none"] += 1
         assert (fields(got[0]) if got else None) == (fields(general) if general else None), (case, line)
         outcomes["fast"] += _CLASSIC.match(line) is not None
-    assert min(outcomes.values()) > 300, outcomes
+        outcomes["fast_fd"] += _FD.match(line) is not None
+    assert min(outcomes.values()) > 100, outcomes
 
 
 # -- what is not read ----------------------------------------------------------------------

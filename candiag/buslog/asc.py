@@ -25,9 +25,10 @@ data and flags), as :class:`~.frame.Frame` (no ``can.Message`` a line)::
 - The last timestamped line's time, a frame's or any other event's, is
   the recording's end (:attr:`ASCReader.end`).
 
-The usual classic data frame (a hex id, ``Rx``/``Tx``, ``d``, a DLC 0..8 and
-as many two-digit bytes, spaces between) is read by one regular expression;
-every other line by the general path, python-can's steps one by one.
+The usual data frame line (classic: a hex id, ``Rx``/``Tx``, ``d``, a DLC
+0..8 and as many two-digit bytes, spaces between; CAN FD likewise) is read
+by one regular expression; every other line by the general path,
+python-can's steps one by one.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ _KEYWORDS = frozenset(("date", "base", "internal", "no", "begin", "end"))
 #: (every group is a whole word: see the tests' line-by-line comparison)
 _CLASSIC = re.compile(r"\s*(\d+\.\d+) +(\d+) +([0-9A-Za-z]{1,9}) +([RT]x) +d +([0-8])(?!\S)"
                       r"((?: [0-9A-Fa-f]{2}(?!\S))*)", re.ASCII)
+#: a CAN FD data frame likewise (a symbolic name, if any, not all digits; BRS, ESI, DLC, length)
+_FD = re.compile(r"\s*(\d+\.\d+) +CANFD +(\d+) +([RT]x) +([0-9A-Za-z]{1,9}) +(?:[A-Za-z_][0-9A-Za-z_]* +)?"
+                 r"([01]) +([01]) +[0-9A-Fa-f] +(\d{1,2})(?!\S)((?: [0-9A-Fa-f]{2}(?!\S))*)", re.ASCII)
 _BAD_STEP = (ValueError, IndexError, TypeError, OverflowError)
 
 
@@ -64,35 +68,55 @@ class ASCReader:
         self.lines = 0
 
     def __iter__(self) -> Iterator[Frame]:
-        classic = _CLASSIC.match
+        fast, general = self._fast, self._line
         for number, text in numbered_lines(self._raw):
             self.lines = number
-            match = classic(text) if text is not OVERLONG and self.base == 16 else None
-            if match is not None:
-                stamp, channel, ident, direction, dlc, data = match.groups()
-                size = int(dlc)
-                extended = ident[-1] in "xX"
-                try:
-                    can_id = int(ident[:-1] if extended else ident, 16)
-                except ValueError:
-                    can_id = -1  # not hex ("x", "1G3"): the general path says so
-                if can_id >= 0 and len(data) >= 3 * size:
-                    timestamp = float(stamp)
-                    end = self.end
-                    if end is None or timestamp > end:
-                        self.end = timestamp
-                    frame = Frame(timestamp, can_id, extended, bytes.fromhex(data[:3 * size]), size,
-                                  int(channel) - 1, number)
-                    if can_id & CAN_ERR_FLAG:
-                        frame.is_error_frame = True
-                        frame.arbitration_id = can_id & CAN_ERR_MASK
-                    if direction == "Tx":
-                        frame.is_rx = False
-                    yield frame
-                    continue
-            frame = self._line(number, text)
+            frame = fast(number, text) if text is not OVERLONG and self.base == 16 else None
+            if frame is None:
+                frame = general(number, text)
             if frame is not None:
                 yield frame
+
+    def _fast(self, number: int, text: str) -> Frame | None:
+        """The frame of a usual data frame line, classic or CAN FD, as the
+        general path reads it; None for any other line (the general path's)."""
+        match = _CLASSIC.match(text)
+        if match is not None:
+            stamp, channel, ident, direction, dlc, data = match.groups()
+            size = int(dlc)
+            fd = False
+        else:
+            match = _FD.match(text)
+            if match is None:
+                return None
+            stamp, channel, direction, ident, brs, esi, data_length, data = match.groups()
+            size = int(data_length)
+            fd = True
+            if not size:
+                return None  # a remote frame
+        if len(data) < 3 * size:
+            return None  # fewer bytes than the line's length
+        extended = ident[-1] in "xX"
+        try:
+            can_id = int(ident[:-1] if extended else ident, 16)
+        except ValueError:
+            return None  # not hex ("x", "1G3"): the general path says so
+        timestamp = float(stamp)
+        end = self.end
+        if end is None or timestamp > end:
+            self.end = timestamp
+        payload = bytes.fromhex(data[:3 * size])
+        if fd:
+            frame = Frame(timestamp, can_id, extended, payload, size, int(channel) - 1, number, is_fd=True,
+                          bitrate_switch=brs == "1", error_state_indicator=esi == "1")
+        else:
+            frame = Frame(timestamp, can_id, extended, payload, size, int(channel) - 1, number)
+        if can_id & CAN_ERR_FLAG:
+            frame.is_error_frame = True
+            frame.arbitration_id = can_id & CAN_ERR_MASK
+        if direction == "Tx":
+            frame.is_rx = False
+        return frame
 
     # -- the general path: python-can's steps ---------------------------------------
     def _line(self, number: int, raw: str | None) -> Frame | None:
