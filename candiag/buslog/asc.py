@@ -39,7 +39,7 @@ from typing import BinaryIO, Callable, Iterator
 from can.io.asc import ASC_MESSAGE_REGEX, ASC_TRIGGER_REGEX
 from can.util import dlc2len
 
-from .frame import CAN_ERR_FLAG, CAN_ERR_MASK, Frame
+from .frame import Frame, as_error_frame
 from .lines import MAX_LINE, OVERLONG, numbered_lines
 
 _TIMESTAMPED = re.compile(r"\d+\.\d+\s")
@@ -111,12 +111,9 @@ class ASCReader:
                           bitrate_switch=brs == "1", error_state_indicator=esi == "1")
         else:
             frame = Frame(timestamp, can_id, extended, payload, size, int(channel) - 1, number)
-        if can_id & CAN_ERR_FLAG:
-            frame.is_error_frame = True
-            frame.arbitration_id = can_id & CAN_ERR_MASK
         if direction == "Tx":
             frame.is_rx = False
-        return frame
+        return as_error_frame(frame)
 
     # -- the general path: python-can's steps ---------------------------------------
     def _line(self, number: int, raw: str | None) -> Frame | None:
@@ -145,10 +142,7 @@ class ASCReader:
         except _BAD_STEP as exc:
             self._bad(number, text, f"{type(exc).__name__}: {exc}")
             return None
-        if frame.arbitration_id & CAN_ERR_FLAG:
-            frame.is_error_frame = True
-            frame.arbitration_id &= CAN_ERR_MASK
-        return frame
+        return as_error_frame(frame)
 
     def _header(self, text: str) -> bool:
         """Reads a header line (base, date); True if it was one."""
