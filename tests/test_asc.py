@@ -155,7 +155,8 @@ def test_every_line_reads_as_python_can_reads_it_or_is_skipped_where_it_fails():
     ours reads none. The general path reads each line as the iteration
     (its fast path first) does."""
     rng = random.Random(13)
-    sources = [line for line in written(variety(200)).splitlines() if line[:1] == " " and "measurement" not in line]
+    sources = [line for line in written(variety(200)).splitlines()
+               if line[:1] == " " and "measurement" not in line]
     sources += [line for name in REAL[1:] for line in (DATA / name).read_text(encoding="latin-1").splitlines()
                 if re.match(r"\s*\d+\.\d+\s", line)]
     outcomes = {"frame": 0, "bad": 0, "none": 0, "fast": 0, "fast_fd": 0}
@@ -198,7 +199,7 @@ def test_bad_and_overlong_lines_are_told_with_their_numbers_and_the_rest_read():
         (23, "ValueError: byte must be in range(0, 256)"),
         (24, f"longer than {MAX_LINE} characters"), (25, "not an ASC line")]
     assert len(got) == len(theirs(text)) and reader.lines == len(lines) + len(broken)
-    assert reader.end == pytest.approx(1.0002)  # a broken frame line's time still counts; the overlong one's not
+    assert reader.end == pytest.approx(1.0002)  # a broken frame line's time counts, the overlong one's not
 
 
 def test_replay_of_an_asc_reads_it_through_buslog(tmp_path):
