@@ -10,6 +10,8 @@ import socket
 import stat
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
@@ -191,6 +193,37 @@ def test_control_socket_survives_a_bad_client(tmp_path):
         assert query(path, {"cmd": "status"}) == {"ok": True}
     finally:
         server.stop()
+
+
+def _wakeups(thread: threading.Thread) -> int:
+    """How often ``thread`` gave up the CPU to wait (its voluntary context
+    switches, /proc): a thread asleep until it is woken does not add any."""
+    with open(f"/proc/self/task/{thread.native_id}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches"))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
+def test_control_server_sleeps_until_a_client_or_stop(tmp_path):
+    # it used to wake every 0.2 s to look for stop(): 5 wake-ups a second
+    # of an idle agent, for nothing
+    path = tmp_path / "c.sock"
+    server = ControlServer(path, lambda req: {"ok": True})
+    server.start()
+    try:
+        assert query(path, {"cmd": "status"}) == {"ok": True}
+        thread = server._thread
+        assert thread is not None
+        before, deadline = -1, time.monotonic() + 5
+        while _wakeups(thread) != before and time.monotonic() < deadline:  # back in its wait
+            before = _wakeups(thread)
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert _wakeups(thread) == before
+        assert query(path, {"cmd": "status"}) == {"ok": True}
+        assert _wakeups(thread) > before
+    finally:
+        server.stop()
+    assert not thread.is_alive()  # stop() ended the wait at once
 
 
 def test_sd_notify_sends_ready_and_watchdog(tmp_path):

@@ -32,6 +32,7 @@ from typing import Callable
 
 from ..errors import CandiagError
 from ..paths import check_path, private_dir, private_runtime_dir, runtime_dir, trusted_uids
+from ..waker import Waker
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +67,8 @@ class ControlServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        #: ends the server's wait for stop(): it sleeps while no client is connected
+        self._waker: Waker | None = None
         self._bound = False
 
     def start(self) -> None:
@@ -87,6 +90,7 @@ class ControlServer:
         sock.setblocking(False)
         self._sock = sock
         self._bound = True
+        self._waker = Waker()
         self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
         self._thread.start()
 
@@ -105,8 +109,13 @@ class ControlServer:
 
     def stop(self) -> None:
         self._stop.set()
+        if self._waker is not None:
+            self._waker.wake()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        if self._waker is not None and (self._thread is None or not self._thread.is_alive()):
+            self._waker.close()
+            self._waker = None
         if self._sock is not None:
             self._sock.close()
         if self._bound:  # never remove the socket of another agent
@@ -117,17 +126,23 @@ class ControlServer:
             self._bound = False
 
     def _serve(self) -> None:
-        assert self._sock is not None
+        assert self._sock is not None and self._waker is not None
+        waker = self._waker
         with selectors.DefaultSelector() as selector:
             selector.register(self._sock, selectors.EVENT_READ, None)
+            # stop() wakes the wait: with no client connected the server
+            # sleeps until a connection or stop(), never on a timer
+            selector.register(waker.fileno(), selectors.EVENT_READ, waker)
             clients: dict[socket.socket, _Client] = {}
             try:
                 while not self._stop.is_set():
                     now = time.monotonic()
-                    wait = min([0.2, *(c.deadline - now for c in clients.values())])
-                    for key, _ in selector.select(max(0.0, wait)):
+                    wait = min((c.deadline - now for c in clients.values()), default=None)
+                    for key, _ in selector.select(None if wait is None else max(0.0, wait)):
                         if key.data is None:
                             self._accept(selector, clients)
+                        elif key.data is waker:
+                            waker.drain()
                         elif key.fileobj in clients:
                             self._step(selector, clients, key.data)
                     now = time.monotonic()
