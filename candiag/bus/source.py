@@ -49,6 +49,7 @@ from ..errors import AdapterError
 from ..model.types import Component, Model, ObserverType
 from ..observers.frames import FrameRouter
 from ..waker import Waker
+from .drain import RecvDrain, MulticastDrain, drain_for
 
 logger = logging.getLogger(__name__)
 
@@ -159,6 +160,7 @@ class FrameSource:
         self.on_report = on_report or (lambda verb, fields: None)
         self.filters = kernel_filters(model, router)
         self.bus: can.BusABC | None = None
+        self._drain: RecvDrain | MulticastDrain | None = None  # reads what waits on self.bus
         self.down = False
         self.reopens = 0
         self.restarts = 0
@@ -241,11 +243,15 @@ class FrameSource:
             if self.bus is None:
                 extra = {"can_filters": self.filters} if self.filters else {}
                 self.bus = open_bus(self.component, self.factory, **extra)
+                self._drain = drain_for(self.bus)
             return self.bus
 
     def _close(self) -> None:
         with self._bus_lock:
             bus, self.bus = self.bus, None
+            drain, self._drain = self._drain, None
+        if drain is not None:
+            drain.close()
         if bus is not None:
             try:
                 bus.shutdown()
@@ -279,6 +285,7 @@ class FrameSource:
         while not self._stop.is_set():
             try:
                 bus = self.bus or self._open()  # the lock only when (re)opening, not per frame
+                drain = self._drain
             except AdapterError as exc:
                 self.errors += 1
                 self._report("bus open failed", {"bus": self.component.id, "error": exc,
@@ -291,7 +298,8 @@ class FrameSource:
             try:
                 # after a sleep, what came meanwhile first: until it is routed
                 # the horizon stays where the last drain ended
-                msg = bus.recv(timeout=0.0) if coalesce else None
+                read = drain.read if drain is not None else RecvDrain(bus).read
+                msg = read() if coalesce else None
                 if msg is None:
                     self._horizon = None  # waiting: everything so far is routed
                     msg = bus.recv(timeout=self.POLL_S)
@@ -311,7 +319,7 @@ class FrameSource:
                     if not coalesce or len(batch) >= MAX_BATCH:
                         break
                     drained_at = now  # what arrives from here on is not read yet
-                    msg = bus.recv(timeout=0.0)
+                    msg = read()
             except (can.CanError, OSError, ValueError) as exc:
                 self._deliver(batch)
                 self._horizon = None  # nothing more will be read from this bus for now
