@@ -179,6 +179,53 @@ def test_correlation_id_refuses_with_the_reason(payload: bytes, reason: str) -> 
     assert str(info.value).startswith(reason)
 
 
+def test_json_object_is_json_loads_on_random_payloads() -> None:
+    """The fast path (json.loads' scanner called directly) against the
+    plain json.loads on mutated payloads: the same object or the same
+    reason, every time (UTF-16/32, BOM, trailing data, NaN, surrogates)."""
+    import json
+    import random
+
+    from candiag.sources.channel import json_object
+
+    def plain(payload: bytes) -> tuple[str, str]:
+        try:
+            doc = json.loads(payload)
+        except ValueError as exc:
+            return "error", f"not JSON: {exc}"
+        if not isinstance(doc, dict):
+            return "error", f"not a JSON object: {type(doc).__name__}"
+        return "ok", repr(doc)  # (repr: NaN is not equal to itself)
+
+    def fast(payload: bytes) -> tuple[str, str]:
+        try:
+            return "ok", repr(json_object(payload))
+        except ValueError as exc:
+            return "error", str(exc)
+
+    seeds = [b'{"id": "a1", "speed": 3}', b'{"id": 42}', b"{}", b'{"a": [1, {"b": null}]} \n',
+             b'{"id": 1} x', b'{"id": 1}{"id": 2}', b'{"id": "\xed\xa0\x80"}',
+             '{"id": "\u00fc"}'.encode("utf-16-le"), '{"id": 1}'.encode("utf-32"),
+             b'\xef\xbb\xbf{"id": 1}', b'{"id": NaN}', b'{"id": 1e400}', b"{", b' {"id": 1}',
+             b'{"id": 1}\t\r\n ', b'{"id": 1}\x0c', b'{"id": "\\ud800"}', b'{"id":\x001}']
+    alphabet = b'{}[]":,0123456789.eE+- \t\nabcnulltruefalse\\u\x00\xff\xc3\xbc'
+    rng = random.Random(15)
+    payloads = list(seeds)
+    for _ in range(20000):
+        p = bytearray(rng.choice(seeds))
+        for _ in range(rng.randint(0, 3)):
+            i = rng.randint(0, len(p))
+            op = rng.random()
+            if op < 0.4:
+                p[i:i] = bytes([rng.choice(alphabet)])
+            elif p and op < 0.7:
+                del p[min(i, len(p) - 1)]
+            elif p:
+                p[min(i, len(p) - 1)] = rng.choice(alphabet)
+        payloads.append(bytes(p))
+    assert [fast(p) for p in payloads] == [plain(p) for p in payloads]
+
+
 def test_call_pair_names_request_and_response() -> None:
     assert call_pair("robot/call/x") == ("robot/call/x/request", "robot/call/x/response")
 

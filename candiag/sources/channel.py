@@ -86,9 +86,29 @@ def call_pair(topic: str) -> tuple[str, str]:
     return topic + REQUEST_SUFFIX, topic + RESPONSE_SUFFIX
 
 
+#: json.loads' own C scanner, called directly for the common payload (below)
+_DECODER = json.JSONDecoder()
+_WHITESPACE = json.decoder.WHITESPACE.match
+
+
 def json_object(payload: bytes) -> dict:
     """A payload as a JSON object (UTF-8). Raises ``ValueError`` whose
-    message is the reason when it is not one: not JSON, not an object."""
+    message is the reason when it is not one: not JSON, not an object.
+
+    The common case, a UTF-8 object with at most whitespace after it, is
+    read by one call of the scanner ``json.loads`` uses, without its layers
+    in Python around it (the tap reads every call message: most of what
+    the robot's channel carries); anything else, every error included,
+    goes through ``json.loads`` for its exact result and message."""
+    if payload[:1] == b"{" and payload[1:2] != b"\x00":  # (json.loads: UTF-8 then)
+        try:
+            text = payload.decode("utf-8")
+            doc, end = _DECODER.scan_once(text, 0)
+        except (ValueError, StopIteration):  # (UnicodeDecodeError, JSONDecodeError)
+            pass
+        else:
+            if end == len(text) or _WHITESPACE(text, end).end() == len(text):
+                return doc
     try:
         doc = json.loads(payload)
     except (ValueError, TypeError) as exc:  # UnicodeDecodeError is a ValueError
