@@ -492,6 +492,9 @@ class MqttTap:
             counts = self._counts
             routes = self._routes
             sink = self.sink
+            # (a sink without them fails in _call, counted as the sink's error, as before)
+            on_request = getattr(sink, "on_call_request", None)
+            on_response = getattr(sink, "on_call_response", None)
             decode_publish = wire.decode_publish
             total = 0
             while True:
@@ -523,10 +526,11 @@ class MqttTap:
                             except Exception:
                                 self._sink_failed("on_event")
                         if request is not None:
-                            self._call("requests", "on_call_request", now, request, topic, payload)
+                            self._call("requests", on_request, "on_call_request", now, request,
+                                       topic, payload)
                         if response is not None:
-                            self._call("responses", "on_call_response", now, response, topic,
-                                       payload)
+                            self._call("responses", on_response, "on_call_response", now, response,
+                                       topic, payload)
                     elif kind == _OVERSIZED:
                         if now is None:
                             now = self.clock()
@@ -634,8 +638,10 @@ class MqttTap:
             sock.close()
 
     # -- feeding the sink -----------------------------------------------------
-    def _call(self, counter: str, callback: str, now: float, call: str, topic: str,
-              payload: bytes) -> None:
+    def _call(self, counter: str, feed: Callable[[float, str, Any], None] | None, callback: str,
+              now: float, call: str, topic: str, payload: bytes) -> None:
+        """A call message: its correlation id to ``feed`` (the sink's
+        ``callback``, bound once per read), or the message as malformed."""
         try:
             corr_id = correlation_id(payload)
         except ValueError as exc:
@@ -644,7 +650,10 @@ class MqttTap:
             self._feed("on_malformed", now, topic, str(exc))
             return
         self._counts[counter] += 1
-        self._feed(callback, now, call, corr_id)
+        try:
+            feed(now, call, corr_id)  # type: ignore[misc]
+        except Exception:
+            self._sink_failed(callback)
 
     def _up_now(self, now: float) -> None:
         if self._up is True or self._stopped:
