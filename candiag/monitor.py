@@ -10,8 +10,11 @@ from typing import Callable, Iterable, Sequence
 from .model.types import Model, ObserverState
 from .observers import Notice, ObserverLogic, Transition, build_observers
 
-#: how far behind ``now`` a source's horizon may hold its observers
-MAX_LAG_S = 0.2
+#: how far behind ``now`` a source's horizon may hold its observers: the
+#: agent's frame readers sleep 200 ms between batches (Agent
+#: frame_coalesce_s), and a batch may come 100 ms late before a frame that
+#: waits in the socket could look missing (0.2 s with batches 100 ms apart)
+MAX_LAG_S = 0.3
 #: a clock gap (of the agent's loop, of a reader's horizon) beyond this is a
 #: stall: the time was not looked at, so what happened in it is unknown
 STALL_S = 0.5

@@ -281,6 +281,18 @@ def test_a_reader_that_fell_behind_and_caught_up_stalled(robot) -> None:
     assert monitor.last_change == t  # the settle time runs from the re-arming
 
 
+def test_a_frame_batch_may_come_late_before_a_waiting_frame_looks_missing() -> None:
+    """The agent's frame readers sleep FRAME_COALESCE_S between batches; the
+    monitor holds their observers at their horizon for MAX_LAG_S at most:
+    a batch may come 100 ms late before the observers are evaluated past
+    frames still waiting in the socket (a SYNC, 60 ms apart, then missing)."""
+    from candiag.agent.runner import FRAME_COALESCE_S
+    from candiag.monitor import STALL_S
+
+    assert MAX_LAG_S - FRAME_COALESCE_S >= 0.1 - 1e-9
+    assert MAX_LAG_S < STALL_S  # a reader held back that long stalled: not a lag
+
+
 def test_a_reader_that_keeps_up_never_stalls(robot) -> None:
     monitor = Monitor(robot)
     monitor.reset(0.0)

@@ -37,6 +37,12 @@ logger = logging.getLogger(__name__)
 
 #: how long the kernel's view of a socketcan interface is reused in reports
 LINK_STATE_S = 1.0
+#: the frame readers' sleep between batches at most (less on a busy bus):
+#: a wake-up of a reader costs some 300 us of CPU on this project's VMs,
+#: most of it its code run cold, so every one saved counts (100 ms before:
+#: 0.57-0.63 % of a core for the demo's 190 frames/s, 0.40-0.43 % at 200 ms);
+#: monitor.MAX_LAG_S leaves a batch 100 ms to come late
+FRAME_COALESCE_S = 0.2
 
 
 class Agent:
@@ -47,7 +53,7 @@ class Agent:
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
                  verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.1,
                  sample_s: float = 0.1,
-                 frame_coalesce_s: float = 0.1, channel_coalesce_s: float | None = None,
+                 frame_coalesce_s: float = FRAME_COALESCE_S, channel_coalesce_s: float | None = None,
                  stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -63,9 +69,10 @@ class Agent:
         #: either way, and a diagnosis comes when due, not at a tick
         self.tick_s, self.idle_tick_s, self.sample_s = tick_s, max(tick_s, idle_tick_s), sample_s
         #: the readers sleep this long between batches. Frames keep their
-        #: kernel stamps, so a longer sleep costs nothing but latency; MQTT
+        #: kernel stamps, so a longer sleep costs nothing but latency (a
+        #: violation is logged up to a batch later, at its own time); MQTT
         #: messages are stamped when read, up to channel_coalesce_s late
-        #: (default: a quarter of the tightest event-channel time bound).
+        #: (default: half the tightest event-channel time bound).
         self.frame_coalesce_s = frame_coalesce_s
         self.channel_coalesce_s = channel_coalesce(model) if channel_coalesce_s is None \
             else channel_coalesce_s
