@@ -51,7 +51,7 @@ class Agent:
 
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
-                 verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.1,
+                 verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.2,
                  sample_s: float = 0.1,
                  frame_coalesce_s: float = FRAME_COALESCE_S, channel_coalesce_s: float | None = None,
                  stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
@@ -65,8 +65,10 @@ class Agent:
         self.model = model
         self.clock = clock
         #: the loop ticks every idle_tick_s while all is well (watching, nothing
-        #: violated), every tick_s otherwise; a transition keeps its own time
-        #: either way, and a diagnosis comes when due, not at a tick
+        #: violated), every tick_s otherwise, and samples the processes every
+        #: sample_s (waking for it between ticks); a transition keeps its own
+        #: time either way (a sample's, a frame's), and a diagnosis comes when
+        #: due, not at a tick
         self.tick_s, self.idle_tick_s, self.sample_s = tick_s, max(tick_s, idle_tick_s), sample_s
         #: the readers sleep this long between batches. Frames keep their
         #: kernel stamps, so a longer sleep costs nothing but latency (a
@@ -258,6 +260,7 @@ class Agent:
         self.start()
         end = None if duration_s is None else self.clock() + duration_s
         next_sample = 0.0
+        next_tick = 0.0
         next_watchdog = 0.0
         looked = None  # when the loop last looked, plus the wait it planned then
         try:
@@ -269,16 +272,22 @@ class Agent:
                 if now >= next_sample - 0.002:  # (a tick as long as the period: every tick)
                     self._sample(now)
                     next_sample = now + self.sample_s
-                if self.monitor.settled_by_clock(now) and not self.monitor.stable(now) \
-                        and self.monitor.violated():
+                if self.monitor.violated() and self.monitor.settled_by_clock(now) \
+                        and not self.monitor.stable(now):
                     flushed = self._flush(now)
                     self._check_stall(now + self.FLUSH_WAIT_S, flushed)
                     now = flushed
-                with self.lock:
-                    decision = self.core.tick(now)
-                if decision is not None:
-                    self._execute(decision)
-                    now = self.clock()  # a repair takes its time: no stall
+                # while all is well the core ticks every idle_tick_s, and a
+                # wake-up for a sample alone only samples (what it shows is
+                # judged at the next tick, at the sample's time)
+                if now >= next_tick - 0.002 or self.monitor.violated() \
+                        or self.core.phase is not Phase.WATCHING:
+                    next_tick = now + self.idle_tick_s
+                    with self.lock:
+                        decision = self.core.tick(now)
+                    if decision is not None:
+                        self._execute(decision)
+                        now = self.clock()  # a repair takes its time: no stall
                 for source in self.sources.values():
                     source.check()
                 if self.log.pending:  # a full disk: write what waits once it takes it
