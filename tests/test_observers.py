@@ -164,6 +164,26 @@ def test_heartbeat_loss_state_and_unexpected_bootup():
     assert o.detail.startswith("heartbeat lost")
 
 
+def test_the_agents_own_reset_of_a_node_stays_expected_through_the_observers_reset():
+    """The repair resets the node (boot-up announced until 2.0) and ends at
+    1.5, re-arming the observer; its frames of the repair come in a batch
+    read after that: a heartbeat from before the NMT reset, then the
+    boot-up. That boot-up is the agent's own, not a brown-out."""
+    o = heartbeat()
+    o.reset(0.0)
+    o.feed(1.0, b"\x05")
+    assert o.tick(1.0).state is OK
+    o.expect_bootup(until=2.0)
+    o.reset(1.5)  # the repair's end
+    o.feed(1.2, b"\x7f")  # (arrived before the reset, routed after it)
+    o.feed(1.3, b"\x00")
+    o.feed(1.6, b"\x05")
+    assert o.take_notices() == [] and o.unexpected_bootups == 0
+    assert o.tick(1.6).state is OK
+    o.feed(2.5, b"\x00")  # one after the announced window: a reset nobody asked for
+    assert o.unexpected_bootups == 1 and o.tick(2.5).state is VIOLATED
+
+
 def test_a_node_that_resets_itself_and_comes_straight_back_stays_violated_until_reset():
     o = heartbeat()
     o.reset(0.0)

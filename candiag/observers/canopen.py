@@ -37,6 +37,11 @@ class Heartbeat(ObserverLogic):
         self.consumer = float(p["consumer_ms"]) / 1e3
         self.expected = frozenset(NMTState(s) for s in p["states"])
         self.mandatory = bool(p.get("mandatory"))
+        #: the agent's own reset of the node: a boot-up until then is its own.
+        #: Kept through the observer's reset at the repair's end: the frames
+        #: of the repair (a heartbeat from before the NMT reset, then the
+        #: boot-up) may be routed only after it, read in a later batch
+        self._expect_bootup_until = -1.0
         self._reset(0.0)
 
     def _reset(self, now: float) -> None:
@@ -46,7 +51,6 @@ class Heartbeat(ObserverLogic):
         self.unexpected_bootups = 0
         self.reset_at: float | None = None  # the last unexpected boot-up
         self.malformed = 0
-        self._expect_bootup_until = -1.0
 
     def expect_bootup(self, until: float) -> None:
         """The agent resets the node: a boot-up before ``until`` is expected."""
