@@ -180,8 +180,8 @@ def test_the_agents_own_reset_of_a_node_stays_expected_through_the_observers_res
     o.feed(1.6, b"\x05")
     assert o.take_notices() == [] and o.unexpected_bootups == 0
     assert o.tick(1.6).state is OK
-    o.feed(2.5, b"\x00")  # one after the announced window: a reset nobody asked for
-    assert o.unexpected_bootups == 1 and o.tick(2.5).state is VIOLATED
+    o.feed(1.7, b"\x00")  # after the repair's end: a reset nobody asked for, in the window or not
+    assert o.unexpected_bootups == 1 and o.tick(1.7).state is VIOLATED
 
 
 def test_a_node_that_resets_itself_and_comes_straight_back_stays_violated_until_reset():

@@ -38,9 +38,10 @@ class Heartbeat(ObserverLogic):
         self.expected = frozenset(NMTState(s) for s in p["states"])
         self.mandatory = bool(p.get("mandatory"))
         #: the agent's own reset of the node: a boot-up until then is its own.
-        #: Kept through the observer's reset at the repair's end: the frames
-        #: of the repair (a heartbeat from before the NMT reset, then the
-        #: boot-up) may be routed only after it, read in a later batch
+        #: The observer's reset at the repair's end keeps it for what arrived
+        #: before then: the frames of the repair (a heartbeat from before the
+        #: NMT reset, then the boot-up) may be routed only after it, read in
+        #: a later batch; a boot-up that arrives after it is no longer its own
         self._expect_bootup_until = -1.0
         self._reset(0.0)
 
@@ -51,6 +52,7 @@ class Heartbeat(ObserverLogic):
         self.unexpected_bootups = 0
         self.reset_at: float | None = None  # the last unexpected boot-up
         self.malformed = 0
+        self._expect_bootup_until = min(self._expect_bootup_until, now)
 
     def expect_bootup(self, until: float) -> None:
         """The agent resets the node: a boot-up before ``until`` is expected."""
