@@ -174,6 +174,59 @@ def test_a_cadence_lost_among_anothers_frames_is_found_again(model):
     assert slow <= 1
 
 
+PRE_OP, OPERATIONAL = bytes([0x7F]), bytes([0x05])
+
+
+def _with_heartbeats(model, frames: list[float], heartbeats: list[tuple[float, bytes]],
+                     observer: str = "drive_tpdo1_rate.foreign") -> list:
+    logic = ForeignFrames(model.observers[observer])
+    logic.reset(0.0)
+    out = []
+    events = sorted([(t, None) for t in frames] + heartbeats, key=lambda e: e[0])
+    for at, data in events:
+        if data is None:
+            logic.feed(at)
+        else:
+            logic.heartbeat(at, data)
+        change = logic.tick(at)
+        if change is not None:
+            out.append((change.at, change.state, change.detail))
+    return out
+
+
+def test_the_drives_pdo_twin_knows_the_nmt_states_it_never_sends_a_pdo_in(model):
+    params = model.observers["drive_tpdo1_rate.foreign"].params
+    assert params["node"] == "drive"
+    assert set(params["silent_in"]) == {"bootup", "stopped", "pre_operational"}
+    assert "node" not in model.observers["sync.foreign"].params  # SYNC is the CAN service's
+
+
+def test_frames_on_a_pdo_id_between_two_pre_operational_heartbeats_are_anothers(model):
+    """CiA 301: no PDO outside operational. The drive reset (pre-operational,
+    its TPDOs stopped) while another transmitter goes on at its id."""
+    rng = random.Random(11)
+    frames = _producer(rng, 5.0)
+    heartbeats = [(t / 10, OPERATIONAL) for t in range(1, 51)]
+    heartbeats += [(5.0 + t / 10, PRE_OP) for t in range(1, 60)]  # pre-op from 5 s on
+    foreign = [5.33 + i * 0.05 for i in range(20)]  # 20 frames/s: too few for the cadence alone
+    transitions = _with_heartbeats(model, frames + foreign, heartbeats)
+    violated = [(at, detail) for at, state, detail in transitions if state is VIOLATED]
+    assert violated, transitions
+    at, detail = violated[0]
+    assert 5.4 <= at <= 5.5 and "while drive was pre_operational" in detail  # at the second heartbeat
+    assert _states(transitions)[-1] is OK  # a window after the last
+
+
+def test_pdos_before_the_heartbeat_that_says_operational_are_the_nodes(model):
+    """The master's NMT start: the node sends PDOs at once, its heartbeat
+    says operational only at its next one. Frames after a pre-operational
+    heartbeat and before an operational one are no evidence."""
+    rng = random.Random(12)
+    heartbeats = [(t / 10, PRE_OP) for t in range(1, 20)] + [(2.0 + t / 10, OPERATIONAL) for t in range(30)]
+    frames = _producer(rng, 5.0, start=1.93)  # started between the heartbeats of 1.9 and 2.0 s
+    assert VIOLATED not in _states(_with_heartbeats(model, frames, heartbeats))
+
+
 def test_an_irregular_stream_is_not_judged_and_says_so(model):
     rng = random.Random(6)
     t, frames = 0.0, []

@@ -539,7 +539,22 @@ class _Builder:
                                                 params=MappingProxyType({
                     "frame": obs.connection, "of": oid, "max_gap_ms": obs.params["max_gap_ms"],
                     "min_gap_ms": obs.params["min_gap_ms"], "implicit": True,
+                    **self._silent_in(self.connections[obs.connection]),
                     "description": f"frames beside {obs.connection}'s cadence (another transmitter)"}))
+
+    def _silent_in(self, conn: Connection) -> dict[str, Any]:
+        """Where a CANopen node produces the frame: the node and the NMT
+        states in which it never sends it (CiA 301: nothing but its boot-up
+        while booting, nothing but heartbeats when stopped, no PDO outside
+        operational); frames there are another's."""
+        node = self.components.get(conn.producer)
+        if node is None or node.kind is not Kind.CANOPEN_NODE or conn.cob_id is None:
+            return {}
+        silent = [NMTState.BOOTUP.value, NMTState.STOPPED.value]
+        named = canopen_ids.split(conn.cob_id)
+        if conn.cob_id != canopen_ids.SYNC and (named is None or named[0].startswith(("tpdo", "rpdo"))):
+            silent.append(NMTState.PRE_OPERATIONAL.value)  # process data: operational only
+        return {"node": node.id, "silent_in": tuple(silent)}
 
     def _expect_kind(self, ref: str, mark: Mark, path: str, kinds: tuple[Kind, ...], what: str) -> bool:
         comp = self.components.get(ref)

@@ -44,6 +44,13 @@ How it reads the frames:
   :data:`MAX_EXTRAS_PER_SLOT` a period (a babbling idiot: any cadence
   could be picked out of them; that lasts a window after the flood).
   Otherwise *ok*.
+- Where a CANopen node produces the frame (the loader's ``node`` and
+  ``silent_in``), the node's heartbeats are read too: frames between two
+  heartbeats that both give a state in which the node never sends the
+  frame were another's, and :data:`MIN_SILENT_FRAMES` of them within
+  ``WINDOW_SLOTS`` times the observer's ``max_gap_ms`` violate it at once,
+  before any cadence is judged (the agent resetting a node while another
+  transmitter goes on at its PDO's id shows it in a heartbeat's time).
 - A silence of more than the window ends the cadence (that is the periodic
   observer's fault to see); the next frames lock on again. So do slots
   that missed more than half the window while the extras are no more than
@@ -59,8 +66,9 @@ from __future__ import annotations
 
 from collections import deque
 
-from ..model.types import Observer, ObserverState
+from ..model.types import NMTState, Observer, ObserverState
 from .base import INF, OK, UNKNOWN, VIOLATED, ObserverLogic, ms
+from .canopen import nmt_state
 
 #: gaps that the period is learned from
 LEARN_GAPS = 8
@@ -88,6 +96,9 @@ PERIOD_GAIN = 0.02
 PERIOD_RANGE = 0.05
 #: weight of the newest deviation in the jitter's moving average
 JITTER_GAIN = 0.05
+#: frames sent where the producing node never sends them (between two of its
+#: heartbeats that both gave such a state) that are evidence, within a window
+MIN_SILENT_FRAMES = 2
 TOL_MIN_S = 0.001
 TOL_MARGIN_S = 0.0005
 HIT_MIN_S = 0.0005
@@ -103,6 +114,10 @@ class ForeignFrames(ObserverLogic):
         p = spec.params
         self.max_gap = float(p["max_gap_ms"]) / 1e3
         self.min_gap = float(p.get("min_gap_ms") or 0.0) / 1e3
+        #: where a CANopen node produces the frame: the NMT states in which it
+        #: never sends it (the loader's ``silent_in``), told by its heartbeats
+        self.node = p.get("node")
+        self.silent_in = frozenset(NMTState(s) for s in p.get("silent_in") or ())
         self._reset(0.0)
 
     def _reset(self, now: float) -> None:
@@ -124,12 +139,32 @@ class ForeignFrames(ObserverLogic):
         self.recent: deque[float] = deque(maxlen=WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1))
         self._search_after = -INF
         self.dense_at = -INF     # when the extras were last too many to judge
+        self.node_state: NMTState | None = None  # the producing node's, by its last heartbeat
+        self._unconfirmed = 0    # frames since it, where it said a silent state
+        #: frames the node cannot have sent (confirmed by the next heartbeat)
+        self.impossible: deque[float] = deque(maxlen=WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1))
         #: when the extras beyond the misses reached MIN_EXTRAS (INF: they are
         #: fewer), and a window after: until then it is deciding
         self.extras_since, self.deciding_until = INF, -INF
 
     # -- input -------------------------------------------------------------
+    def heartbeat(self, now: float, data: bytes) -> None:
+        """The producing node's heartbeat: frames since the one before, where
+        both say a state in which the node never sends this frame, were
+        another's (the node was there before and after them)."""
+        state = nmt_state(data)
+        if state is None:
+            return
+        if self._unconfirmed and state in self.silent_in:
+            for _ in range(min(self._unconfirmed, self.impossible.maxlen or 0)):
+                self.impossible.append(now)
+            self.due = 0.0
+        self._unconfirmed = 0
+        self.node_state = state
+
     def feed(self, now: float) -> None:
+        if self.node_state in self.silent_in:
+            self._unconfirmed += 1
         if self.period is None:
             self._learning(now)
             return
@@ -264,6 +299,16 @@ class ForeignFrames(ObserverLogic):
 
     # -- judging -----------------------------------------------------------
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
+        impossible = self.impossible
+        if impossible:
+            hold = WINDOW_SLOTS * self.max_gap
+            while impossible and impossible[0] <= now - hold:
+                impossible.popleft()
+            if len(impossible) >= MIN_SILENT_FRAMES:
+                self.due = impossible[0] + hold
+                state = self.node_state.value if self.node_state is not None else "silent"
+                return VIOLATED, (f"{len(impossible)} frames while {self.node} was {state}, where it "
+                                  "never sends them: another transmitter"), impossible[-1]
         period = self.period
         if period is None:
             self.due = INF  # only input can teach it

@@ -152,6 +152,10 @@ class FrameRouter:
                     assert isinstance(logic, ForeignFrames)
                     self._add(conn.cob_id, conn.mask, conn.extended,
                               lambda now, msg, f=logic.feed: f(now))
+                    if logic.node is not None:  # and the producing node's heartbeats
+                        node_id = model.components[logic.node].params["node_id"]
+                        self._add(canopen_ids.hb_cob_id(node_id), None, False,
+                                  lambda now, msg, f=logic.heartbeat: f(now, msg.data))
                 continue
             if spec.connection is None:
                 continue
