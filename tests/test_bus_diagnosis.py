@@ -297,6 +297,28 @@ def test_another_transmitter_beside_an_intact_cadence_is_the_foreign_one_first(
     assert outcome.diagnosis == ("can0.foreign",), outcome
 
 
+def test_frames_on_a_pdo_id_while_its_node_is_pre_operational_are_anothers(live: Robot) -> None:
+    """A dense flood on the drive's TPDO1 id (no cadence can be told in it)
+    while the drive is pre-operational, as after the agent's reset of it:
+    its heartbeats say it sends no PDO, so the frames are another's."""
+    drive = int(live.model.components["drive"].params["node_id"])
+    flood = Flood(live.channel, 0x182, 2000, bytes(8))
+
+    def fault() -> None:
+        live.sync.bus.send(can.Message(arbitration_id=0x000, data=bytes([0x80, drive]), is_extended_id=False))
+        flood.start()
+
+    try:
+        outcome = live.diagnose_after(fault, within_s=3.0)
+        twin = live.logics["drive_tpdo1_rate.foreign"]
+        detail = twin.status(time.monotonic())["detail"]
+    finally:
+        flood.close()
+    assert "drive_tpdo1_rate.foreign" in outcome.violated, (detail, outcome)
+    assert "while drive was pre_operational" in detail
+    assert "can0.foreign" in outcome.diagnosis, outcome
+
+
 def test_a_flood_of_unknown_ids_is_a_bus_load_violation_and_no_repair(live: Robot) -> None:
     flood = Flood(live.channel, 0x123, 4500, bytes(8))  # 123-bit frames: 111 % of 500 kbit/s
     try:
