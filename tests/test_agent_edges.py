@@ -220,6 +220,11 @@ def test_control_server_sleeps_until_a_client_or_stop(tmp_path):
         time.sleep(0.5)
         assert _wakeups(thread) == before
         assert query(path, {"cmd": "status"}) == {"ok": True}
+        # (the answer may be read before the server is back in its wait, which
+        # is where the count goes up)
+        deadline = time.monotonic() + 5
+        while _wakeups(thread) == before and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert _wakeups(thread) > before
     finally:
         server.stop()
