@@ -143,9 +143,9 @@ class ForeignFrames(ObserverLogic):
         self._unconfirmed = 0    # frames since it, where it said a silent state
         #: frames the node cannot have sent (confirmed by the next heartbeat)
         self.impossible: deque[float] = deque(maxlen=WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1))
-        #: when the extras beyond the misses reached MIN_EXTRAS (INF: they are
-        #: fewer), and a window after: until then it is deciding
-        self.extras_since, self.deciding_until = INF, -INF
+        #: a window after the extras beyond the misses reached MIN_EXTRAS (-INF:
+        #: they are fewer): until then it is deciding, after it it judges
+        self.deciding_until = -INF
 
     # -- input -------------------------------------------------------------
     def heartbeat(self, now: float, data: bytes) -> None:
@@ -194,9 +194,9 @@ class ForeignFrames(ObserverLogic):
         horizon = now - WINDOW_SLOTS * self.period
         while extras[0] <= horizon or len(extras) > WINDOW_SLOTS * (MAX_EXTRAS_PER_SLOT + 1):
             extras.popleft()  # out of the window, or beyond what any judgement needs
-        if self.extras_since == INF and len(extras) - self.missed >= MIN_EXTRAS:
+        if self.deciding_until == -INF and len(extras) - self.missed >= MIN_EXTRAS:
             # the evidence starts: judged once a window of slots has passed
-            self.extras_since, self.deciding_until = now, now + WINDOW_SLOTS * self.period
+            self.deciding_until = now + WINDOW_SLOTS * self.period
         self.due = 0.0
 
     def _close(self, passed: int) -> None:
@@ -280,7 +280,7 @@ class ForeignFrames(ObserverLogic):
         self.slots.clear()
         self.missed = 0
         self.extras.clear()
-        self.extras_since, self.deciding_until = INF, -INF
+        self.deciding_until = -INF
         self.due = 0.0
 
     def resync(self) -> None:
@@ -327,7 +327,7 @@ class ForeignFrames(ObserverLogic):
             self.due = min(self.due, self.slot + self.tolerance + (ended + 1) * period)
         missed = min(WINDOW_SLOTS, self.missed + ended)
         if len(extras) - missed < MIN_EXTRAS:
-            self.extras_since, self.deciding_until = INF, -INF
+            self.deciding_until = -INF
             return OK, f"cadence of {ms(period)}, no frames beside it", now
         if len(extras) > MAX_EXTRAS_PER_SLOT * WINDOW_SLOTS:
             self.dense_at = now
