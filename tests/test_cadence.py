@@ -27,28 +27,31 @@ def model():
 
 
 def _run(model, frames: list[float], observer: str = "sync.foreign", every_tick: bool = True,
-         tick_s: float = 0.01) -> list[tuple[float, ObserverState, str]]:
-    """Feeds ``frames`` (times) in order, ticking every ``tick_s`` between
-    them; the transitions as (at, state, detail)."""
+         tick_s: float = 0.01, heartbeats: list[tuple[float, bytes]] = ()) -> list[tuple[float, ObserverState, str]]:
+    """Feeds ``frames`` (times) and the producing node's ``heartbeats``
+    (time, data) in order, ticking every ``tick_s`` between them and for a
+    while after the last; the transitions as (at, state, detail)."""
     logic = ForeignFrames(model.observers[observer])
     logic.reset(0.0)
     out, tick = [], 0.0
-    for at in sorted(frames):
-        while tick + tick_s <= at:
+
+    def tick_until(end: float) -> None:
+        nonlocal tick
+        while tick + tick_s <= end:
             tick += tick_s
             if every_tick:
                 logic.due = 0.0
             change = logic.tick(tick)
             if change is not None:
                 out.append((change.at, change.state, change.detail))
-        logic.feed(at)
-    for _ in range(int(2 * WINDOW_SLOTS * PERIOD / tick_s) + 2):  # and a while after the last
-        tick += tick_s
-        if every_tick:
-            logic.due = 0.0
-        change = logic.tick(tick)
-        if change is not None:
-            out.append((change.at, change.state, change.detail))
+
+    for at, data in sorted([(t, None) for t in frames] + list(heartbeats), key=lambda e: e[0]):
+        tick_until(at)
+        if data is None:
+            logic.feed(at)
+        else:
+            logic.heartbeat(at, data)
+    tick_until(tick + 2 * WINDOW_SLOTS * PERIOD + tick_s)
     return out
 
 
@@ -177,23 +180,6 @@ def test_a_cadence_lost_among_anothers_frames_is_found_again(model):
 PRE_OP, OPERATIONAL = bytes([0x7F]), bytes([0x05])
 
 
-def _with_heartbeats(model, frames: list[float], heartbeats: list[tuple[float, bytes]],
-                     observer: str = "drive_tpdo1_rate.foreign") -> list:
-    logic = ForeignFrames(model.observers[observer])
-    logic.reset(0.0)
-    out = []
-    events = sorted([(t, None) for t in frames] + heartbeats, key=lambda e: e[0])
-    for at, data in events:
-        if data is None:
-            logic.feed(at)
-        else:
-            logic.heartbeat(at, data)
-        change = logic.tick(at)
-        if change is not None:
-            out.append((change.at, change.state, change.detail))
-    return out
-
-
 def test_the_drives_pdo_twin_knows_the_nmt_states_it_never_sends_a_pdo_in(model):
     params = model.observers["drive_tpdo1_rate.foreign"].params
     assert params["node"] == "drive"
@@ -209,7 +195,7 @@ def test_frames_on_a_pdo_id_between_two_pre_operational_heartbeats_are_anothers(
     heartbeats = [(t / 10, OPERATIONAL) for t in range(1, 51)]
     heartbeats += [(5.0 + t / 10, PRE_OP) for t in range(1, 60)]  # pre-op from 5 s on
     foreign = [5.33 + i * 0.05 for i in range(20)]  # 20 frames/s: too few for the cadence alone
-    transitions = _with_heartbeats(model, frames + foreign, heartbeats)
+    transitions = _run(model, frames + foreign, "drive_tpdo1_rate.foreign", heartbeats=heartbeats)
     violated = [(at, detail) for at, state, detail in transitions if state is VIOLATED]
     assert violated, transitions
     at, detail = violated[0]
@@ -224,7 +210,7 @@ def test_pdos_before_the_heartbeat_that_says_operational_are_the_nodes(model):
     rng = random.Random(12)
     heartbeats = [(t / 10, PRE_OP) for t in range(1, 20)] + [(2.0 + t / 10, OPERATIONAL) for t in range(30)]
     frames = _producer(rng, 5.0, start=1.93)  # started between the heartbeats of 1.9 and 2.0 s
-    assert VIOLATED not in _states(_with_heartbeats(model, frames, heartbeats))
+    assert VIOLATED not in _states(_run(model, frames, "drive_tpdo1_rate.foreign", heartbeats=heartbeats))
 
 
 def test_an_irregular_stream_is_not_judged_and_says_so(model):
