@@ -364,7 +364,13 @@ def test_a_flood_of_unknown_ids_is_a_bus_fault_in_status_and_no_repair(demo):
 def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_fault(demo):
     """2,000 SYNC frames/s from a node the model does not know: the CAN
     service (SYNC's producer) is restarted once; when that changed
-    nothing, can0.foreign (next-ranked) is reported, not restarted."""
+    nothing, can0.foreign (next-ranked) is reported, not restarted.
+
+    The emulated drive and sonar answer every SYNC with their synchronous
+    TPDO, as devices do, so the flood can take the bus past its load bound
+    (91-95 % seen here, where the nodes kept up with it): the bus, degraded,
+    then explains everything alone and is reported with no restart at all,
+    which is right too."""
     assert status_until(demo, 0, timeout_s=30, poll_s=0.2) is not None, "not healthy to start with"
     log = demo.workdir / "events.jsonl"
     seen = len(_events(log))
@@ -382,19 +388,28 @@ def test_a_foreign_sync_flood_restarts_the_can_service_once_then_is_a_permanent_
         sender.terminate()
         _, err = sender.communicate(timeout=30)
     assert sender.returncode in (0, -signal.SIGTERM), err
-    plans = [e for e in after if e["event"] == "plan"]
-    assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], plans
+    seen_events = [(e["event"], e.get("components") or e.get("component") or e.get("observer"),
+                    e.get("detail") or e.get("reason")) for e in after]
     assert [e for e in after if e["event"] == "stalled"] == []  # (a stall re-arms: not this test)
+    plans = [e for e in after if e["event"] == "plan"]
     faults = [e for e in after if e["event"] == "permanent fault"]
-    # where the flood's bursts (a sender catching up: a virtual bus has no
-    # bitrate) pushed the load over its bound, the bus state is violated too,
-    # and a degraded bus explains all of it: reported as well, not restarted
-    overloaded = any(e["event"] == "violated" and e["observer"] == "can0_state"
-                     and e["detail"].startswith("bus load ") for e in after)
+    # where the nodes' answers to the flood pushed the load over its bound,
+    # the bus state is violated too, and a degraded bus explains all of it:
+    # reported as well (or alone, where it came first), never restarted
+    overloaded = [e["t"] for e in after if e["event"] == "violated" and e["observer"] == "can0_state"
+                  and e["detail"].startswith("bus load ")]
     reported = [(f["component"], f["reason"]) for f in faults]
     foreign, degraded = ("can0.foreign", "not restartable"), ("can0", "degraded: not fixed by a restart")
-    assert reported in ([foreign], [degraded], [foreign, degraded], [degraded, foreign]), after
-    assert degraded not in reported or overloaded, after
+    first = next(e for e in after if e["event"] == "diagnosis" and e["components"])
+    if plans:  # the producer first, once
+        assert [p["restart"] for p in plans] == [["BehaviorEngine", "CAN", "Motion", "Sonar"]], seen_events
+        assert first["components"] in (["CAN"], ["can0"]), seen_events  # (the load may dip again)
+        assert reported in ([foreign], [degraded], [foreign, degraded], [degraded, foreign]), seen_events
+    else:  # the load over its bound before the first diagnosis: the bus alone
+        assert (first["components"], first["modes"]) == (["can0"], {"can0": "degraded"}), seen_events
+        assert overloaded and overloaded[0] <= first["t"], seen_events
+        assert reported[:1] == [degraded], seen_events
+    assert degraded not in reported or overloaded, seen_events
     report = status_until(demo, 0, timeout_s=20, poll_s=0.2)
     assert report is not None, "no recovery after the flood"
     assert reported[0][0] != "can0.foreign" or "can0.foreign" in report["agent"]["given_up"]
