@@ -72,9 +72,9 @@ RESTARTED = {
     "stop-broker": ["mqtt"],
 }
 DETECT_SLACK_MS, DIAGNOSIS_SLACK_MS = 50.0, 10.0
-#: The agent samples processes every 100 ms (Agent.sample_s): the window of
-#: observers that only see samples.
-SAMPLE_MS = 100.0
+#: The agent samples processes every 200 ms (Agent.sample_s): the window of
+#: observers that only see samples (a process's end wakes it at once).
+SAMPLE_MS = 200.0
 CPU_GOAL_PERCENT, RSS_GOAL_MB, SCRAPE_GOAL_MS = 1.0, 40.0, 5.0
 SCRAPE_EVERY_S = 5.0
 #: the scraper, a process of its own in the namespace: times each scrape

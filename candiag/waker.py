@@ -16,13 +16,33 @@ import select
 class Waker:
     """``sleep(s)`` until ``s`` passed or :meth:`wake` was called (from any
     thread). A wake before the sleep ends the next sleep at once; several
-    wakes end one sleep."""
+    wakes end one sleep.
+
+    Files given to :meth:`watch` end a sleep too once they are readable (a
+    pidfd: its process ended); :attr:`watched_ready` then says so until the
+    next sleep. A file stays readable: whoever watches it unwatches it once
+    it has been seen, or every sleep ends at once."""
 
     def __init__(self) -> None:
         self._r, self._w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
         self._poll = select.poll()
         self._poll.register(self._r, select.POLLIN)
         self._closed = False
+        self._watched: set[int] = set()
+        #: a watched file was readable when the last sleep ended
+        self.watched_ready = False
+
+    def watch(self, fd: int) -> None:
+        """End sleeps once ``fd`` is readable (from the sleeping thread)."""
+        if fd not in self._watched and not self._closed:
+            self._watched.add(fd)
+            self._poll.register(fd, select.POLLIN)
+
+    def unwatch(self, fd: int) -> None:
+        """No longer :meth:`watch` ``fd`` (before it is closed)."""
+        if fd in self._watched:
+            self._watched.discard(fd)
+            self._poll.unregister(fd)
 
     def fileno(self) -> int:
         """Readable while a wake is pending: poll it beside other files,
@@ -33,8 +53,12 @@ class Waker:
         """Whether it was woken (rather than the time running out)."""
         if self._closed:
             return True
-        if not self._poll.poll(max(0.0, seconds) * 1e3):
+        ready = self._poll.poll(max(0.0, seconds) * 1e3)
+        if not ready:
+            self.watched_ready = False
             return False
+        if self._watched:
+            self.watched_ready = any(fd != self._r for fd, _ in ready)
         self.drain()
         return True
 

@@ -8,6 +8,7 @@ import time
 import uuid
 
 import can
+import pytest
 
 from candiag.agent.core import Phase
 from candiag.agent.runner import Agent
@@ -70,3 +71,53 @@ def test_while_all_is_well_the_core_ticks_at_idle_tick_and_sampling_keeps_its_pe
     assert len(samples) >= len(ticks)
     sampled_gaps = [b - a for a, b in zip(samples, samples[1:])]
     assert min(sampled_gaps) >= 0.1 - 0.002
+
+
+SERVICE = """
+name: ends
+services:
+  sleeper: {{run: [{python}, -c, "import time; time.sleep(60)"]}}
+observers:
+  sleeper_alive: {{type: alive, service: sleeper}}
+"""
+
+
+def test_the_end_of_a_service_wakes_the_loop_at_once_whatever_the_sample_period(tmp_path):
+    """A service's end is told by its pidfd to the loop's sleep: with
+    samples 30 s apart, the killed service is still seen violated at once
+    (dry run: nothing is restarted), and its time is the sample's."""
+    import os
+    import signal
+    import sys
+
+    if not hasattr(os, "pidfd_open"):
+        pytest.skip("no pidfd here: the loop samples every poll_sample_s instead")
+    path = tmp_path / "ends.yaml"
+    path.write_text(SERVICE.format(python=sys.executable))
+    events: list[dict] = []
+    agent = Agent(load_model(path), event_log=tmp_path / "events.jsonl", socket_path=None,
+                  log_dir=tmp_path / "logs", launch=True, stop_on_exit=True, dry_run=True,
+                  sample_s=30.0, poll_sample_s=30.0, on_event=events.append)
+    runner = threading.Thread(target=agent.run, kwargs={"duration_s": 60.0}, daemon=True)
+    runner.start()
+    try:
+        def state(verb: str) -> dict | None:
+            return next((e for e in list(events) if e["event"] == verb
+                         and e.get("observer") == "sleeper_alive"), None)
+
+        deadline = time.monotonic() + 20
+        while state("ok") is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert state("ok") is not None, events
+        assert agent.processes.ends_seen_at_once
+        os.kill(agent.supervisor.pid("sleeper"), signal.SIGKILL)
+        killed = time.monotonic()
+        while state("violated") is None and time.monotonic() < killed + 20:
+            time.sleep(0.02)
+        violated = state("violated")
+        assert violated is not None, events  # not 30 s later, at the next sample
+        assert violated["at"] - killed < 20.0
+    finally:
+        agent.stop()
+        runner.join(30)
+    assert not runner.is_alive()

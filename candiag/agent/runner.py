@@ -52,7 +52,7 @@ class Agent:
     def __init__(self, model: Model, *, event_log: str | Path, socket_path: str | Path | None,
                  log_dir: str | Path, dry_run: bool = False, settle_s: float | None = None,
                  verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.2,
-                 sample_s: float = 0.1,
+                 sample_s: float = 0.2, poll_sample_s: float = 0.1,
                  frame_coalesce_s: float = FRAME_COALESCE_S, channel_coalesce_s: float | None = None,
                  stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
@@ -68,8 +68,12 @@ class Agent:
         #: violated), every tick_s otherwise, and samples the processes every
         #: sample_s (waking for it between ticks); a transition keeps its own
         #: time either way (a sample's, a frame's), and a diagnosis comes when
-        #: due, not at a tick
+        #: due, not at a tick. The end of a process wakes the loop at once
+        #: (its pidfd, ProcessSource.ends_seen_at_once); where one tracked has
+        #: none, the loop samples every poll_sample_s instead, to notice it
         self.tick_s, self.idle_tick_s, self.sample_s = tick_s, max(tick_s, idle_tick_s), sample_s
+        self.poll_sample_s = min(sample_s, poll_sample_s)
+        self._waker = Waker()  # the loop's sleep, ended by stop() and by a watched process's end
         #: the readers sleep this long between batches. Frames keep their
         #: kernel stamps, so a longer sleep costs nothing but latency (a
         #: violation is logged up to a batch later, at its own time); MQTT
@@ -118,7 +122,6 @@ class Agent:
         self.notify = SdNotify()
         self.started = clock()
         self._stop = threading.Event()
-        self._waker = Waker()  # the loop's sleep, ended by stop()
         self._node_repairers: dict[str, Any] = {}
         self._repair_buses: list[Any] = []
         #: how late the loop woke last time, past the wait it asked for (s)
@@ -159,7 +162,7 @@ class Agent:
     def _process_source(self) -> Any:
         from ..sources.processes import ProcessSource
 
-        return ProcessSource(self.model, self.supervisor.pid)
+        return ProcessSource(self.model, self.supervisor.pid, waker=self._waker)
 
     def _start_taps(self) -> None:
         from ..sources.channel import watched_topics
@@ -269,9 +272,12 @@ class Agent:
                 if end is not None and now >= end:
                     break
                 self._check_stall(looked, now)
-                if now >= next_sample - 0.002:  # (a tick as long as the period: every tick)
+                ended = self._waker.watched_ready  # a process ended: sampled and judged now
+                if now >= next_sample - 0.002 or ended:  # (a tick as long as the period: every tick)
+                    self._waker.watched_ready = False
                     self._sample(now)
-                    next_sample = now + self.sample_s
+                    next_sample = now + (self.sample_s if self.processes.ends_seen_at_once
+                                         else self.poll_sample_s)
                 if self.monitor.violated() and self.monitor.settled_by_clock(now) \
                         and not self.monitor.stable(now):
                     flushed = self._flush(now)
@@ -280,7 +286,7 @@ class Agent:
                 # while all is well the core ticks every idle_tick_s, and a
                 # wake-up for a sample alone only samples (what it shows is
                 # judged at the next tick, at the sample's time)
-                if now >= next_tick - 0.002 or self.monitor.violated() \
+                if now >= next_tick - 0.002 or ended or self.monitor.violated() \
                         or self.core.phase is not Phase.WATCHING:
                     next_tick = now + self.idle_tick_s
                     with self.lock:

@@ -65,7 +65,7 @@ import os
 import select
 import time
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import psutil
 
@@ -116,12 +116,16 @@ class _Tracked:
 class ProcessSource:
     """Samples the processes of ``model``'s services (and of any component
     a process observer names). ``pid_of`` returns the supervisor's pid of a
-    service, or None; it may be left out (observe-only)."""
+    service, or None; it may be left out (observe-only).
+
+    ``waker`` (a :class:`candiag.waker.Waker`): the pidfds are watched by
+    it, so that the sleep of whoever samples ends the moment a process
+    ends; each one is unwatched at the sample that sees it ended."""
 
     def __init__(self, model: Model, pid_of: Callable[[str], int | None] | None = None, *,
                  rescan_s: float = 1.0, rss_every: int = 10, reader: str | None = None,
                  processes: Callable[[], Iterable[ProcInfo]] | None = None,
-                 full_every: int = 10) -> None:
+                 full_every: int = 10, waker: Any = None) -> None:
         if reader is None:
             reader = "proc" if os.path.isdir(f"{PROC}/self/task") else "psutil"
         if reader not in READERS:
@@ -143,6 +147,7 @@ class ProcessSource:
         self.full_every = max(1, int(full_every))
         self._round = 0
         self._pidfds: dict[int, str] = {}  # pidfd -> service
+        self._waker = waker
         self._pidpoll = select.poll()
         self.rss_every = max(1, rss_every)
         self._processes = processes or all_processes
@@ -155,13 +160,27 @@ class ProcessSource:
     def services(self) -> tuple[str, ...]:
         return tuple(self.components)
 
+    @property
+    def ends_seen_at_once(self) -> bool:
+        """Whether the end of every process being tracked is told by its
+        pidfd (to the waker, at once): samples are then needed only for what
+        observers judge beyond life (threads, progress, memory), not to
+        notice that a process is gone."""
+        return self._waker is not None and \
+            all(t.pidfd is not None for t in self._tracked.values())
+
     # -- one tick -------------------------------------------------------------
     def sample(self, now: float) -> dict[str, ProcessSample | None]:
         found: dict[str, ProcessSample | None] = {}
         missing: list[str] = []
         self._round += 1
         full = self._round % self.full_every == 0
-        ended = {self._pidfds[fd] for fd, _ in self._pidpoll.poll(0)} if self._pidfds else ()
+        ended = set()
+        if self._pidfds:
+            for fd, _ in self._pidpoll.poll(0):
+                ended.add(self._pidfds[fd])
+                if self._waker is not None:  # seen: it stays readable, and must not end every sleep
+                    self._waker.unwatch(fd)
         for sid in self.components:
             tracked = self._tracked.get(sid)
             if tracked is not None and tracked.pidfd is not None and tracked.last is not None \
@@ -263,6 +282,8 @@ class ProcessSource:
         if pidfd is not None:
             self._pidfds[pidfd] = sid
             self._pidpoll.register(pidfd, select.POLLIN)
+            if self._waker is not None:
+                self._waker.watch(pidfd)
         return tracked
 
     def _forget(self, sid: str) -> None:
@@ -277,6 +298,8 @@ class ProcessSource:
             os.close(tracked.fd)
             tracked.fd = None
         if tracked.pidfd is not None:
+            if self._waker is not None:
+                self._waker.unwatch(tracked.pidfd)
             self._pidpoll.unregister(tracked.pidfd)
             del self._pidfds[tracked.pidfd]
             os.close(tracked.pidfd)
