@@ -121,3 +121,26 @@ def test_the_end_of_a_service_wakes_the_loop_at_once_whatever_the_sample_period(
         agent.stop()
         runner.join(30)
     assert not runner.is_alive()
+
+
+def test_give_back_memory_returns_the_heap_that_start_up_freed():
+    """What was freed below a block still in use stays resident until
+    malloc_trim hands its pages back (glibc); give_back_memory does that."""
+    import ctypes.util
+    import sys
+
+    import psutil
+
+    from candiag.agent.runner import give_back_memory
+
+    if not sys.platform.startswith("linux") or "libc" not in (ctypes.util.find_library("c") or ""):
+        pytest.skip("glibc's malloc_trim is Linux's")
+    me = psutil.Process()
+    blocks = [bytes(2048) + bytes([i % 256]) for i in range(20000)]  # ~40 MB from malloc
+    keep = blocks[-1]  # the heap's top stays in use: nothing is trimmed by free() alone
+    del blocks
+    before = me.memory_info().rss
+    assert give_back_memory() is True
+    after = me.memory_info().rss
+    assert before - after > 10 * 2**20, (before, after)
+    assert keep[-1] == 19999 % 256
