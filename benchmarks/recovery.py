@@ -205,6 +205,7 @@ def child_idle(seconds: float, metrics: bool = False) -> int:
                     if t.id != main_tid}
 
         t0, cpu0, agent0, threads0 = time.monotonic(), me.cpu_times(), agent_cpu(), by_thread()
+        wakes0 = wake_ups(main_tid)
         rss = []
         per_s = []
         last_t, last_cpu = t0, sum(cpu0[:2])
@@ -224,6 +225,9 @@ def child_idle(seconds: float, metrics: bool = False) -> int:
             "agent_threads_cpu_percent": round(100 * (agent_cpu() - agent0) / wall, 2),
             "by_thread_cpu_percent": {name: round(100 * (cpu - threads0.get(name, 0.0)) / wall, 2)
                                       for name, cpu in by_thread().items()},
+            "by_thread_wake_ups_per_s": {name: round((n - wakes0.get(name, 0)) / wall, 1)
+                                         for name, n in wake_ups(main_tid).items()},
+            "bare_wake_up_us": bare_wake_up_us(),
             "rss_mb": round(rss[-1], 1), "rss_mb_max": round(max(rss), 1),
             "uss_mb": round(me.memory_full_info().uss / 2**20, 1),
             "threads": me.num_threads(),
@@ -243,6 +247,52 @@ def child_idle(seconds: float, metrics: bool = False) -> int:
         shutil.rmtree(workdir, ignore_errors=True)
     print(json.dumps(result))
     return 0
+
+
+def wake_ups(skip_tid: int) -> dict[str, int]:
+    """Each thread's voluntary context switches so far (/proc: a sleep it
+    woke from, or a lock it waited for), by thread name."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out = {}
+    for task in Path("/proc/self/task").iterdir():
+        tid = int(task.name)
+        if tid == skip_tid:
+            continue
+        try:
+            status = (task / "status").read_text()
+        except OSError:
+            continue
+        for line in status.splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                out[names.get(tid, str(tid))] = int(line.split()[1])
+    return out
+
+
+def bare_wake_up_us(seconds: float = 2.0, period_s: float = 0.05) -> float:
+    """What one wake-up of a thread that does nothing costs on this
+    machine (µs of its CPU): a poll(2) with a timeout, 20 a second, as the
+    agent's readers sleep. Wake-ups, not work, set the floor of an idle
+    agent's CPU, and their price differs from one VM to the next."""
+    import select
+
+    r, w = os.pipe()
+    poller = select.poll()
+    poller.register(r, select.POLLIN)
+    result: list[float] = []
+
+    def loop() -> None:
+        n, c0, end = 0, time.thread_time(), time.monotonic() + seconds
+        while time.monotonic() < end:
+            poller.poll(period_s * 1e3)
+            n += 1
+        result.append((time.thread_time() - c0) * 1e6 / n)
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    thread.join()
+    os.close(r)
+    os.close(w)
+    return round(result[0], 1)
 
 
 # -- outside -----------------------------------------------------------------------------
@@ -360,9 +410,15 @@ def print_idle(idle: dict) -> None:
         print(f"  scrapes: {idle['scrapes']}, {idle['scrape_bytes']} bytes, p50 "
               f"{idle['scrape_ms_p50']:.2f} ms, max {idle['scrape_ms_max']:.2f} ms "
               f"(goal < {SCRAPE_GOAL_MS:g} ms)")
-    print("  by thread: " + ", ".join(f"{name} {cpu:.2f} %" for name, cpu in
-                                      sorted(idle["by_thread_cpu_percent"].items(),
-                                             key=lambda kv: -kv[1])))
+    wakes = idle.get("by_thread_wake_ups_per_s", {})
+    print("  by thread: " + ", ".join(
+        f"{name} {cpu:.2f} % ({wakes.get(name, 0):g} wake-ups/s)" for name, cpu in
+        sorted(idle["by_thread_cpu_percent"].items(), key=lambda kv: -kv[1])))
+    if idle.get("bare_wake_up_us") is not None:
+        total = sum(wakes.values())
+        print(f"  a bare thread wake-up costs {idle['bare_wake_up_us']:.0f} us of CPU on this machine:"
+              f" the agent's {total:.0f} wake-ups/s alone {total * idle['bare_wake_up_us'] / 1e4:.2f} %"
+              " of a core")
     print("  (the process hosting the agent is the demo's: it also holds the demo's "
           "few objects; emulator, services and broker are other processes)")
 
