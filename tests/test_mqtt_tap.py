@@ -28,6 +28,7 @@ from candiag.sources.broker import (
 from candiag.sources import mqttwire
 from candiag.sources.channel import call_pair, correlation_id
 from candiag.sources.mqtt import MqttTap
+from candiag.waker import Waker
 
 from .mqtt_fixtures import (  # noqa: F401  (fixtures)
     NO_MOSQUITTO, BrokerAddress, amqtt_broker, mosquitto, mosquitto_restartable,
@@ -942,3 +943,119 @@ def test_amqtt_fallback_serves_the_tap(amqtt_broker: BrokerProcess, tap_for, pub
     publish(broker).send(EVENT, b"again")
     sink.wait(lambda s: len(s.of("event")) == 2)
 
+
+
+# -- batches: looked at every coalesce_s, read every batch_s --------------------
+def _publish_packet(topic: str, payload: bytes) -> bytes:
+    body = len(topic.encode()).to_bytes(2, "big") + topic.encode() + payload
+    assert len(body) < 128
+    return bytes([0x30, len(body)]) + body
+
+
+def test_a_read_stamps_what_came_by_each_mark_with_the_marks_time() -> None:
+    """_read with the marks _gather took: a message whose last byte came by
+    a mark gets that mark's time, the rest the read's own; a packet split
+    across two marks gets the later one (it was whole only then)."""
+    clock = ManualClock(30.0)
+    sink = RecordingSink()
+    tap = MqttTap("127.0.0.1", 1, [EVENT], [], sink, clock=clock, coalesce_s=0.05, batch_s=0.2)
+    a, b, c, d = (_publish_packet(EVENT, bytes([n]) * 5) for n in b"abcd")
+    left, right = socket.socketpair()
+    try:
+        right.setblocking(False)
+        left.sendall(a + b + c + d)
+        tap._state = 2  # (up: _UP)
+        tap._rx = 0
+        # a came by 10.0; b and half of c by 20.0; the rest of c and d only later
+        tap._marks[:] = [(10.0, len(a)), (20.0, len(a) + len(b) + len(c) // 2)]
+        got = tap._read(right, mqttwire.Decoder())
+        assert got == len(a + b + c + d)
+        assert [(e[1], e[3]) for e in sink.of("event")] == [
+            (10.0, b"aaaaa"), (20.0, b"bbbbb"), (30.0, b"ccccc"), (30.0, b"ddddd")]
+        assert tap._marks == [] and tap._rx == got
+        assert tap._horizon == 30.0
+    finally:
+        left.close()
+        right.close()
+
+
+def test_gathering_marks_each_look_that_found_more_and_stops_when_nothing_came() -> None:
+    """_gather looks (FIONREAD) every coalesce_s: a mark (clock, bytes
+    received by then) for each look that found more, back to the read at
+    the first look that found nothing new; at once on a wake (a flush),
+    and stopped on stop()."""
+    clock = ManualClock(5.0)
+    tap = MqttTap("127.0.0.1", 1, [EVENT], [], RecordingSink(), clock=clock,
+                  coalesce_s=0.01, batch_s=10.0)
+    left, right = socket.socketpair()
+    waker = Waker()
+    try:
+        tap._rx = 7  # (read so far on this connection)
+        left.sendall(b"x" * 100)
+        t0 = time.monotonic()
+        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False
+        assert tap._marks == [(5.0, 107)]  # one look found 100 bytes; the next, nothing new
+        assert right.recv(1000) == b"x" * 100
+        tap._marks.clear()
+        tap._rx = 107
+        t0 = time.monotonic()
+        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False
+        assert tap._marks == []  # nothing came: back to waiting on the socket
+        waker.wake()  # a flush: read at once
+        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False and tap._marks == []
+        tap._stop_event.set()
+        waker.wake()
+        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is True
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        left.close()
+        right.close()
+        waker.close()
+
+
+class TimedSink(RecordingSink):
+    """A RecordingSink that also keeps when (monotonic) each event was fed."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fed_at: list[float] = []
+
+    def on_event(self, now: float, topic: str, payload: bytes) -> None:
+        self.fed_at.append(time.monotonic())
+        super().on_event(now, topic, payload)
+
+
+def test_batches_feed_every_message_in_order_stamped_by_the_looks_not_the_reads(
+        mosquitto: BrokerAddress, tap_for, publish) -> None:
+    """coalesce_s 0.05, batch_s 0.5: the messages are fed a batch at a time
+    (a few feeds), each stamped at or after its publish by the look that
+    first saw it (many stamps), none lost, in order."""
+    sink = TimedSink()
+    tap, _ = tap_for(mosquitto, sink=sink, coalesce_s=0.05, batch_s=0.5)
+    pub = publish(mosquitto)
+    sent = 300
+    for n in range(sent):  # ~1.5 s
+        pub.client.publish(EVENT, json.dumps({"n": n, "t": time.monotonic()}))
+        time.sleep(0.005)
+    pub.send(EVENT, json.dumps({"n": sent, "t": time.monotonic()}))
+    sink.wait(lambda s: len(s.of("event")) == sent + 1)
+    events = sink.of("event")
+    assert [json.loads(e[3])["n"] for e in events] == list(range(sent + 1))
+    stamps = [e[1] for e in events]
+    assert stamps == sorted(stamps)
+    for event, fed in zip(events, sink.fed_at):
+        assert json.loads(event[3])["t"] <= event[1] <= fed  # stamped between publish and feed
+    reads = len({round(t, 3) for t in _clusters(sink.fed_at, 0.02)})
+    # looks, not reads, stamp: more stamps than feeds (~30 and ~4 on a quiet machine)
+    assert len(set(stamps)) > reads, (len(set(stamps)), reads)
+    assert stamps[-1] <= tap.horizon <= time.monotonic()
+
+
+def _clusters(times: list[float], gap: float) -> list[float]:
+    """The first time of each run of ``times`` less than ``gap`` apart."""
+    out: list[float] = []
+    for t in times:
+        if not out or t - last > gap:
+            out.append(t)
+        last = t
+    return out

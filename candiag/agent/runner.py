@@ -54,6 +54,7 @@ class Agent:
                  verify_s: float | None = None, tick_s: float = 0.05, idle_tick_s: float = 0.2,
                  sample_s: float = 0.2, poll_sample_s: float = 0.1,
                  frame_coalesce_s: float = FRAME_COALESCE_S, channel_coalesce_s: float | None = None,
+                 channel_batch_s: float | None = None,
                  stall_s: float = STALL_S, launch: bool = False, stop_on_exit: bool = False,
                  clock: Callable[[], float] = time.monotonic,
                  on_event: Callable[[dict], None] | None = None,
@@ -82,6 +83,11 @@ class Agent:
         self.frame_coalesce_s = frame_coalesce_s
         self.channel_coalesce_s = channel_coalesce(model) if channel_coalesce_s is None \
             else channel_coalesce_s
+        #: the tap looks at its socket every channel_coalesce_s (a message is
+        #: stamped by the first look that finds it there) and reads and feeds
+        #: what came every channel_batch_s, as the frame readers do
+        self.channel_batch_s = max(frame_coalesce_s, self.channel_coalesce_s) \
+            if channel_batch_s is None else channel_batch_s
         #: the loop (or a reader) not looking for longer than this is a stall
         #: (see AgentCore.stalled): what it missed is unknown, not evidence
         self.stall_s = stall_s
@@ -178,7 +184,7 @@ class Agent:
                                 monitor=self.monitor)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
-                          coalesce_s=self.channel_coalesce_s)
+                          coalesce_s=self.channel_coalesce_s, batch_s=self.channel_batch_s)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
         self.monitor.set_horizons(

@@ -59,10 +59,17 @@ import math
 import os
 import select
 import socket
+import struct
 import threading
 import time
 import uuid
 from typing import Any, Callable, Iterable
+
+try:  # FIONREAD: the batches' marks (_gather); elsewhere the tap reads at every look
+    import fcntl
+    import termios
+except ImportError:  # pragma: no cover - not POSIX
+    pass
 
 from ..errors import AdapterError
 from ..monitor import STALL_S
@@ -127,7 +134,7 @@ class MqttTap:
                  clock: Callable[[], float] = time.monotonic, client_id: str | None = None,
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 2.0, *,
                  keepalive_s: float = 10, sink_error_log_s: float = 10.0,
-                 coalesce_s: float = 0.0) -> None:
+                 coalesce_s: float = 0.0, batch_s: float = 0.0) -> None:
         self.host = host
         self.port = int(port)
         self.broker = f"{host}:{self.port}"
@@ -143,11 +150,16 @@ class MqttTap:
             raise AdapterError(f"bad keepalive: {keepalive_s!r} (need 0 <= keepalive_s <= 65535)")
         if not 0 <= coalesce_s < math.inf:
             raise AdapterError(f"bad coalesce_s: {coalesce_s!r} (need 0 <= coalesce_s)")
+        if not 0 <= batch_s < math.inf:
+            raise AdapterError(f"bad batch_s: {batch_s!r} (need 0 <= batch_s)")
         self.reconnect_min_s = reconnect_min_s
         self.reconnect_max_s = reconnect_max_s
         self.keepalive_s = keepalive_s
         self.sink_error_log_s = sink_error_log_s
         self.coalesce_s = coalesce_s
+        #: with coalesce_s: read and feed only every batch_s, the socket being
+        #: looked at (FIONREAD) every coalesce_s meanwhile (see _read)
+        self.batch_s = batch_s
 
         self._requests: dict[str, str] = {}
         self._responses: dict[str, str] = {}
@@ -180,6 +192,11 @@ class MqttTap:
         self._horizon = -math.inf
         self._horizon_seen = -math.inf
         self._gen = 0
+        #: bytes received on this connection so far, and the marks taken while
+        #: they gathered: (clock time, bytes received by then), oldest first
+        self._rx = 0
+        self._marks: list[tuple[float, int]] = []
+        self._expected = math.inf
         self._sock: socket.socket | None = None
         self._started = False
         self._stopped = False
@@ -390,6 +407,8 @@ class MqttTap:
         poller.register(sock, _POLLIN)
         poller.register(waker.fileno(), select.POLLIN)
         decoder = wire.Decoder()
+        self._rx = 0
+        self._marks.clear()
         try:
             self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
             last_rx = last_tx = mono()
@@ -438,12 +457,14 @@ class MqttTap:
                         self._send(sock, self._subscribe_packet())
                         last_tx = last_rx
                     # a whole read (got < 0: the budget was used up, read on at once) taken
-                    # while up: let the next messages gather in the socket for coalesce_s
+                    # while up: let the next messages gather in the socket for coalesce_s,
+                    # or for batch_s looking at them every coalesce_s
                     elif got > 0 and coalesce_s and was_up:
-                        expected = mono() + coalesce_s
-                        # woken early: stop(), or a flush (read at once)
-                        if waker.sleep(coalesce_s) and self._stop_event.is_set():
+                        if self._gather(sock_fd, waker, last_rx, min(last_tx + keepalive
+                                                                     if keepalive else math.inf,
+                                                                     last_rx + self.batch_s)):
                             return self._stopping(sock)
+                        expected = self._expected
                         coalesced = True
         except _Closed as exc:
             return str(exc)
@@ -452,6 +473,40 @@ class MqttTap:
         except OSError as exc:
             logger.debug("connection lost: broker=%s error=%s", self.broker, exc)
             return "connection lost"
+
+    def _gather(self, fd: int, waker: Waker, since: float, until: float) -> bool:
+        """Let messages gather in the socket after a read at ``since``:
+        ``coalesce_s``, or up to ``until`` (a batch's end, the next PINGREQ)
+        with a mark every ``coalesce_s``: the clock and the bytes received
+        by then (FIONREAD), so that each message is stamped as if it had
+        been read at the first look after it came (_read), while the
+        messages are decoded and fed once a batch. A thread's wake-up costs
+        little, its code run cold after a sleep a lot: at the robot's ~200
+        messages/s, reading every 50 ms cost 0.57-0.60 % of a core.
+
+        Ends early on a wake (stop() or a flush: read at once), a look that
+        finds nothing new (nothing came: back to waiting on the socket), a
+        stall (the session's loop says so) or many bytes waiting. Whether
+        stopped. Leaves ``_expected`` (when this thread meant to look last)."""
+        coalesce_s = self.coalesce_s
+        mono = time.monotonic
+        marks = self._marks
+        while True:
+            self._expected = mono() + coalesce_s
+            if waker.sleep(coalesce_s):
+                return self._stop_event.is_set()  # else a flush: read at once
+            t = mono()
+            if t - self._expected > STALL_S or t >= until - 0.002:
+                return False  # (at the batch's end: what came since the last look is read now)
+            pending = _pending(fd)
+            if pending is None:  # cannot tell: read now, as without batches
+                return False
+            received = self._rx + pending
+            if marks and received <= marks[-1][1] or not marks and not pending:
+                return False  # nothing new since the last look: read what came
+            marks.append((self.clock(), received))
+            if pending >= READ_BUDGET // 2:
+                return False
 
     def _stopping(self, sock: socket.socket) -> None:
         """stop() was called: DISCONNECT if the broker took the CONNECT."""
@@ -480,7 +535,8 @@ class MqttTap:
 
     def _read(self, sock: socket.socket, decoder: wire.Decoder) -> int:
         """One wake-up: read what is there (at most READ_BUDGET), feed every
-        message with one ``now``, advance the horizon. Returns the bytes
+        message with one ``now`` (or, for what came by a mark _gather took,
+        that mark's time), advance the horizon. Returns the bytes
         read (0: there were none), -1 when the budget ran out first (the
         horizon stays). Raises _Closed, ProtocolError or OSError when the
         connection ends."""
@@ -497,13 +553,35 @@ class MqttTap:
             on_response = getattr(sink, "on_call_response", None)
             decode_publish = wire.decode_publish
             total = 0
+            # what came by a mark (_gather) is read up to the mark's bytes and
+            # stamped with its time: a message is stamped by the read, or the
+            # look, that first found it whole; the rest with now
+            marks = self._marks
+            stamp = now
+            was_marked = False
             while True:
+                marked = bool(marks)
+                if marked:
+                    stamp, size = marks[0][0], min(READ_SIZE, marks[0][1] - self._rx)
+                    was_marked = True
+                else:
+                    if was_marked and now is not None:  # the rest: stamped when its read begins
+                        now = self.clock()
+                        was_marked = False
+                    stamp, size = now, READ_SIZE
                 try:
-                    data = sock.recv(READ_SIZE)
+                    data = sock.recv(size)
                 except BlockingIOError:
+                    marks.clear()  # (the kernel said they were there: never seen)
                     break
                 if not data:
                     raise _Closed("connection lost")
+                self._rx += len(data)
+                while marks and marks[0][1] <= self._rx:
+                    del marks[0]
+                # a short read emptied the socket: no need for one more recv() to hear so
+                # (a read up to a mark is short on purpose: the rest follows)
+                read_all = not marked and len(data) < READ_SIZE
                 for kind, flags, body in decoder.feed(data):
                     if kind == _PUBLISH:
                         topic, payload = decode_publish(flags, body)
@@ -517,29 +595,30 @@ class MqttTap:
                         if route is None:
                             continue
                         if now is None:
-                            now = self.clock()
+                            now = stamp = self.clock()
                         event, request, response = route
                         if event:
                             counts["events"] += 1
                             try:
-                                sink.on_event(now, topic, payload)
+                                sink.on_event(stamp, topic, payload)
                             except Exception:
                                 self._sink_failed("on_event")
                         if request is not None:
-                            self._call("requests", on_request, "on_call_request", now, request,
+                            self._call("requests", on_request, "on_call_request", stamp, request,
                                        topic, payload)
                         if response is not None:
-                            self._call("responses", on_response, "on_call_response", now, response,
-                                       topic, payload)
+                            self._call("responses", on_response, "on_call_response", stamp,
+                                       response, topic, payload)
                     elif kind == _OVERSIZED:
                         if now is None:
-                            now = self.clock()
-                        self._oversized(now, decoder, body)
+                            now = stamp = self.clock()
+                        self._oversized(stamp, decoder, body)
                     elif kind != _PINGRESP:
                         now = self._control(kind, body, now)
+                        if stamp is None:
+                            stamp = now
                 total += len(data)
-                # a short read emptied the socket: no need for one more recv() to hear so
-                if len(data) < READ_SIZE:
+                if read_all:
                     break
                 if total >= READ_BUDGET:
                     return -1
@@ -696,6 +775,15 @@ class MqttTap:
             self._quiet_sink_errors += 1
             logger.debug("sink failed: broker=%s callback=%s errors=%d",
                          self.broker, callback, errors, exc_info=True)
+
+
+def _pending(fd: int) -> int | None:
+    """The bytes waiting to be read on the socket ``fd`` (FIONREAD), None
+    where that cannot be told."""
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    except (OSError, NameError, struct.error):
+        return None
 
 
 def _unique(topics: Iterable[str], kind: str) -> tuple[str, ...]:
