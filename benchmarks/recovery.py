@@ -392,8 +392,8 @@ def print_faults(summaries: list[dict], runs: int) -> None:
            if s["restarted_as_paper"] < s["runs"]]
     if odd:
         print("restart sets seen where not always the paper's: " + "; ".join(odd))
-    print("detect goal: the first violated observer's window + 50 ms (alive/threads: the 100 ms "
-          "sample period + 50 ms); noticed: how long after that violation the agent logged it "
+    print(f"detect goal: the first violated observer's window + 50 ms (alive/threads: the "
+          f"{SAMPLE_MS:.0f} ms sample period + 50 ms; a process's end wakes the agent at once); noticed: how long after that violation the agent logged it "
           "(its tick, and a reader's batch); diagnosis goal: settle time + 10 ms after the last "
           "observer change (from the event log)")
 
