@@ -993,19 +993,19 @@ def test_gathering_marks_each_look_that_found_more_and_stops_when_nothing_came()
         tap._rx = 7  # (read so far on this connection)
         left.sendall(b"x" * 100)
         t0 = time.monotonic()
-        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False
+        assert tap._gather(right.fileno(), waker, t0 + 10.0) is False
         assert tap._marks == [(5.0, 107)]  # one look found 100 bytes; the next, nothing new
         assert right.recv(1000) == b"x" * 100
         tap._marks.clear()
         tap._rx = 107
         t0 = time.monotonic()
-        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False
+        assert tap._gather(right.fileno(), waker, t0 + 10.0) is False
         assert tap._marks == []  # nothing came: back to waiting on the socket
         waker.wake()  # a flush: read at once
-        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is False and tap._marks == []
+        assert tap._gather(right.fileno(), waker, t0 + 10.0) is False and tap._marks == []
         tap._stop_event.set()
         waker.wake()
-        assert tap._gather(right.fileno(), waker, t0, t0 + 10.0) is True
+        assert tap._gather(right.fileno(), waker, t0 + 10.0) is True
         assert time.monotonic() - t0 < 5.0
     finally:
         left.close()

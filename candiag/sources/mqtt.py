@@ -119,7 +119,9 @@ class MqttTap:
     waits that long after each wake-up before looking at the socket again,
     so that at a few hundred messages a second one wake-up takes several
     (each stamped up to ``coalesce_s`` late; none is lost, the kernel keeps
-    them).
+    them). With ``batch_s`` as well, it reads only every ``batch_s`` and
+    looks at the socket every ``coalesce_s`` meanwhile, each message stamped
+    by the first look that found it whole (:meth:`_gather`).
 
     :attr:`horizon` is the tap's clock time up to which every message that
     reached the socket has been fed to the sink: the ``now`` of the last
@@ -460,9 +462,10 @@ class MqttTap:
                     # while up: let the next messages gather in the socket for coalesce_s,
                     # or for batch_s looking at them every coalesce_s
                     elif got > 0 and coalesce_s and was_up:
-                        if self._gather(sock_fd, waker, last_rx, min(last_tx + keepalive
-                                                                     if keepalive else math.inf,
-                                                                     last_rx + self.batch_s)):
+                        until = last_rx + self.batch_s
+                        if keepalive:
+                            until = min(until, last_tx + keepalive)  # (a PINGREQ is due then)
+                        if self._gather(sock_fd, waker, until):
                             return self._stopping(sock)
                         expected = self._expected
                         coalesced = True
@@ -474,9 +477,9 @@ class MqttTap:
             logger.debug("connection lost: broker=%s error=%s", self.broker, exc)
             return "connection lost"
 
-    def _gather(self, fd: int, waker: Waker, since: float, until: float) -> bool:
-        """Let messages gather in the socket after a read at ``since``:
-        ``coalesce_s``, or up to ``until`` (a batch's end, the next PINGREQ)
+    def _gather(self, fd: int, waker: Waker, until: float) -> bool:
+        """Let messages gather in the socket after a read: ``coalesce_s``,
+        or up to ``until`` (monotonic: a batch's end, the next PINGREQ)
         with a mark every ``coalesce_s``: the clock and the bytes received
         by then (FIONREAD), so that each message is stamped as if it had
         been read at the first look after it came (_read), while the
