@@ -402,8 +402,9 @@ def print_idle(idle: dict) -> None:
     print(f"\nagent{' with metrics scraped every 5 s' if idle.get('metrics') else ', no metrics'}, "
           f"robot fault-free for {idle['seconds']:g} s (healthy at the end: "
           f"{'yes' if idle['healthy_at_end'] else 'NO'}): the demo process "
-          f"{idle['cpu_percent']:.2f} % of one core (max over 1 s {idle['cpu_percent_max_1s']:.2f} %;"
-          f" agent threads {idle['agent_threads_cpu_percent']:.2f} %; goal <= {CPU_GOAL_PERCENT:g} %),"
+          f"{idle['cpu_percent']:.2f} % of one core (max over 1 s {idle['cpu_percent_max_1s']:.2f} %);"
+          f" the agent's threads {idle['agent_threads_cpu_percent']:.2f} % (goal <= {CPU_GOAL_PERCENT:g} %:"
+          f" {'met' if idle['agent_threads_cpu_percent'] <= CPU_GOAL_PERCENT else 'MISSED'}),"
           f" RSS {idle['rss_mb']:.1f} MB (max {idle['rss_mb_max']:.1f}; USS {idle['uss_mb']:.1f};"
           f" goal < {RSS_GOAL_MB:g} MB), {idle['threads']} threads")
     if idle.get("scrapes"):
