@@ -974,57 +974,52 @@ def test_process_source_reads_alive_only_services_in_full_once_a_second(tmp_path
             proc.wait()
 
 
-def test_process_source_with_a_waker_ends_its_sleep_when_a_process_ends(tmp_path: Path) -> None:
+@pytest.fixture
+def lives() -> Iterator[tuple[Any, subprocess.Popen, Any]]:
+    """A model of one service, ``lives`` (alive observer), its SLEEPER
+    process, and a Waker; the process killed and the Waker closed after."""
+    from candiag.waker import Waker
+
+    cmd = json.dumps(SLEEPER)
+    model = parse_model(
+        "name: procs\nservices:\n"
+        f"  lives: {{run: [{PYTHON3}, -c, {cmd}, lives]}}\n"
+        "observers:\n  lives_alive: {type: alive, service: lives}\n", "procs")
+    proc = _sleeper("lives")
+    waker = Waker()
+    try:
+        yield model, proc, waker
+    finally:
+        proc.kill()
+        proc.wait()
+        waker.close()
+
+
+def test_process_source_with_a_waker_ends_its_sleep_when_a_process_ends(lives) -> None:
     """The pidfds watched by the sampler's Waker: the end of a process ends
     the sleep at once (watched_ready), the sample after it sees it gone and
     unwatches it, so that the next sleeps last their time again."""
-    from candiag.waker import Waker
-
     if not hasattr(os, "pidfd_open"):
         pytest.skip("no pidfd here")
-    cmd = json.dumps(SLEEPER)
-    model = parse_model(
-        "name: procs\nservices:\n"
-        f"  lives: {{run: [{PYTHON3}, -c, {cmd}, lives]}}\n"
-        "observers:\n  lives_alive: {type: alive, service: lives}\n", "procs")
-    lives = _sleeper("lives")
-    waker = Waker()
-    try:
-        source = ProcessSource(model, {"lives": lives.pid}.get, waker=waker)
-        assert source.sample(0.1)["lives"].alive
-        assert source.ends_seen_at_once
-        assert waker.sleep(0.05) is False and not waker.watched_ready  # alive: the sleep lasts
-        lives.kill()
-        t0 = time.monotonic()
-        assert waker.sleep(30.0) is True and waker.watched_ready  # ended: woken, not at 30 s
-        assert time.monotonic() - t0 < 20.0
-        lives.wait()
-        assert source.sample(0.2)["lives"] is None  # seen gone at that sample
-        assert waker.sleep(0.05) is False and not waker.watched_ready  # and unwatched
-        source.close()
-    finally:
-        lives.kill()
-        lives.wait()
-        waker.close()
+    model, proc, waker = lives
+    source = ProcessSource(model, {"lives": proc.pid}.get, waker=waker)
+    assert source.sample(0.1)["lives"].alive
+    assert source.ends_seen_at_once
+    assert waker.sleep(0.05) is False and not waker.watched_ready  # alive: the sleep lasts
+    proc.kill()
+    t0 = time.monotonic()
+    assert waker.sleep(30.0) is True and waker.watched_ready  # ended: woken, not at 30 s
+    assert time.monotonic() - t0 < 20.0
+    proc.wait()
+    assert source.sample(0.2)["lives"] is None  # seen gone at that sample
+    assert waker.sleep(0.05) is False and not waker.watched_ready  # and unwatched
+    source.close()
 
 
-def test_process_source_without_pidfds_says_ends_are_not_seen_at_once(tmp_path: Path) -> None:
+def test_process_source_without_pidfds_says_ends_are_not_seen_at_once(lives) -> None:
     """The psutil reader keeps no pidfd: the sampler must poll for ends."""
-    from candiag.waker import Waker
-
-    cmd = json.dumps(SLEEPER)
-    model = parse_model(
-        "name: procs\nservices:\n"
-        f"  lives: {{run: [{PYTHON3}, -c, {cmd}, lives]}}\n"
-        "observers:\n  lives_alive: {type: alive, service: lives}\n", "procs")
-    lives = _sleeper("lives")
-    waker = Waker()
-    try:
-        source = ProcessSource(model, {"lives": lives.pid}.get, waker=waker, reader="psutil")
-        assert source.sample(0.1)["lives"].alive
-        assert not source.ends_seen_at_once
-        assert not ProcessSource(model, {"lives": lives.pid}.get).ends_seen_at_once  # no waker
-    finally:
-        lives.kill()
-        lives.wait()
-        waker.close()
+    model, proc, waker = lives
+    source = ProcessSource(model, {"lives": proc.pid}.get, waker=waker, reader="psutil")
+    assert source.sample(0.1)["lives"].alive
+    assert not source.ends_seen_at_once
+    assert not ProcessSource(model, {"lives": proc.pid}.get).ends_seen_at_once  # no waker
