@@ -1059,3 +1059,10 @@ def _clusters(times: list[float], gap: float) -> list[float]:
             out.append(t)
         last = t
     return out
+
+
+@pytest.mark.parametrize("name", ["coalesce_s", "batch_s"])
+@pytest.mark.parametrize("value", [-0.1, float("inf"), float("nan")])
+def test_bad_coalesce_and_batch_times_are_refused(name: str, value: float) -> None:
+    with pytest.raises(AdapterError, match=f"bad {name}: "):
+        MqttTap("127.0.0.1", 1, [EVENT], [], RecordingSink(), **{name: value})

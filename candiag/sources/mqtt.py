@@ -150,10 +150,9 @@ class MqttTap:
                                " (need 0 < min <= max)")
         if not 0 <= keepalive_s <= 0xFFFF:
             raise AdapterError(f"bad keepalive: {keepalive_s!r} (need 0 <= keepalive_s <= 65535)")
-        if not 0 <= coalesce_s < math.inf:
-            raise AdapterError(f"bad coalesce_s: {coalesce_s!r} (need 0 <= coalesce_s)")
-        if not 0 <= batch_s < math.inf:
-            raise AdapterError(f"bad batch_s: {batch_s!r} (need 0 <= batch_s)")
+        for name, value in (("coalesce_s", coalesce_s), ("batch_s", batch_s)):
+            if not 0 <= value < math.inf:
+                raise AdapterError(f"bad {name}: {value!r} (need 0 <= {name})")
         self.reconnect_min_s = reconnect_min_s
         self.reconnect_max_s = reconnect_max_s
         self.keepalive_s = keepalive_s
