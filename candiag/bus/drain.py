@@ -52,6 +52,7 @@ class MulticastDrain:
     def __init__(self, bus: can.BusABC) -> None:
         from can.interfaces.udp_multicast.utils import unpack_message
 
+        self.bus = bus
         self._unpack = unpack_message
         self._fd_frames = bus.protocol is can.CanProtocol.CAN_FD
         self._sock = socket.socket(fileno=os.dup(bus.fileno()))

@@ -238,13 +238,16 @@ class FrameSource:
         except Exception:  # noqa: BLE001 - a report must not kill the reader
             logger.exception("report failed: verb=%s", verb)
 
-    def _open(self) -> can.BusABC:
+    def _open(self) -> RecvDrain | MulticastDrain:
+        """The reader of the bus, opened if it is not (its ``bus`` is the
+        bus): the two are taken together, under the lock, so that a close
+        between them never hands the loop a bus without its reader."""
         with self._bus_lock:
-            if self.bus is None:
+            if self._drain is None:
                 extra = {"can_filters": self.filters} if self.filters else {}
                 self.bus = open_bus(self.component, self.factory, **extra)
                 self._drain = drain_for(self.bus)
-            return self.bus
+            return self._drain
 
     def _close(self) -> None:
         with self._bus_lock:
@@ -284,8 +287,8 @@ class FrameSource:
         coalesce = self.coalesce_s
         while not self._stop.is_set():
             try:
-                bus = self.bus or self._open()  # the lock only when (re)opening, not per frame
-                drain = self._drain
+                drain = self._open()  # (once a batch, not per frame)
+                bus = drain.bus
             except AdapterError as exc:
                 self.errors += 1
                 self._report("bus open failed", {"bus": self.component.id, "error": exc,
@@ -298,7 +301,7 @@ class FrameSource:
             try:
                 # after a sleep, what came meanwhile first: until it is routed
                 # the horizon stays where the last drain ended
-                read = drain.read if drain is not None else RecvDrain(bus).read
+                read = drain.read
                 msg = read() if coalesce else None
                 if msg is None:
                     self._horizon = None  # waiting: everything so far is routed
