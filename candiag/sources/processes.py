@@ -72,7 +72,10 @@ import psutil
 from ..model.types import Component, Kind, Model, ObserverType
 from ..observers.process import ProcessSample
 from ..supervisor.observe import find_process, owner_uids
-from ..supervisor.os_effects import ProcInfo, all_processes, user_id
+from ..supervisor.os_effects import (
+    STAT_RSS, STAT_STATE, STAT_STIME, STAT_THREADS, STAT_UTIME, ProcInfo, all_processes,
+    stat_fields, user_id,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -330,15 +333,15 @@ class ProcessSource:
         once the process is gone, even if its pid has been reused."""
         try:
             data = os.pread(tracked.fd, 2048, 0)  # type: ignore[arg-type]
-            fields = data[data.rindex(b")") + 2:].split()
-            state = fields[0]
+            fields = stat_fields(data)
+            state = fields[STAT_STATE]
             if state in (b"Z", b"X", b"x"):
                 return ProcessSample(tracked.pid, alive=False, zombie=state == b"Z")
-            threads, rss_pages = int(fields[17]), int(fields[21])
+            threads, rss_pages = int(fields[STAT_THREADS]), int(fields[STAT_RSS])
             if tracked.clock is not None:
                 cpu = time.clock_gettime(tracked.clock)
             else:
-                cpu = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+                cpu = (int(fields[STAT_UTIME]) + int(fields[STAT_STIME])) / _CLOCK_TICKS
         except (OSError, ValueError, IndexError):
             return None
         tracked.last = ProcessSample(tracked.pid, alive=True, zombie=False, threads=threads,

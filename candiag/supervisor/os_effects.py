@@ -76,6 +76,18 @@ def all_processes() -> Iterator[ProcInfo]:
                        tuple(info["cmdline"] or ()), uids.real if uids is not None else None)
 
 
+#: indexes into stat_fields(): the state, user and system CPU ticks, the
+#: thread count, the start time (clock ticks since boot), resident pages
+STAT_STATE, STAT_UTIME, STAT_STIME, STAT_THREADS, STAT_STARTTIME, STAT_RSS = 0, 11, 12, 17, 19, 21
+
+
+def stat_fields(stat: bytes) -> list[bytes]:
+    """The fields of a /proc/PID/stat line from the state on (proc(5)'s
+    third field), after the name in parentheses, which may hold anything,
+    spaces and parentheses too."""
+    return stat[stat.rindex(b")") + 2:].split()
+
+
 class Effects(Protocol):
     """The OS as the supervisor sees it. Pids and process-group ids are
     ints; a process that is a zombie counts as gone."""
@@ -261,12 +273,9 @@ class OsEffects:
     def started(self, pid: int) -> int | None:
         try:
             with open(f"/proc/{pid}/stat", "rb") as f:
-                stat = f.read()
-        except OSError:
+                return int(stat_fields(f.read())[STAT_STARTTIME])
+        except (OSError, ValueError, IndexError):
             return None
-        # after the name in parentheses (which may hold anything), the
-        # fields from the state on: the start time is the 20th
-        return int(stat.rpartition(b")")[2].split()[19])
 
     def user_id(self, name: str | None = None) -> int:
         return user_id(name)
