@@ -946,12 +946,6 @@ def test_amqtt_fallback_serves_the_tap(amqtt_broker: BrokerProcess, tap_for, pub
 
 
 # -- batches: looked at every coalesce_s, read every batch_s --------------------
-def _publish_packet(topic: str, payload: bytes) -> bytes:
-    body = len(topic.encode()).to_bytes(2, "big") + topic.encode() + payload
-    assert len(body) < 128
-    return bytes([0x30, len(body)]) + body
-
-
 def test_a_read_stamps_what_came_by_each_mark_with_the_marks_time() -> None:
     """_read with the marks _gather took: a message whose last byte came by
     a mark gets that mark's time, the rest the read's own; a packet split
@@ -959,7 +953,7 @@ def test_a_read_stamps_what_came_by_each_mark_with_the_marks_time() -> None:
     clock = ManualClock(30.0)
     sink = RecordingSink()
     tap = MqttTap("127.0.0.1", 1, [EVENT], [], sink, clock=clock, coalesce_s=0.05, batch_s=0.2)
-    a, b, c, d = (_publish_packet(EVENT, bytes([n]) * 5) for n in b"abcd")
+    a, b, c, d = (mqttwire.publish(EVENT, bytes([n]) * 5) for n in b"abcd")
     left, right = socket.socketpair()
     try:
         right.setblocking(False)
