@@ -533,7 +533,8 @@ def give_back_memory() -> bool:
         import ctypes
 
         trim = ctypes.CDLL(None).malloc_trim
-    except (ImportError, OSError, AttributeError):
+    except (ImportError, OSError, AttributeError) as exc:
+        logger.debug("memory not given back: no malloc_trim here (%s)", exc)
         return False
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
     return bool(trim(0))

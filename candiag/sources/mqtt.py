@@ -784,7 +784,8 @@ def _pending(fd: int) -> int | None:
     where that cannot be told."""
     try:
         return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-    except (OSError, NameError, struct.error):
+    except (OSError, NameError, struct.error) as exc:  # the tap reads at this look instead
+        logger.debug("FIONREAD failed: fd=%d error=%s", fd, exc)
         return None
 
 
