@@ -1019,13 +1019,28 @@ class TimedSink(RecordingSink):
         super().on_event(now, topic, payload)
 
 
+def _ring_or_skip() -> None:
+    from candiag.sources.arrivals import open_ring
+
+    probe = open_ring(socket.AF_INET, ("127.0.0.1", 9), 9)
+    if probe is None:
+        pytest.skip("no packet ring here (needs CAP_NET_RAW)")
+    probe.close()
+
+
+@pytest.mark.parametrize("stamped_by", ["looks", "arrivals"])
 def test_batches_feed_every_message_in_order_stamped_by_the_looks_not_the_reads(
-        mosquitto: BrokerAddress, tap_for, publish) -> None:
+        mosquitto: BrokerAddress, tap_for, publish, stamped_by: str) -> None:
     """coalesce_s 0.05, batch_s 0.5: the messages are fed a batch at a time
     (a few feeds), each stamped at or after its publish by the look that
-    first saw it (many stamps), none lost, in order."""
+    first saw it, or by its segment's arrival (many stamps), none lost, in
+    order."""
+    if stamped_by == "arrivals":
+        _ring_or_skip()
     sink = TimedSink()
-    tap, _ = tap_for(mosquitto, sink=sink, coalesce_s=0.05, batch_s=0.5)
+    tap, _ = tap_for(mosquitto, sink=sink, coalesce_s=0.05, batch_s=0.5,
+                     arrivals=stamped_by == "arrivals")
+    assert tap.stamped_by == stamped_by
     pub = publish(mosquitto)
     sent = 300
     for n in range(sent):  # ~1.5 s
@@ -1040,9 +1055,129 @@ def test_batches_feed_every_message_in_order_stamped_by_the_looks_not_the_reads(
     for event, fed in zip(events, sink.fed_at):
         assert json.loads(event[3])["t"] <= event[1] <= fed  # stamped between publish and feed
     reads = len({round(t, 3) for t in _clusters(sink.fed_at, 0.02)})
-    # looks, not reads, stamp: more stamps than feeds (~30 and ~4 on a quiet machine)
+    # looks or arrivals, not reads, stamp: more stamps than feeds (looks: ~30
+    # and ~4 on a quiet machine; arrivals: about one a message)
     assert len(set(stamps)) > reads, (len(set(stamps)), reads)
     assert stamps[-1] <= tap.horizon <= time.monotonic()
+    assert tap.stamped_by == stamped_by
+
+
+def _voluntary_switches(native_id: int) -> int:
+    with open(f"/proc/self/task/{native_id}/status") as f:
+        for line in f:
+            if line.startswith("voluntary_ctxt_switches:"):
+                return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="needs /proc")
+def test_stamped_by_arrivals_the_tap_wakes_once_a_batch_not_at_every_look(
+        mosquitto: BrokerAddress, tap_for, tmp_path) -> None:
+    """The point of the ring: with coalesce_s 0.05 and batch_s 0.5 the tap
+    looked 20 times a second; stamped by the kernel it sleeps a whole batch
+    (2 wake-ups a second, and what a message's arrival ends). The
+    messages come from another process, so that no thread of this one
+    contends with the tap's."""
+    _ring_or_skip()
+    import subprocess
+    import sys
+
+    sink = TimedSink()
+    tap, _ = tap_for(mosquitto, sink=sink, coalesce_s=0.05, batch_s=0.5, arrivals=True)
+    script = ("import socket,sys,time\n"
+              "from candiag.sources import mqttwire as w\n"
+              "s=socket.create_connection((sys.argv[1],int(sys.argv[2])))\n"
+              "s.sendall(w.connect('pub-arrivals',10));s.recv(4)\n"
+              "end=time.monotonic()+2.5\n"
+              "while time.monotonic()<end:\n"
+              "  s.sendall(w.publish(sys.argv[3],b'{}'));time.sleep(0.01)\n"
+              "s.sendall(w.DISCONNECT_PACKET);s.close()\n")
+    pub = subprocess.Popen([sys.executable, "-c", script, mosquitto.host, str(mosquitto.port), EVENT])
+    try:
+        sink.wait(lambda s: len(s.of("event")) > 20)
+        assert tap._thread is not None and tap._thread.native_id is not None
+        before, t0 = _voluntary_switches(tap._thread.native_id), time.monotonic()
+        time.sleep(1.5)
+        per_s = (_voluntary_switches(tap._thread.native_id) - before) / (time.monotonic() - t0)
+    finally:
+        pub.wait(timeout=WAIT_S)
+    assert tap.stamped_by == "arrivals"
+    assert per_s < 8, f"{per_s:.1f} wake-ups/s (looks: 20)"
+    stamps = [e[1] for e in sink.of("event")]
+    assert len(set(stamps)) > len(stamps) / 2  # about one stamp a message (10 ms apart)
+
+
+def test_a_ring_that_never_saw_the_connection_gives_way_to_looks() -> None:
+    """A NAT or a proxy between: the ring sees none of the connection's
+    segments (no SYN-ACK). Before the channel is up the tap waits; once up
+    it closes the ring and looks instead. A synced ring's marks go to the
+    tap within [the mark before, now], each further in the stream."""
+    clock = ManualClock(50.0)
+    tap = MqttTap("127.0.0.1", 1, [EVENT], [], RecordingSink(), clock=clock,
+                  coalesce_s=0.05, batch_s=0.2, arrivals=True)
+
+    class Ring:
+        def __init__(self, synced: bool, marks: list) -> None:
+            from candiag.sources.arrivals import Coverage
+
+            self.coverage = Coverage()
+            self.coverage.isn = 0 if synced else None
+            self.marks, self.closed = marks, False
+
+        @property
+        def synced(self) -> bool:
+            return self.coverage.isn is not None
+
+        def take(self, offset: float) -> list:
+            out, self.marks = self.marks, []
+            return out
+
+        def close(self) -> None:
+            self.closed = True
+
+    blind = Ring(False, [])
+    tap._ring = blind
+    tap._take_arrivals(up=False)
+    assert tap._ring is blind and not blind.closed
+    tap._take_arrivals(up=True)
+    assert blind.closed and tap._ring is None and tap.stamped_by == "looks"
+
+    seen = Ring(True, [(49.0, 10), (48.5, 20), (51.0, 30), (49.5, 30)])
+    tap._ring, tap.stamped_by = seen, None
+    tap._take_arrivals(up=True)
+    assert tap._ring is seen and tap.stamped_by == "arrivals"
+    # never before the mark before it, never after now, only further in the stream
+    assert tap._marks == [(49.0, 10), (49.0, 20), (50.0, 30)]
+
+
+def test_the_horizon_sees_bytes_waiting_below_the_batch_low_water_mark() -> None:
+    """While a batch gathers, the tap's socket is readable only past
+    SO_RCVLOWAT: the horizon must still see that bytes wait (FIONREAD),
+    or a message sitting in the socket would pass for one not sent."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    client = socket.create_connection(server.getsockname())
+    peer, _ = server.accept()
+    tap = MqttTap("127.0.0.1", 1, [EVENT], [], RecordingSink())
+    try:
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, 65536)
+        tap._sock = client
+        assert tap._socket_empty()
+        peer.send(b"0123456789")
+        time.sleep(0.02)
+        assert not select_readable(client)  # readability says nothing yet
+        assert not tap._socket_empty()
+    finally:
+        tap._sock = None
+        for s in (client, peer, server):
+            s.close()
+
+
+def select_readable(sock: socket.socket) -> bool:
+    import select
+
+    return bool(select.select([sock], [], [], 0)[0])
 
 
 def _clusters(times: list[float], gap: float) -> list[float]:

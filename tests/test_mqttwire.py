@@ -288,3 +288,27 @@ def test_a_feed_dropped_after_completing_a_large_packet_keeps_the_small_ones_aft
     first = next(iter(decoder.feed(big[10:] + b"\x20\x02\x00\x00\xd0\x00")))
     assert first[0] == wire.PUBLISH and len(first[2]) == 303
     assert packets(b"", decoder=decoder) == [(2, 0, b"\x00\x00"), (13, 0, b"")]
+
+
+def test_the_decoder_tells_where_in_the_stream_each_packet_ends() -> None:
+    """Decoder.end: the stream offset after each packet yielded, whatever
+    the cuts of the reads (a packet split, several in one read, a header
+    split in its length) and after a skipped oversized PUBLISH: the tap
+    stamps a message by when its last byte came."""
+    a = wire.publish("t", b"x" * 5)
+    big = wire.publish("t", b"y" * 300)  # over max_packet: skipped
+    b = wire.publish("t", b"z" * 200)  # a two-byte remaining length
+    stream = a + big + b + a
+    ends = [len(a), len(a) + len(big), len(a + big + b), len(stream)]
+    for cuts in ([], [3], [len(a) + 1], [len(a + big) + 2], list(range(1, len(stream)))):
+        decoder = Decoder(max_packet=256)
+        seen = []
+        start = 0
+        for cut in [*cuts, len(stream)]:
+            for kind, _flags, _body in decoder.feed(stream[start:cut]):
+                seen.append((kind, decoder.end))
+            start = cut
+        # the oversized one is told when its header came, ended where that read did
+        assert [k for k, _ in seen] == [wire.PUBLISH, wire.OVERSIZED, wire.PUBLISH, wire.PUBLISH]
+        assert [e for k, e in seen if k == wire.PUBLISH] == [ends[0], ends[2], ends[3]], cuts
+        assert len(a) < seen[1][1] <= ends[1]

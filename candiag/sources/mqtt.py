@@ -75,6 +75,7 @@ from ..errors import AdapterError
 from ..monitor import STALL_S
 from ..waker import Waker
 from . import mqttwire as wire
+from .arrivals import ArrivalRing, open_ring
 from .channel import ChannelSink, call_pair, correlation_id
 
 logger = logging.getLogger(__name__)
@@ -136,7 +137,8 @@ class MqttTap:
                  clock: Callable[[], float] = time.monotonic, client_id: str | None = None,
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 2.0, *,
                  keepalive_s: float = 10, sink_error_log_s: float = 10.0,
-                 coalesce_s: float = 0.0, batch_s: float = 0.0) -> None:
+                 coalesce_s: float = 0.0, batch_s: float = 0.0,
+                 arrivals: bool | None = None) -> None:
         self.host = host
         self.port = int(port)
         self.broker = f"{host}:{self.port}"
@@ -161,6 +163,13 @@ class MqttTap:
         #: with coalesce_s: read and feed only every batch_s, the socket being
         #: looked at (FIONREAD) every coalesce_s meanwhile (see _read)
         self.batch_s = batch_s
+        #: batches stamped by the kernel's arrival of each segment
+        #: (:mod:`.arrivals`) rather than by looks, where the system gives it
+        #: (None: on the default clock, which the kernel's stamps map onto)
+        self.arrivals = (clock is time.monotonic) if arrivals is None else arrivals
+        #: how this connection's batches are stamped: "arrivals", "looks",
+        #: or None (no batches, or not connected)
+        self.stamped_by: str | None = None
 
         self._requests: dict[str, str] = {}
         self._responses: dict[str, str] = {}
@@ -199,6 +208,7 @@ class MqttTap:
         self._marks: list[tuple[float, int]] = []
         self._expected = math.inf
         self._sock: socket.socket | None = None
+        self._ring: ArrivalRing | None = None
         self._started = False
         self._stopped = False
         self._stop_event = threading.Event()
@@ -368,6 +378,7 @@ class MqttTap:
             sock = socket.socket(family, kind, proto)
             try:
                 sock.setblocking(False)
+                self._open_ring(sock, family, address)
                 code = sock.connect_ex(address)
                 if code == errno.EINPROGRESS:
                     poller = select.poll()
@@ -387,8 +398,30 @@ class MqttTap:
                 return sock
             except OSError as exc:
                 sock.close()
+                self._close_ring()
                 error = exc
         raise error
+
+    def _open_ring(self, sock: socket.socket, family: int, address: tuple) -> None:
+        """With batches: bind ``sock`` to a port of its own and watch the
+        segments that will come to it (:mod:`.arrivals`) before it
+        connects, so that the ring sees the broker's SYN-ACK."""
+        self._close_ring()
+        if not (self.arrivals and self.coalesce_s and self.batch_s > self.coalesce_s) \
+                or family not in (socket.AF_INET, socket.AF_INET6):
+            return
+        try:
+            sock.bind(("0.0.0.0" if family == socket.AF_INET else "::", 0))
+            port = sock.getsockname()[1]
+        except OSError as exc:  # (then connect binds, and the batches are looked at)
+            logger.debug("no arrival ring: broker=%s error=%s", self.broker, exc)
+            return
+        self._ring = open_ring(family, address, port)
+
+    def _close_ring(self) -> None:
+        ring, self._ring = self._ring, None
+        if ring is not None:
+            ring.close()
 
     def _answer_s(self) -> float:
         """How long the broker may stay silent: 1.5 × keepalive."""
@@ -410,6 +443,8 @@ class MqttTap:
         decoder = wire.Decoder()
         self._rx = 0
         self._marks.clear()
+        batches = bool(self.coalesce_s and self.batch_s > self.coalesce_s)
+        self.stamped_by = "looks" if batches and self._ring is None else None
         try:
             self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
             last_rx = last_tx = mono()
@@ -450,6 +485,8 @@ class MqttTap:
                         if not any(fd == sock_fd for fd, _ in ready):
                             continue  # a flush with nothing to read
                 was_up = self._state == _UP
+                if self._ring is not None:
+                    self._take_arrivals(was_up)
                 got = self._read(sock, decoder)
                 coalesced = False
                 if got:
@@ -464,7 +501,8 @@ class MqttTap:
                         until = last_rx + self.batch_s
                         if keepalive:
                             until = min(until, last_tx + keepalive)  # (a PINGREQ is due then)
-                        if self._gather(sock_fd, waker, until):
+                        if (self._wait_batch(sock, poller, until) if self._ring is not None
+                                else self._gather(sock_fd, waker, until)):
                             return self._stopping(sock)
                         expected = self._expected
                         coalesced = True
@@ -509,6 +547,59 @@ class MqttTap:
             marks.append((self.clock(), received))
             if pending >= READ_BUDGET // 2:
                 return False
+
+    def _wait_batch(self, sock: socket.socket, poller: select.poll, until: float) -> bool:
+        """_gather where the kernel stamps each segment's arrival: no look,
+        one sleep to ``until``, ended early by a wake (stop() or a flush)
+        or by READ_SIZE bytes waiting (``SO_RCVLOWAT``: the ring holds some
+        1,000 segments, a read every 64 KiB keeps it from filling). Whether
+        stopped. Leaves ``_expected``."""
+        self._expected = until
+        timeout_ms = max(0.0, until - time.monotonic()) * 1e3
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, READ_SIZE)
+        except OSError:  # (then a byte ends the wait, as without a batch)
+            pass
+        try:
+            ready = poller.poll(timeout_ms)
+        finally:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, 1)
+            except OSError:
+                pass
+        if any(fd != sock.fileno() for fd, _ in ready):
+            return self._woken()
+        return False
+
+    def _take_arrivals(self, up: bool) -> None:
+        """Before a read: the marks of the segments the ring saw since the
+        last read. Once up, a ring that never saw the connection's SYN-ACK
+        sees none of it (a NAT, a proxy between): closed, and the batches
+        are looked at instead."""
+        ring = self._ring
+        assert ring is not None
+        clock = self.clock
+        offset = clock() - time.time()  # the kernel stamps on the wall clock
+        ring.coverage.skip_to(self._rx)  # (what was read had come: no mark needed for it)
+        marks = ring.take(offset)
+        if not ring.synced:
+            if up:
+                logger.info("arrival stamps: broker=%s by looks (the connection's segments"
+                            " are not seen)", self.broker)
+                self._close_ring()
+                self.stamped_by = "looks"
+            return
+        if marks:
+            now = clock()
+            last = self._marks[-1] if self._marks else (-math.inf, -1)
+            for at, covered in marks:  # each within [the mark before, now]
+                at = min(max(at, last[0]), now)
+                if covered > last[1]:
+                    last = (at, covered)
+                    self._marks.append(last)
+        if up and self.stamped_by is None:
+            self.stamped_by = "arrivals"
+            logger.info("arrival stamps: broker=%s by the kernel (packet ring)", self.broker)
 
     def _stopping(self, sock: socket.socket) -> None:
         """stop() was called: DISCONNECT if the broker took the CONNECT."""
@@ -555,75 +646,75 @@ class MqttTap:
             on_response = getattr(sink, "on_call_response", None)
             decode_publish = wire.decode_publish
             total = 0
-            # what came by a mark (_gather) is read up to the mark's bytes and
-            # stamped with its time: a message is stamped by the read, or the
-            # look, that first found it whole; the rest with now
+            # a message is stamped by the first mark that covers its last byte
+            # (the look, or the segment's arrival, that first had it whole:
+            # _gather, _take_arrivals), the rest by now
             marks = self._marks
-            stamp = now
-            was_marked = False
-            while True:
-                marked = bool(marks)
-                if marked:
-                    stamp, size = marks[0][0], min(READ_SIZE, marks[0][1] - self._rx)
-                    was_marked = True
-                else:
-                    if was_marked and now is not None:  # the rest: stamped when its read begins
-                        now = self.clock()
-                        was_marked = False
-                    stamp, size = now, READ_SIZE
-                try:
-                    data = sock.recv(size)
-                except BlockingIOError:
-                    marks.clear()  # (the kernel said they were there: never seen)
-                    break
-                if not data:
-                    raise _Closed("connection lost")
-                self._rx += len(data)
-                while marks and marks[0][1] <= self._rx:
-                    del marks[0]
-                # a short read emptied the socket: no need for one more recv() to hear so
-                # (a read up to a mark is short on purpose: the rest follows)
-                read_all = not marked and len(data) < READ_SIZE
-                for kind, flags, body in decoder.feed(data):
-                    if kind == _PUBLISH:
-                        topic, payload = decode_publish(flags, body)
-                        if flags & 0x06:
-                            self._skipped(f"PUBLISH QoS {flags >> 1 & 3} (never acknowledged)")
-                        counts["messages"] += 1
-                        if debug:
-                            logger.debug("message: broker=%s topic=%s bytes=%d", self.broker,
-                                         topic, len(payload))
-                        route = routes.get(topic)
-                        if route is None:
-                            continue
-                        if now is None:
-                            now = stamp = self.clock()
-                        event, request, response = route
-                        if event:
-                            counts["events"] += 1
-                            try:
-                                sink.on_event(stamp, topic, payload)
-                            except Exception:
-                                self._sink_failed("on_event")
-                        if request is not None:
-                            self._call("requests", on_request, "on_call_request", stamp, request,
-                                       topic, payload)
-                        if response is not None:
-                            self._call("responses", on_response, "on_call_response", stamp,
-                                       response, topic, payload)
-                    elif kind == _OVERSIZED:
-                        if now is None:
-                            now = stamp = self.clock()
-                        self._oversized(stamp, decoder, body)
-                    elif kind != _PINGRESP:
-                        now = self._control(kind, body, now)
-                        if stamp is None:
-                            stamp = now
-                total += len(data)
-                if read_all:
-                    break
-                if total >= READ_BUDGET:
-                    return -1
+            mi, nm = 0, len(marks)
+            try:
+                while True:
+                    try:
+                        data = sock.recv(READ_SIZE)
+                    except BlockingIOError:
+                        break
+                    if not data:
+                        raise _Closed("connection lost")
+                    self._rx += len(data)
+                    read_all = len(data) < READ_SIZE  # a short read emptied the socket
+                    for kind, flags, body in decoder.feed(data):
+                        stamp = now
+                        if mi < nm:
+                            packet_end = decoder.end
+                            while marks[mi][1] < packet_end:
+                                mi += 1
+                                if mi == nm:
+                                    break
+                            else:
+                                stamp = marks[mi][0]
+                        if kind == _PUBLISH:
+                            topic, payload = decode_publish(flags, body)
+                            if flags & 0x06:
+                                self._skipped(f"PUBLISH QoS {flags >> 1 & 3} (never acknowledged)")
+                            counts["messages"] += 1
+                            if debug:
+                                logger.debug("message: broker=%s topic=%s bytes=%d", self.broker,
+                                             topic, len(payload))
+                            route = routes.get(topic)
+                            if route is None:
+                                continue
+                            if now is None:
+                                now = self.clock()
+                            if stamp is None:
+                                stamp = now
+                            event, request, response = route
+                            if event:
+                                counts["events"] += 1
+                                try:
+                                    sink.on_event(stamp, topic, payload)
+                                except Exception:
+                                    self._sink_failed("on_event")
+                            if request is not None:
+                                self._call("requests", on_request, "on_call_request", stamp,
+                                           request, topic, payload)
+                            if response is not None:
+                                self._call("responses", on_response, "on_call_response", stamp,
+                                           response, topic, payload)
+                        elif kind == _OVERSIZED:
+                            if now is None:
+                                now = self.clock()
+                            self._oversized(stamp if stamp is not None else now, decoder, body)
+                        elif kind != _PINGRESP:
+                            now = self._control(kind, body, now)
+                    total += len(data)
+                    if read_all:
+                        break
+                    if total >= READ_BUDGET:
+                        return -1
+            finally:  # what covers only bytes read is spent
+                rx = self._rx
+                while mi < nm and marks[mi][1] <= rx:
+                    mi += 1
+                del marks[:mi]
             if now is not None:
                 self._horizon = now
             return total
@@ -690,6 +781,8 @@ class MqttTap:
             now = self.clock()
         self._state = _UP
         self._horizon = now
+        if self._ring is not None:  # how this connection's batches are stamped, known now
+            self._take_arrivals(True)
         self._up_now(now)
         return now
 
@@ -704,16 +797,27 @@ class MqttTap:
 
     def _socket_empty(self) -> bool:
         """Whether nothing waits to be read on the connection (from any
-        thread; False when unsure)."""
+        thread; False when unsure). FIONREAD, not readability: while a
+        batch gathers the socket is readable only past SO_RCVLOWAT."""
         sock = self._sock
         if sock is None:
             return False
+        try:
+            fd = sock.fileno()
+        except (OSError, ValueError):
+            return False
+        if fd < 0:
+            return False
+        pending = _pending(fd)
+        if pending is not None:
+            return pending == 0
         try:
             return not select.select([sock], [], [], 0)[0]
         except (OSError, ValueError):  # closed meanwhile
             return False
 
     def _close(self) -> None:
+        self._close_ring()
         sock, self._sock = self._sock, None
         if sock is not None:
             sock.close()

@@ -175,9 +175,13 @@ class Decoder:
     dropped as it comes, never buffered; the stream goes on after it. Any
     other packet larger than ``max_packet`` is refused as soon as its header
     is read. After a :class:`ProtocolError` the decoder refuses everything:
-    make a new one for the next connection."""
+    make a new one for the next connection.
 
-    __slots__ = ("max_packet", "oversized", "_buf", "_need", "_skip", "_error")
+    :attr:`end` is where in the stream (bytes fed since it was made) the
+    packet just yielded ends: a reader that knows by when each byte came
+    knows by when each packet had come whole."""
+
+    __slots__ = ("max_packet", "oversized", "end", "_fed", "_buf", "_need", "_skip", "_error")
 
     def __init__(self, max_packet: int = DEFAULT_MAX_PACKET) -> None:
         if not 2 <= max_packet <= MAX_REMAINING_LENGTH + 5:
@@ -185,6 +189,10 @@ class Decoder:
         self.max_packet = max_packet
         #: the size (fixed header included) of the last PUBLISH skipped
         self.oversized = 0
+        #: the stream offset just after the packet last yielded (of an
+        #: oversized one: after the part of it that came)
+        self.end = 0
+        self._fed = 0  # bytes fed in all
         self._buf = bytearray()  # the start of an incomplete packet
         self._need = 0  # how many bytes (from the packet's start) it needs at least
         self._skip = 0  # bytes of a skipped PUBLISH still to drop
@@ -203,6 +211,7 @@ class Decoder:
         stream breaks, after the good packets before it."""
         if self._error is not None:
             raise ProtocolError(self._error)
+        self._fed += len(data)
         if self._skip:  # the rest of a skipped PUBLISH
             drop = min(self._skip, len(data))
             self._skip -= drop
@@ -218,6 +227,7 @@ class Decoder:
             buf.clear()
         self._need = 0  # (a generator closed early leaves whole packets buffered)
         n = len(data)
+        origin = self._fed - n  # where data begins in the stream
         pos = 0
         max_packet = self.max_packet
         try:
@@ -252,6 +262,7 @@ class Decoder:
                     pos = min(end, n)
                     self._skip = end - pos
                     self.oversized = size
+                    self.end = origin + pos
                     yield OVERSIZED, first & 0x0F, data[start:min(pos, start + 0x10001)]
                     continue
                 if end > n:
@@ -259,6 +270,7 @@ class Decoder:
                     return
                 body = data[pos + head:end]
                 pos = end
+                self.end = origin + end
                 yield first >> 4, first & 0x0F, body
             self._need = 2
         except ProtocolError as exc:
