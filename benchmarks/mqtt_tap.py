@@ -4,7 +4,8 @@ from one local publisher.
     .venv/bin/python benchmarks/mqtt_tap.py [--seconds 3] [--broker mosquitto|amqtt]
                                             [--paced 1000] [--runs events,calls,paced,cpu]
                                             [--cpu-rate 200] [--cpu-seconds 10]
-                                            [--coalesce 0,0.02] [--json]
+                                            [--coalesce 0,0.02] [--batch 0.2]
+                                            [--stamps looks,arrivals] [--json]
 
 A broker is started on 127.0.0.1 (candiag.sources.broker: mosquitto, or
 amqtt where there is none). One paho publisher, in a process of its own,
@@ -26,7 +27,11 @@ request then its response), published round-robin at a steady
 of warm-up, the tap's thread (the one thread ``start()`` adds) is measured
 for ``--cpu-seconds`` on its own CPU clock (``pthread_getcpuclockid``, the
 clock ``time.thread_time`` reads inside the thread): its CPU time over the
-wall time, in % of one core.
+wall time, in % of one core. With ``--batch`` (the agent: 0.2 s, with
+``--coalesce 0.05``) the tap reads only every ``--batch`` seconds, its
+messages stamped once per ``--stamps`` mode: by looks every ``coalesce``
+(FIONREAD), or by the kernel's arrival of each segment (a packet ring: needs
+root); the latency is then the stamps' error, from the publish to the stamp.
 """
 
 from __future__ import annotations
@@ -158,7 +163,8 @@ def thread_cpu_s(threads: list[threading.Thread]) -> float:
 
 
 def run_cpu(host: str, port: int, seconds: float, rate: float,
-            coalesce_s: float) -> dict[str, object]:
+            coalesce_s: float, batch_s: float = 0.0,
+            stamps: str | None = None) -> dict[str, object]:
     """The robot's topics at a steady ``rate``: the tap thread's CPU."""
     model = load_model(ROBOT_MODEL)
     events, calls = watched_topics(model, broker="mqtt")
@@ -167,7 +173,9 @@ def run_cpu(host: str, port: int, seconds: float, rate: float,
         topics += [(call + "/request", True), (call + "/response", True)]
     sink = CountingSink()
     before = set(threading.enumerate())
-    kwargs = {"coalesce_s": coalesce_s} if coalesce_s else {}
+    kwargs: dict[str, object] = {"coalesce_s": coalesce_s} if coalesce_s else {}
+    if batch_s and coalesce_s:
+        kwargs.update(batch_s=batch_s, arrivals=stamps == "arrivals")
     tap = MqttTap(host, port, events, calls, sink, **kwargs)
     tap.start()
     if not sink.up.wait(10):
@@ -187,14 +195,17 @@ def run_cpu(host: str, port: int, seconds: float, rate: float,
     while sink.delivered < sent and time.monotonic() < deadline:
         time.sleep(0.01)
     stats = tap.stats()
+    stamped_by = tap.stamped_by
     tap.stop()
     lat = sorted(sink.latencies)
     result: dict[str, object] = {
-        "kind": f"robot mix at {rate:g}/s" + (f", coalesce {coalesce_s:g} s" if coalesce_s else ""),
+        "kind": f"robot mix at {rate:g}/s" + (f", coalesce {coalesce_s:g} s" if coalesce_s else "")
+                + (f", batch {batch_s:g} s stamped by {tap.stamped_by}" if "batch_s" in kwargs else ""),
         "sent": sent, "delivered": sink.delivered, "threads": len(threads),
         "measured_s": round(wall1 - wall0, 3), "measured_messages": n1 - n0,
         "cpu_percent": round((cpu1 - cpu0) / (wall1 - wall0) * 100, 3),
         "sink_errors": stats["sink_errors"], "malformed": stats["malformed"],
+        "stamped_by": stamped_by,
     }
     if lat:
         result["latency_p50_ms"] = round(statistics.median(lat) * 1e3, 2)
@@ -237,6 +248,7 @@ def run(host: str, port: int, kind: str, seconds: float, burst: int,
         "delivered": sink.delivered, "span_s": round(span, 3),
         "delivered_per_s": round(sink.delivered / span),
         "sink_errors": stats["sink_errors"], "malformed": stats["malformed"],
+        "stamped_by": stamped_by,
     }
     if lat:
         result["latency_p50_ms"] = round(statistics.median(lat) * 1e3, 2)
@@ -259,6 +271,10 @@ def main() -> int:
                         help="how long the cpu run measures")
     parser.add_argument("--coalesce", default="0,0.02",
                         help="the tap's coalesce_s for the cpu run (comma-separated; one run each)")
+    parser.add_argument("--batch", type=float, default=0.0,
+                        help="the tap's batch_s for the cpu run (the agent: 0.2 with --coalesce 0.05)")
+    parser.add_argument("--stamps", default="looks,arrivals",
+                        help="with --batch: how the batches are stamped (comma-separated)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     unknown = set(args.runs.split(",")) - {"events", "calls", "paced", "cpu"}
@@ -274,8 +290,10 @@ def main() -> int:
                                    args.burst, rate=args.paced))
             elif name == "cpu":
                 for coalesce_s in (float(c) for c in args.coalesce.split(",")):
-                    results.append(run_cpu(broker.host, broker.port, args.cpu_seconds,
-                                           args.cpu_rate, coalesce_s))
+                    modes = args.stamps.split(",") if args.batch and coalesce_s else [None]
+                    for stamps in modes:
+                        results.append(run_cpu(broker.host, broker.port, args.cpu_seconds,
+                                               args.cpu_rate, coalesce_s, args.batch, stamps))
             else:
                 results.append(run(broker.host, broker.port, name, args.seconds, args.burst))
     if args.json:

@@ -232,6 +232,8 @@ def child_idle(seconds: float, metrics: bool = False) -> int:
             "uss_mb": round(me.memory_full_info().uss / 2**20, 1),
             "threads": me.num_threads(),
             "metrics": metrics,
+            # how the MQTT tap stamps its batches: the kernel's arrivals, or looks
+            "tap_stamped_by": sorted({str(t.stamped_by) for t in robot.agent.taps.values()}),
         }
         if scraper is not None:
             out, _ = scraper.communicate(timeout=60)
@@ -420,6 +422,8 @@ def print_idle(idle: dict) -> None:
         print(f"  a bare thread wake-up costs {idle['bare_wake_up_us']:.0f} us of CPU on this machine:"
               f" the agent's {total:.0f} wake-ups/s alone {total * idle['bare_wake_up_us'] / 1e4:.2f} %"
               " of a core")
+    if idle.get("tap_stamped_by"):
+        print(f"  the MQTT tap's batches stamped by: {', '.join(idle['tap_stamped_by'])}")
     print("  (the process hosting the agent is the demo's: it also holds the demo's "
           "few objects; emulator, services and broker are other processes)")
 
