@@ -147,3 +147,142 @@ def test_recv_drain_is_python_cans_recv_without_waiting():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+# -- decoding a datagram: the drain's against python-can's unpack_message ---------
+
+_FIELDS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+           "channel", "dlc", "data", "is_fd", "bitrate_switch", "error_state_indicator", "is_rx")
+
+
+def _outcome(decode, datagram: bytes, timestamp: float):
+    """('frame', the fields) or ('error', its type and text)."""
+    try:
+        msg = decode(datagram, timestamp)
+    except Exception as exc:  # noqa: BLE001 - whatever either raises, compared
+        return "error", (type(exc), str(exc))
+    return "frame", tuple(bytes(msg.data) if name == "data" else getattr(msg, name)
+                          for name in _FIELDS)
+
+
+def _same(a, b) -> bool:
+    if a[0] != b[0] or a[0] == "error":
+        return a == b
+    return all(x == y or (x != x and y != y) for x, y in zip(a[1], b[1]))  # (NaN is NaN)
+
+
+def _theirs(datagram: bytes, timestamp: float):
+    from can.interfaces.udp_multicast.utils import unpack_message
+
+    return unpack_message(datagram, replace={"timestamp": timestamp}, check=True)
+
+
+def _canonical(**changes) -> dict:
+    """python-can's pack_message mapping of a classic data frame, changed."""
+    fields = {"timestamp": 1.5, "arbitration_id": 0x181, "is_extended_id": False,
+              "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": 2,
+              "data": b"\x01\x02", "is_fd": False, "bitrate_switch": False,
+              "error_state_indicator": False}
+    fields.update(changes)
+    return fields
+
+
+def test_decoding_gives_python_cans_frames_and_refuses_what_it_refuses():
+    msgpack = pytest.importorskip("msgpack")
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    from candiag.bus.drain import MulticastFrame, decode_datagram
+
+    sent = [can.Message(arbitration_id=0x80, data=b"", is_extended_id=False),
+            can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDEF0, data=b"\x01\x02", is_extended_id=True),
+            can.Message(arbitration_id=0x702, is_remote_frame=True, dlc=1, is_extended_id=False),
+            can.Message(arbitration_id=0x004, is_error_frame=True, dlc=8, data=bytes(8)),
+            can.Message(arbitration_id=0x123, data=bytes(12), is_fd=True, bitrate_switch=True,
+                        error_state_indicator=True, is_extended_id=False),
+            can.Message(arbitration_id=0x7FF, data=b"\xff", is_extended_id=False, channel="can0")]
+    good = [pack_message(m) for m in sent]
+    bad = {  # each refused by python-can's Message._check or its constructor
+        "standard id 0x800": _canonical(arbitration_id=0x800),
+        "extended id 2**29": _canonical(arbitration_id=1 << 29, is_extended_id=True),
+        "negative id": _canonical(arbitration_id=-1),
+        "dlc over data": _canonical(dlc=3),
+        "dlc under data": _canonical(dlc=1),
+        "dlc 9 classic": _canonical(dlc=9, data=bytes(9)),
+        "dlc 65 FD": _canonical(dlc=65, data=bytes(65), is_fd=True),
+        "negative dlc": _canonical(dlc=-1),
+        "remote and error": _canonical(is_remote_frame=True, is_error_frame=True),
+        "remote FD": _canonical(is_remote_frame=True, is_fd=True),
+        "bitrate switch classic": _canonical(bitrate_switch=True),
+        "error state indicator classic": _canonical(error_state_indicator=True),
+        "unknown key": {**_canonical(), "colour": "red"},
+        "check as a key": {**_canonical(), "check": False},
+        "id a string": _canonical(arbitration_id="0x181"),
+        "data a string": _canonical(data="ab"),
+    }
+    odd = {  # python-can takes these too (most the drain leaves to it)
+        "no timestamp": {k: v for k, v in _canonical().items() if k != "timestamp"},
+        "is_rx instead of data, remote": {**{k: v for k, v in _canonical(
+            is_remote_frame=True).items() if k != "data"}, "is_rx": False},
+        "data as a list": _canonical(data=[1, 2]),
+        "no dlc": {k: v for k, v in _canonical().items() if k != "dlc"},
+        "dlc None": _canonical(dlc=None),
+        "flags as ints": _canonical(is_extended_id=1),
+        "remote with data": _canonical(is_remote_frame=True, dlc=1),
+    }
+    datagrams = good + [msgpack.packb(v, use_bin_type=True) for v in (*bad.values(), *odd.values())]
+    datagrams += [b"no frame at all", b"", msgpack.packb([1, 2, 3]), msgpack.packb(7),
+                  good[1] + b"\x00", good[1][:-1]]
+    for datagram in datagrams:
+        for stamp in (1.7e9, 0.0, -1.0):
+            ours, theirs = _outcome(decode_datagram, datagram, stamp), _outcome(_theirs, datagram, stamp)
+            assert _same(ours, theirs), (datagram, stamp, ours, theirs)
+    for datagram in good:  # what python-can's sender sends is read without it
+        assert type(decode_datagram(datagram, 2.0)) is MulticastFrame
+    for name, mapping in bad.items():
+        assert _outcome(_theirs, msgpack.packb(mapping, use_bin_type=True), 1.0)[0] == "error", name
+    for name, mapping in odd.items():
+        assert _outcome(_theirs, msgpack.packb(mapping, use_bin_type=True), 1.0)[0] == "frame", name
+    remote = decode_datagram(msgpack.packb(_canonical(is_remote_frame=True, dlc=1)), 1.0)
+    assert remote.data == b"" and remote.dlc == 1  # python-can drops a remote frame's data
+
+
+def test_decoding_matches_python_can_on_random_mappings():
+    """Mappings drawn from good and bad values of every key, some keys
+    left out or added: the drain's decoding and python-can's agree on every
+    one (the frame's fields, or the error's type and text)."""
+    msgpack = pytest.importorskip("msgpack")
+    import random
+
+    from candiag.bus.drain import MulticastFrame, decode_datagram
+
+    flags = [False, True, 0, 1, None, "", "x"]
+    pool = {"timestamp": [1.0, -5.0, "t"],
+            "arbitration_id": [0, 0x7FF, 0x800, 0x1FFFFFFF, 0x20000000, -1, 2.5, True, "1", None],
+            "is_extended_id": flags, "is_remote_frame": flags, "is_error_frame": flags,
+            "channel": [None, "can0", 3, b"c", [1]],
+            "dlc": [0, 1, 2, 8, 9, 12, 64, 65, -1, None, 2.0, True],
+            "data": [b"", b"\x01\x02", bytes(8), bytes(12), bytes(64), bytes(65), [1, 2], "ab",
+                     None, 3],
+            "is_fd": flags, "bitrate_switch": flags, "error_state_indicator": flags}
+    rng = random.Random(7)
+    fast = 0
+    for _ in range(4000):
+        mapping = {key: rng.choice(values) for key, values in pool.items()}
+        if rng.random() < 0.5:  # mostly a plausible frame: the data as long as the DLC says
+            mapping["data"] = bytes(rng.choice([0, 1, 2, 8, 12, 64]))
+            mapping["dlc"] = len(mapping["data"])
+            mapping.update({k: rng.choice([False, False, True]) for k in pool if k.startswith(
+                ("is_", "bitrate", "error"))})
+            mapping["arbitration_id"] = rng.choice([0x80, 0x7FF, 0x800, 0x1ABCDEF0])
+        if rng.random() < 0.1:
+            del mapping[rng.choice(list(mapping))]
+        if rng.random() < 0.05:
+            mapping[rng.choice(["is_rx", "check", "other"])] = rng.choice([False, True])
+        datagram = msgpack.packb(mapping, use_bin_type=True)
+        stamp = rng.choice([1.7e9, 1.7e9, -1.0])
+        ours, theirs = _outcome(decode_datagram, datagram, stamp), _outcome(_theirs, datagram, stamp)
+        assert _same(ours, theirs), (mapping, stamp, ours, theirs)
+        if ours[0] == "frame" and type(decode_datagram(datagram, stamp)) is MulticastFrame:
+            fast += 1
+    assert fast > 200  # the drain's own decoding was tried, not only python-can's (317)

@@ -5,13 +5,17 @@ python-can's ``bus.recv(timeout=0)`` makes, per frame, a ``select`` of the
 socket, its recv, and a chain of calls around them. On ``udp_multicast``
 (the demo's bus between processes) :class:`MulticastDrain` reads the
 interface's socket itself: one ``recvmsg(MSG_DONTWAIT)`` a frame on a
-duplicate of the bus's own descriptor (``bus.fileno()``), the frame decoded
-by python-can's own ``unpack_message`` with the kernel's SO_TIMESTAMPNS
-stamp, as python-can's recv would give it. It serves only a bus python-can
-would hand every frame as is (no software filters); FD frames on a bus not
-opened for FD are passed over, as python-can does. Any other bus (socketcan,
-virtual, a vendor's) is read with ``bus.recv(timeout=0)``
-(:class:`RecvDrain`).
+duplicate of the bus's own descriptor (``bus.fileno()``), stamped with the
+kernel's SO_TIMESTAMPNS, as python-can's recv would stamp it. The datagram
+becomes a :class:`MulticastFrame` (:func:`decode_datagram`): the attributes
+python-can's ``unpack_message`` would give its Message, passed by the same
+checks, in 1.5 µs of CPU instead of 2.3 (warm, the demo's frames:
+benchmarks/reader.py); whatever python-can's sender would not have sent
+goes to ``unpack_message`` itself. It serves only a bus
+python-can would hand every frame as is (no software filters); FD frames on
+a bus not opened for FD are passed over, as python-can does. Any other bus
+(socketcan, virtual, a vendor's) is read with ``bus.recv(timeout=0)``
+(:class:`RecvDrain`): python-can's own Message.
 """
 
 from __future__ import annotations
@@ -29,6 +33,70 @@ _TIMESPEC = struct.Struct("@ll")
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 #: python-can's receive buffer for a udp_multicast datagram
 MAX_DATAGRAM = 4096
+_INF = float("inf")
+_new = object.__new__
+try:
+    from msgpack import unpackb as _unpackb
+except ImportError:  # python-can's udp_multicast needs it too: no MulticastDrain then
+    _unpackb = None
+
+
+class MulticastFrame:
+    """A frame read from udp_multicast: the attributes of python-can's
+    ``Message`` that it carries (``is_rx`` is True, as on every frame
+    python-can receives), ``data`` as bytes, not a bytearray. Slots and no
+    constructor: :func:`decode_datagram` sets them."""
+
+    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
+                 "error_state_indicator")
+    is_rx = True
+
+    def __repr__(self) -> str:
+        kind = "error" if self.is_error_frame else "remote" if self.is_remote_frame else "data"
+        return (f"MulticastFrame(t={self.timestamp}, id=0x{self.arbitration_id:X}, {kind}, "
+                f"dlc={self.dlc}, data={self.data.hex()})")
+
+
+def decode_datagram(datagram: bytes, timestamp: float) -> MulticastFrame | can.Message:
+    """The frame in a udp_multicast datagram, stamped ``timestamp``: what
+    ``unpack_message(datagram, replace={"timestamp": timestamp}, check=True)``
+    gives, raising what it raises.
+
+    A mapping of exactly the eleven keys python-can's ``pack_message`` sends,
+    the id and ``dlc`` ints and ``data`` bytes, whose values pass ``Message._check``
+    (the same tests on the same values: truth of the flags, id below 2**11
+    or 2**29, DLC up to 8 or 64 and that of the data, no remote error or FD
+    frame, no bitrate switch or error state indicator outside FD), becomes
+    a :class:`MulticastFrame` with the values as they came (a remote frame's
+    data empty, as python-can makes it). Anything else (no mapping, another
+    key, a check failing, a value of another type) is python-can's own
+    ``unpack_message``: its Message or its error."""
+    try:
+        m = _unpackb(datagram, raw=False)
+        aid, ext, rtr, err = m["arbitration_id"], m["is_extended_id"], m["is_remote_frame"], \
+            m["is_error_frame"]
+        dlc, data, fd, brs, esi = m["dlc"], m["data"], m["is_fd"], m["bitrate_switch"], \
+            m["error_state_indicator"]
+        channel = m["channel"]
+        if rtr:
+            data = b""  # python-can takes none from a remote frame
+        if (len(m) == 11 and "timestamp" in m and type(aid) is int and type(dlc) is int
+                and type(data) is bytes and 0.0 <= timestamp < _INF and not (rtr and (err or fd))
+                and 0 <= aid < (0x20000000 if ext else 0x800)
+                and 0 <= dlc <= (64 if fd else 8) and (rtr or dlc == len(data))
+                and (fd or not (brs or esi))):
+            frame = _new(MulticastFrame)
+            frame.timestamp, frame.arbitration_id, frame.is_extended_id = timestamp, aid, ext
+            frame.is_remote_frame, frame.is_error_frame, frame.channel = rtr, err, channel
+            frame.dlc, frame.data, frame.is_fd = dlc, data, fd
+            frame.bitrate_switch, frame.error_state_indicator = brs, esi
+            return frame
+    except Exception:  # noqa: BLE001 - no frame python-can's sender packs: python-can judges it
+        pass
+    from can.interfaces.udp_multicast.utils import unpack_message
+
+    return unpack_message(datagram, replace={"timestamp": timestamp}, check=True)
 
 
 class RecvDrain:
@@ -50,16 +118,15 @@ class MulticastDrain:
     recv would (a datagram that is no frame, a stamp missing)."""
 
     def __init__(self, bus: can.BusABC) -> None:
-        from can.interfaces.udp_multicast.utils import unpack_message
-
+        if _unpackb is None:
+            raise ImportError("msgpack is missing")
         self.bus = bus
-        self._unpack = unpack_message
         self._fd_frames = bus.protocol is can.CanProtocol.CAN_FD
         self._sock = socket.socket(fileno=os.dup(bus.fileno()))
         #: the kernel stamps each datagram (SO_TIMESTAMPNS, as python-can asked)
         self.stamped = bool(self._sock.getsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS))
 
-    def read(self) -> can.Message | None:
+    def read(self) -> MulticastFrame | can.Message | None:
         while True:
             try:
                 data, ancillary, _flags, _addr = self._sock.recvmsg(
@@ -71,8 +138,7 @@ class MulticastDrain:
                 raise can.CanOperationError("udp_multicast frame without its SO_TIMESTAMPNS stamp")
             seconds, nanoseconds = _TIMESPEC.unpack(ancillary[0][2])
             try:
-                msg = self._unpack(data, replace={"timestamp": seconds + nanoseconds * 1e-9},
-                                   check=True)
+                msg = decode_datagram(data, seconds + nanoseconds * 1e-9)
             except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for it
                 raise can.CanOperationError("could not unpack received message") from exc
             if msg.is_fd and not self._fd_frames:
