@@ -267,3 +267,43 @@ def test_the_twin_makes_the_foreign_transmitter_the_only_diagnosis(model):
     # producer ranks first, as before, and the foreign transmitter next
     result = kernel.diagnose(kernel.observations(violated=["sync"], ok=rest))
     assert [d.components for d in result.diagnoses(2)] == [("CAN",), ("can0.foreign",)]
+
+
+def test_the_written_out_bounds_are_the_min_and_max_they_stand_for():
+    """The slot's tolerance, the hit band and the period's clamp (written
+    out with comparisons on the hot path) give exactly what min and max do,
+    ties, zeros and NaN included."""
+    from candiag.observers.cadence import (HIT_MARGIN_S, HIT_MIN_S, TOL_MARGIN_S, TOL_MIN_S,
+                                           _hit_band, _tolerance)
+
+    rng = random.Random(3)
+    values = [0.0, -0.0, 1e-4, 1.25e-4, 1e-3, 0.02, 0.1, float("nan"), float("inf")]
+    values += [rng.uniform(0, 0.01) for _ in range(200)] + [rng.uniform(0, 0.2) for _ in range(200)]
+    for period in [None, *values[:60]]:
+        for jitter in values:
+            tol = min((period or 0.0) / 4, max(TOL_MIN_S, 4 * jitter + TOL_MARGIN_S))
+            band = min(tol, max(HIT_MIN_S, 3 * jitter + HIT_MARGIN_S))
+            assert repr(_tolerance(period, jitter)) == repr(tol), (period, jitter)
+            assert repr(_hit_band(tol, jitter)) == repr(band), (period, jitter)
+
+
+def test_the_feed_follows_the_producers_clock_within_its_bounds(model):
+    """A producer whose clock speeds up slowly, to 7 % fast: the slots
+    follow it by each hit, but only to PERIOD_RANGE (5 %) of the learned
+    period."""
+    from candiag.observers.cadence import PERIOD_RANGE
+
+    logic = ForeignFrames(model.observers["sync.foreign"])
+    logic.reset(0.0)
+    t = 0.0
+    for _ in range(20):
+        t += PERIOD
+        logic.feed(t)
+    learned = logic.learned
+    assert learned == pytest.approx(PERIOD)
+    shortest = learned
+    for k in range(3000):
+        t += PERIOD * (1 - 0.07 * k / 3000)
+        logic.feed(t)
+        shortest = min(shortest, logic.period)
+    assert shortest == learned * (1 - PERIOD_RANGE)
