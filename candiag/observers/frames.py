@@ -24,7 +24,13 @@ from .canopen import Emcy, Heartbeat, NodeGuard
 from .signals import SignalObserver
 from .timing import Conditional, Periodic
 
-Handler = Callable[[float, Any], None]
+#: what a handler's feed is given after ``now``: nothing, the frame's data,
+#: its DLC, its SDO key (:func:`_sdo_key`)
+NOW, DATA, DLC, SDO = range(4)
+#: (feed, what it is given), dispatched by the route: a lambda per handler
+#: that adapted (now, msg) to the feed was a Python call more per handler
+#: (some 50 ns a frame of the route's 2.1 µs on the demo's traffic, warm)
+Handler = tuple[Callable[..., None], int]
 
 #: CAN ids counted one by one at most (a bus or a log with ever new 29-bit
 #: ids must not grow memory); frames of further ids count in ``other_ids``
@@ -113,7 +119,7 @@ class FrameRouter:
         self._masked: list[tuple[int, int, bool, Handler]] = []
         self._cache: dict[tuple[int, bool], list[Handler]] = {}
         #: remote frames (RTR) that an observer wants: node guard requests
-        self._remote: dict[tuple[int, bool], list[Handler]] = {}
+        self._remote: dict[tuple[int, bool], list[Callable[[float], None]]] = {}
         self.bus_observers: list[BusState] = []
         self._build(logics)
         self.watched_ids = sorted({key for key in self._exact} | {(i, e) for i, _, e, _ in self._masked})
@@ -144,18 +150,17 @@ class FrameRouter:
                 if node.params.get("bus") == self.bus:
                     assert isinstance(logic, Emcy)
                     self._add(canopen_ids.cob_id("emcy", node.params["node_id"]), None, False,
-                              lambda now, msg, f=logic.feed: f(now, msg.data))
+                              (logic.feed, DATA))
                 continue
             if spec.type is ObserverType.FOREIGN_FRAMES:  # on the foreign transmitter, fed a frame's
                 conn = model.connections[str(spec.params["frame"])]
                 if conn.via == self.bus and conn.cob_id is not None:
                     assert isinstance(logic, ForeignFrames)
-                    self._add(conn.cob_id, conn.mask, conn.extended,
-                              lambda now, msg, f=logic.feed: f(now))
+                    self._add(conn.cob_id, conn.mask, conn.extended, (logic.feed, NOW))
                     if logic.node is not None:  # and the producing node's heartbeats
                         node_id = model.components[logic.node].params["node_id"]
                         self._add(canopen_ids.hb_cob_id(node_id), None, False,
-                                  lambda now, msg, f=logic.heartbeat: f(now, msg.data))
+                                  (logic.heartbeat, DATA))
                 continue
             if spec.connection is None:
                 continue
@@ -164,32 +169,24 @@ class FrameRouter:
                 continue
             if spec.type is ObserverType.PERIODIC_FRAME:
                 assert isinstance(logic, Periodic)
-                self._add(conn.cob_id, conn.mask, conn.extended,
-                          lambda now, msg, f=logic.feed: f(now, msg.dlc))
+                self._add(conn.cob_id, conn.mask, conn.extended, (logic.feed, DLC))
             elif spec.type in SIGNAL_OBSERVERS:  # decodes its signal: only its frames reach it
                 assert isinstance(logic, SignalObserver)
-                self._add(conn.cob_id, conn.mask, conn.extended,
-                          lambda now, msg, f=logic.feed: f(now, msg.data))
+                self._add(conn.cob_id, conn.mask, conn.extended, (logic.feed, DATA))
             elif spec.type is ObserverType.NODE_GUARD:
                 assert isinstance(logic, NodeGuard)
-                self._add(conn.cob_id, None, False, lambda now, msg, f=logic.reply: f(now, msg.data))
-                self._remote.setdefault((conn.cob_id, False), []).append(
-                    lambda now, msg, f=logic.request: f(now))
+                self._add(conn.cob_id, None, False, (logic.reply, DATA))
+                self._remote.setdefault((conn.cob_id, False), []).append(logic.request)
             elif spec.type is ObserverType.HEARTBEAT:
                 assert isinstance(logic, Heartbeat)
-                self._add(conn.cob_id, None, False, lambda now, msg, f=logic.feed: f(now, msg.data))
+                self._add(conn.cob_id, None, False, (logic.feed, DATA))
             elif spec.type is ObserverType.CONDITIONAL_FRAME:
                 assert isinstance(logic, Conditional)
                 after = model.connections[spec.params["after"]]
-                if spec.params.get("pair") == "sdo":
-                    respond = lambda now, msg, f=logic.respond: f(now, _sdo_key(msg))  # noqa: E731
-                    trigger = lambda now, msg, f=logic.trigger: f(now, _sdo_key(msg))  # noqa: E731
-                else:
-                    respond = lambda now, msg, f=logic.respond: f(now)  # noqa: E731
-                    trigger = lambda now, msg, f=logic.trigger: f(now)  # noqa: E731
-                self._add(conn.cob_id, conn.mask, conn.extended, respond)
+                given = SDO if spec.params.get("pair") == "sdo" else NOW
+                self._add(conn.cob_id, conn.mask, conn.extended, (logic.respond, given))
                 if after.cob_id is not None and after.via == self.bus:
-                    self._add(after.cob_id, after.mask, after.extended, trigger)
+                    self._add(after.cob_id, after.mask, after.extended, (logic.trigger, given))
 
     def _lookup(self, key: tuple[int, bool]) -> list[Handler]:
         handlers = list(self._exact.get(key, ()))
@@ -224,23 +221,24 @@ class FrameRouter:
             bus.last_frame = now
             if bus.bus_off_at is not None:
                 bus.frame(now)
-        key = (msg.arbitration_id, extended)
-        entry = stats.per_id.get(msg.arbitration_id)
+        cob_id = msg.arbitration_id
+        key = (cob_id, extended)
+        entry = stats.per_id.get(cob_id)
         if entry is None:
             if len(stats.per_id) < MAX_IDS:
-                stats.per_id[msg.arbitration_id] = [1, now, now]
+                stats.per_id[cob_id] = [1, now, now]
             else:
                 stats.other_ids += 1
         else:
-            gaps = stats.gaps.get(msg.arbitration_id)
+            gaps = stats.gaps.get(cob_id)
             if gaps is not None:
                 gaps.observe(now - entry[2])
             entry[0] += 1
             entry[2] = now
         if msg.is_remote_frame:
             stats.remote_frames += 1
-            for handler in self._remote.get(key, ()):
-                handler(now, msg)
+            for request in self._remote.get(key, ()):
+                request(now)
             return
         if msg.is_fd:
             stats.fd_frames += 1
@@ -250,8 +248,15 @@ class FrameRouter:
         if not handlers:
             stats.unwatched += 1
             return
-        for handler in handlers:
-            handler(now, msg)
+        for feed, given in handlers:
+            if given == DATA:
+                feed(now, msg.data)
+            elif given == NOW:
+                feed(now)
+            elif given == DLC:
+                feed(now, msg.dlc)
+            else:
+                feed(now, _sdo_key(msg))
 
     def interface_down(self, now: float, down: bool) -> None:
         for bus in self.bus_observers:
