@@ -119,10 +119,10 @@ class NMTState(str, enum.Enum):
 
     @classmethod
     def from_code(cls, code: int) -> "NMTState":
-        for state, value in _NMT_CODES.items():
-            if value == code:
-                return state
-        raise ValueError(f"unknown NMT state code 0x{code:02X}")
+        state = _NMT_BY_CODE.get(code)
+        if state is None:
+            raise ValueError(f"unknown NMT state code 0x{code:02X}")
+        return state
 
 
 _NMT_CODES = {
@@ -131,6 +131,8 @@ _NMT_CODES = {
     NMTState.OPERATIONAL: 0x05,
     NMTState.PRE_OPERATIONAL: 0x7F,
 }
+#: from_code's table (every heartbeat: a lookup, not a walk of _NMT_CODES)
+_NMT_BY_CODE = {code: state for state, code in _NMT_CODES.items()}
 
 #: Prior fault probability by kind, where a component gives none.
 DEFAULT_PRIORS: Mapping[Kind, float] = MappingProxyType(
