@@ -30,6 +30,8 @@ import can
 #: SO_TIMESTAMPNS on Linux (python-can's constant; the socket module may lack it)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@ll")
+_unpack_timespec = _TIMESPEC.unpack
+_SOL_SOCKET, _DONTWAIT = socket.SOL_SOCKET, socket.MSG_DONTWAIT
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 #: python-can's receive buffer for a udp_multicast datagram
 MAX_DATAGRAM = 4096
@@ -123,20 +125,23 @@ class MulticastDrain:
         self.bus = bus
         self._fd_frames = bus.protocol is can.CanProtocol.CAN_FD
         self._sock = socket.socket(fileno=os.dup(bus.fileno()))
+        self._recvmsg = self._sock.recvmsg  # (bound once: read runs a frame)
         #: the kernel stamps each datagram (SO_TIMESTAMPNS, as python-can asked)
         self.stamped = bool(self._sock.getsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS))
 
     def read(self) -> MulticastFrame | can.Message | None:
+        recvmsg = self._recvmsg
         while True:
             try:
-                data, ancillary, _flags, _addr = self._sock.recvmsg(
-                    MAX_DATAGRAM, _ANCILLARY, socket.MSG_DONTWAIT)
+                data, ancillary, _flags, _addr = recvmsg(MAX_DATAGRAM, _ANCILLARY, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return None
-            if len(ancillary) != 1 or ancillary[0][0] != socket.SOL_SOCKET \
-                    or ancillary[0][1] != SO_TIMESTAMPNS:
+            if len(ancillary) != 1:
                 raise can.CanOperationError("udp_multicast frame without its SO_TIMESTAMPNS stamp")
-            seconds, nanoseconds = _TIMESPEC.unpack(ancillary[0][2])
+            level, kind, stamp = ancillary[0]
+            if level != _SOL_SOCKET or kind != SO_TIMESTAMPNS:
+                raise can.CanOperationError("udp_multicast frame without its SO_TIMESTAMPNS stamp")
+            seconds, nanoseconds = _unpack_timespec(stamp)
             try:
                 msg = decode_datagram(data, seconds + nanoseconds * 1e-9)
             except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for it
