@@ -158,3 +158,15 @@ def test_metrics_benchmark_scrapes_the_demos_agent():
                           capture_output=True, text=True, timeout=60)
     assert (proc.returncode, proc.stderr) == (2, "error: --scrapes must be >= 1, --every-ms and "
                                                  "--idle-s > 0\n")
+
+
+@pytest.mark.skipif(_NO_NETNS is not None, reason=_NO_NETNS or "")
+def test_reader_benchmark_runs():
+    """benchmarks/reader.py (it runs itself in a private network namespace)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reader.py"), "--runs", "1",
+                           "--json"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.splitlines()[-1])
+    assert result["decode"]["drain_us"] > 0 and result["drain"]["read_us_per_frame"] > 0
+    assert result["route"]["route_us_per_frame"] > 0
+    assert result["loop"]["loop_and_route_us_per_frame"] > result["loop"]["loop_us_per_frame"] > 0

@@ -9,7 +9,7 @@ duplicate of the bus's own descriptor (``bus.fileno()``), stamped with the
 kernel's SO_TIMESTAMPNS, as python-can's recv would stamp it. The datagram
 becomes a :class:`MulticastFrame` (:func:`decode_datagram`): the attributes
 python-can's ``unpack_message`` would give its Message, passed by the same
-checks, in 1.5 µs of CPU instead of 2.3 (warm, the demo's frames:
+checks, in 1.6 µs of CPU instead of 2.3 (warm, the demo's frames:
 benchmarks/reader.py); whatever python-can's sender would not have sent
 goes to ``unpack_message`` itself. It serves only a bus
 python-can would hand every frame as is (no software filters); FD frames on
