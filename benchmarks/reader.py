@@ -16,7 +16,8 @@ fifth: some 195 frames/s, batches of 39 frames (one per 200 ms).
    fed.
 4. loop: ``FrameSource._run``'s batch loop around a reader that hands out
    ready frames (python-can's bus.recv of a list), routing nowhere, and
-   with the real router (all of a batch's frames stamped the same instant).
+   with the real router (each batch's frames stamped over the 200 ms
+   before it, a clock of the source's that moves 200 ms a sleep).
 
 Usage: python benchmarks/reader.py [--runs N] [--json]   (needs root for the namespace)
 """
@@ -178,17 +179,30 @@ class _Bus:
         pass
 
 
-class _Stop:
-    """The source's waker: counts the sleeps between batches, refills the
-    bus after each, stops the loop after ``batches``."""
+class _Clock:
+    """The source's monotonic clock: 200 ms on at each sleep (the frames'
+    arrivals then follow on from batch to batch, as live)."""
 
-    def __init__(self, source: FrameSource, bus: _Bus, batches: int) -> None:
-        self.source, self.bus, self.left = source, bus, batches
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class _Stop:
+    """The source's waker: counts the sleeps between batches, moves the
+    clock on and refills the bus after each, stops the loop after
+    ``batches``."""
+
+    def __init__(self, source: FrameSource, bus: _Bus, clock: _Clock, batches: int) -> None:
+        self.source, self.bus, self.clock, self.left = source, bus, clock, batches
 
     def sleep(self, seconds: float) -> bool:
         self.left -= 1
         if self.left <= 0:
             self.source._stop.set()
+        self.clock.now += 0.2
         self.bus.refill()
         return False
 
@@ -207,16 +221,17 @@ class _NoRouter:
 
 
 def bench_loop(runs: int, batches: int = 400) -> dict:
-    model, router = _router()
+    model, router = _router()  # (one router: its observers' time goes on from run to run)
     bus = _Bus(demo_frames(BATCH))
     result = {}
     for name, routes_to in (("loop_us_per_frame", _NoRouter(router)),
                             ("loop_and_route_us_per_frame", router)):
         best = float("inf")
+        clock = _Clock()  # (one for the runs, as the router is one)
         for _ in range(runs):
             source = FrameSource(model, "can0", routes_to, threading.Lock(),  # type: ignore[arg-type]
-                                 factory=lambda **kw: bus, coalesce_s=0.2)
-            source._wake = _Stop(source, bus, batches)  # type: ignore[assignment]
+                                 clock=clock, factory=lambda **kw: bus, coalesce_s=0.2)
+            source._wake = _Stop(source, bus, clock, batches)  # type: ignore[assignment]
             bus.refill()
             t0 = time.thread_time()
             source._run()
