@@ -73,13 +73,13 @@ _IN_NETNS = textwrap.dedent("""
     result["after"] = drain.read() is None  # the FD frame was passed over, not left
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     junk.sendto(b"no frame at all", (GROUP, PORT))
+    sender.send(frames[6])
     time.sleep(0.2)
-    try:
-        drain.read()
-        result["junk"] = "read"
-    except can.CanOperationError as exc:
-        result["junk"] = str(exc)
-    try:
+    got = drain.wait(1.0)  # the junk skipped, the frame after it read
+    result["junk"] = [drain.malformed, None if got is None else got.arbitration_id]
+    junk.sendto(b"\\x81\\xa1x\\x01", (GROUP, PORT))  # msgpack, but no frame
+    result["junk_alone"] = [drain.wait(1.0) is None, drain.malformed, drain.read() is None]
+    try:  # (theirs has the first junk first)
         theirs.recv(timeout=1.0)
         result["their_junk"] = "read"
     except can.CanOperationError as exc:
@@ -117,8 +117,13 @@ def test_multicast_drain_reads_exactly_what_python_can_reads(in_netns):
     assert in_netns["after"] is True
 
 
-def test_multicast_drain_refuses_a_datagram_that_is_no_frame_as_python_can_does(in_netns):
-    assert in_netns["junk"] == in_netns["their_junk"] == "could not unpack received message"
+def test_a_datagram_that_is_no_frame_is_counted_and_skipped_where_python_can_raises(in_netns):
+    """python-can's recv raises for it, and a reader would take the bus for
+    lost (closed, opened again after a backoff, frames missed meanwhile):
+    the drain counts it and reads on."""
+    assert in_netns["their_junk"] == "could not unpack received message"
+    assert in_netns["junk"] == [1, 0x7FF]
+    assert in_netns["junk_alone"] == [True, 2, True]
 
 
 def test_closing_the_drain_leaves_the_bus_open(in_netns):

@@ -20,12 +20,16 @@ a bus not opened for FD are passed over, as python-can does. Any other bus
 
 from __future__ import annotations
 
+import logging
 import os
+import select
 import socket
 import struct
 import sys
 
 import can
+
+logger = logging.getLogger(__name__)
 
 #: SO_TIMESTAMPNS on Linux (python-can's constant; the socket module may lack it)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -104,11 +108,18 @@ def decode_datagram(datagram: bytes, timestamp: float) -> MulticastFrame | can.M
 class RecvDrain:
     """One frame that waits, or None: ``bus.recv(timeout=0)``."""
 
+    #: frames skipped as malformed (python-can's interfaces raise instead)
+    malformed = 0
+
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
 
     def read(self) -> can.Message | None:
         return self.bus.recv(timeout=0.0)
+
+    def wait(self, timeout: float) -> can.Message | None:
+        """The next frame within ``timeout`` s, or None."""
+        return self.bus.recv(timeout=timeout)
 
     def close(self) -> None:
         pass
@@ -116,8 +127,12 @@ class RecvDrain:
 
 class MulticastDrain:
     """One frame that waits on a udp_multicast bus, or None (see the
-    module's docstring). Raises ``can.CanOperationError`` where python-can's
-    recv would (a datagram that is no frame, a stamp missing)."""
+    module's docstring). A datagram that is no frame (another program on
+    the group's port, a torn write) is counted in :attr:`malformed` and
+    skipped, where python-can's recv raises and its reader would take the
+    bus for lost; the first is logged at WARNING, the rest at DEBUG.
+    Raises ``can.CanOperationError`` where the socket itself is wrong (a
+    datagram without its stamp: SO_TIMESTAMPNS turned off)."""
 
     def __init__(self, bus: can.BusABC) -> None:
         if _unpackb is None:
@@ -126,6 +141,10 @@ class MulticastDrain:
         self._fd_frames = bus.protocol is can.CanProtocol.CAN_FD
         self._sock = socket.socket(fileno=os.dup(bus.fileno()))
         self._recvmsg = self._sock.recvmsg  # (bound once: read runs a frame)
+        self._poll = select.poll()
+        self._poll.register(self._sock, select.POLLIN)
+        #: datagrams skipped that were no frame
+        self.malformed = 0
         #: the kernel stamps each datagram (SO_TIMESTAMPNS, as python-can asked)
         self.stamped = bool(self._sock.getsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS))
 
@@ -144,11 +163,25 @@ class MulticastDrain:
             seconds, nanoseconds = _unpack_timespec(stamp)
             try:
                 msg = decode_datagram(data, seconds + nanoseconds * 1e-9)
-            except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for it
-                raise can.CanOperationError("could not unpack received message") from exc
+            except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for
+                self._malformed(data, exc)
+                continue
             if msg.is_fd and not self._fd_frames:
                 continue  # python-can drops it on a bus not opened for FD
             return msg
+
+    def wait(self, timeout: float) -> MulticastFrame | can.Message | None:
+        """The next frame within ``timeout`` s, or None (a datagram that is
+        no frame, skipped, ends the wait too)."""
+        if not self._poll.poll(timeout * 1e3):
+            return None
+        return self.read()
+
+    def _malformed(self, data: bytes, exc: Exception) -> None:
+        self.malformed += 1
+        log = logger.warning if self.malformed == 1 else logger.debug
+        log("malformed datagram skipped: bus=%s bytes=%d error=%s (counted; further ones at"
+            " DEBUG)", self.bus.channel_info, len(data), exc)
 
     def close(self) -> None:
         self._sock.close()

@@ -174,6 +174,14 @@ class FrameSource:
         self.stamps = ArrivalClock()
         self._skip_before: float | None = None
         self.skipped = 0  # frames received before a stall's end, not routed
+        self._malformed_before = 0  # counted by the readers closed since
+
+    @property
+    def malformed(self) -> int:
+        """Datagrams skipped that were no frame (udp_multicast: see
+        :class:`~candiag.bus.drain.MulticastDrain`), since the start."""
+        drain = self._drain
+        return self._malformed_before + (drain.malformed if drain is not None else 0)
 
     @property
     def horizon(self) -> float:
@@ -254,6 +262,7 @@ class FrameSource:
             bus, self.bus = self.bus, None
             drain, self._drain = self._drain, None
         if drain is not None:
+            self._malformed_before += drain.malformed
             drain.close()
         if bus is not None:
             try:
@@ -288,7 +297,6 @@ class FrameSource:
         while not self._stop.is_set():
             try:
                 drain = self._open()  # (once a batch, not per frame)
-                bus = drain.bus
             except AdapterError as exc:
                 self.errors += 1
                 self._report("bus open failed", {"bus": self.component.id, "error": exc,
@@ -305,7 +313,7 @@ class FrameSource:
                 msg = read() if coalesce else None
                 if msg is None:
                     self._horizon = None  # waiting: everything so far is routed
-                    msg = bus.recv(timeout=self.POLL_S)
+                    msg = drain.wait(self.POLL_S)
                     if msg is not None:
                         self._horizon = clock()  # held there until this frame is routed
                 offset = wall() - clock()  # once a batch: the frames' ages on our clock
