@@ -114,6 +114,9 @@ class _Tracked:
     pidfd: int | None = None     # readable once the process ended
     last: ProcessSample | None = None  # the last full sample of it alive
     reads: int = 0               # full samples of it so far
+    #: its end is told by its pidfd and only its life is asked: between full
+    #: reads (once it has had full_every), its last sample stands
+    quiet: bool = False
 
 
 class ProcessSource:
@@ -186,17 +189,17 @@ class ProcessSource:
                     self._waker.unwatch(fd)
         for sid in self.components:
             tracked = self._tracked.get(sid)
-            if tracked is not None and tracked.pidfd is not None and tracked.last is not None \
-                    and tracked.reads >= self.full_every \
-                    and not full and sid not in ended and sid not in self.needs_stat:
-                found[sid] = tracked.last  # alive, and only life is asked: as it was
-                continue
             if tracked is not None:
+                if tracked.quiet and tracked.reads >= self.full_every and not full \
+                        and sid not in ended:
+                    found[sid] = tracked.last  # alive, and only life is asked: as it was
+                    continue
                 # a process we read is the service's as long as it lives (the
                 # stat file kept open fails once it is gone, even if its pid
                 # is reused): the supervisor is asked again only then, which
                 # for systemd is a systemctl call
-                sample = self._sample(sid, tracked.pid, tracked.by)
+                sample = self._sample_stat(tracked) if tracked.fd is not None \
+                    else self._sample_psutil(tracked)
                 if sample is not None and sample.alive:
                     found[sid] = sample
                     continue
@@ -281,7 +284,8 @@ class ProcessSource:
             self._close(tracked)
             logger.info("lost: service=%s pid=%d", sid, tracked.pid)
         logger.info("found: service=%s pid=%d by=%s", sid, pid, by)
-        tracked = self._tracked[sid] = _Tracked(pid, proc, by, clock, fd, pidfd=pidfd)
+        tracked = self._tracked[sid] = _Tracked(pid, proc, by, clock, fd, pidfd=pidfd,
+                                                quiet=pidfd is not None and sid not in self.needs_stat)
         if pidfd is not None:
             self._pidfds[pidfd] = sid
             self._pidpoll.register(pidfd, select.POLLIN)
