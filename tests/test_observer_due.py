@@ -23,7 +23,8 @@ from candiag.observers.busstate import decode_error_frame
 from candiag.observers.process import Progress, Threads
 
 ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
-#: abs.dbc with an observer of each signal type, and a guarded node
+#: abs.dbc with an observer of each signal type, a guarded node, bounds
+#: crossed both ways and a conditional that goes stale within its window
 DUE = Path(__file__).resolve().parent / "models" / "due.yaml"
 
 HEARTBEAT_CODES = (0x05, 0x05, 0x05, 0x05, 0x7F, 0x04, 0x00)
@@ -154,7 +155,8 @@ def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_and_gua
         seed: int) -> None:
     expected, _ = _run(seed, reference=True, path=DUE)
     got, _ = _run(seed, reference=False, path=DUE)
-    for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard"):
+    for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard", "can_threads",
+                "can_memory", "status_after_cmd"):
         assert len([t for t in expected if t.observer == oid]) > 4, oid  # they really change
     assert got == expected
 

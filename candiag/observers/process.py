@@ -24,7 +24,8 @@ class ProcessSample:
 
 
 class ProcessObserver(ObserverLogic):
-    #: every sample may change the state (a bound on its values)
+    #: a sample may change the state by its values (a bound on them): one
+    #: outside the bound brings ``due`` back (:meth:`_within`)
     judges_samples = False
 
     def __init__(self, spec: Observer) -> None:
@@ -37,20 +38,29 @@ class ProcessObserver(ObserverLogic):
         self.missing_since: float | None = None
 
     def feed(self, now: float, sample: ProcessSample | None) -> None:
-        """``None``: no process found for the service."""
+        """``None``: no process found for the service. The sample it holds,
+        fed again while it is ok, changes nothing but ``sampled_at``, which
+        only a bound's violation reads (``judges_samples``): the agent does
+        not feed it again (candiag.agent.wiring.feed_samples)."""
         if sample is None or not sample.alive or sample.zombie:
             if self.missing_since is None:
                 self.missing_since = now
                 self.due = 0.0
         else:
             self.missing_since = None
-        if self.state is not OK or self.judges_samples:
+            if self.judges_samples and not self._within(sample):
+                self.due = 0.0
+        if self.state is not OK:
             self.due = 0.0
         self._feed(now, sample)
         self.sample, self.sampled_at = sample, now
 
     def _feed(self, now: float, sample: ProcessSample | None) -> None:
         pass
+
+    def _within(self, sample: ProcessSample) -> bool:
+        """A live process's sample keeps the bound (``judges_samples``)."""
+        return True
 
     def _gone(self) -> tuple[ObserverState, str, float] | None:
         self.due = INF  # samples (input) change it; Progress sets its deadline
@@ -73,20 +83,28 @@ class Alive(ProcessObserver):
 
 
 class _Bound(ProcessObserver):
-    """A sampled quantity must stay on one side of a bound."""
+    """A sampled quantity must stay on one side of a bound. While it is ok,
+    a sample within the bound changes nothing: only one outside is
+    evaluated (the demo's ``motion_threads`` was evaluated at every sample
+    before)."""
 
     judges_samples = True
 
-    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+    def _within(self, sample: ProcessSample) -> bool:
+        raise NotImplementedError
+
+    def _describe(self, sample: ProcessSample) -> str:
         raise NotImplementedError
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         gone = self._gone()
         if gone is not None:
             return gone
-        assert self.sample is not None
-        ok, detail = self._judge(self.sample)
-        return (OK, detail, now) if ok else (VIOLATED, detail, self.sampled_at or now)
+        sample = self.sample
+        assert sample is not None
+        detail = self._describe(sample)
+        return (OK, detail, now) if self._within(sample) else \
+            (VIOLATED, detail, self.sampled_at or now)
 
 
 class Threads(_Bound):
@@ -94,11 +112,14 @@ class Threads(_Bound):
         self.min = int(spec.params["min"])
         super().__init__(spec)
 
-    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+    def _within(self, sample: ProcessSample) -> bool:
+        return sample.threads >= self.min
+
+    def _describe(self, sample: ProcessSample) -> str:
         n = sample.threads
         if n < self.min:
-            return False, f"{n} threads, expected at least {self.min}"
-        return True, f"{n} threads"
+            return f"{n} threads, expected at least {self.min}"
+        return f"{n} threads"
 
 
 class Progress(ProcessObserver):
@@ -140,8 +161,11 @@ class Memory(_Bound):
         self.max_mb = float(spec.params["max_mb"])
         super().__init__(spec)
 
-    def _judge(self, sample: ProcessSample) -> tuple[bool, str]:
+    def _within(self, sample: ProcessSample) -> bool:
+        return sample.rss_mb <= self.max_mb
+
+    def _describe(self, sample: ProcessSample) -> str:
         rss = sample.rss_mb
         if rss > self.max_mb:
-            return False, f"{rss:.0f} MB resident (max {self.max_mb:g})"
-        return True, f"{rss:.0f} MB resident"
+            return f"{rss:.0f} MB resident (max {self.max_mb:g})"
+        return f"{rss:.0f} MB resident"

@@ -142,7 +142,6 @@ class Conditional(ObserverLogic):
         return 3 * self.trigger_gap + self.within
 
     def trigger(self, now: float, key: Hashable = None) -> None:
-        self.due = 0.0  # a new deadline, and the staleness bound moves
         last = self.last_trigger
         if last is not None and now > last:
             gap = now - last
@@ -153,9 +152,18 @@ class Conditional(ObserverLogic):
             self.pending[key] = now
             if len(self.pending) > MAX_PENDING:
                 self.pending.popitem(last=False)
+        # while ok, a trigger brings a deadline of its own (now + within)
+        # and moves the staleness bound: a learned one to 3 periods and a
+        # window from now, a fixed one later than the one before (which
+        # ``due`` covers): nothing changes before now + within
+        if self.state is OK:
+            self.due = min(self.due, now + self.within)
+        else:
+            self.due = 0.0
 
     def respond(self, now: float, key: Hashable = None) -> None:
-        self.due = 0.0
+        """A response in time while ok only moves deadlines later (or ends
+        them), which a ``due`` from before covers; a late one violates."""
         if key is None:
             if not self.pending:
                 return
@@ -170,6 +178,8 @@ class Conditional(ObserverLogic):
         self.late = latency if latency > self.within else None
         self.answered += 1
         self.last_answer = now
+        if self.late is not None or self.state is not OK:
+            self.due = 0.0
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         # from here on only input changes the state, but for the deadlines
