@@ -194,3 +194,57 @@ def test_status_shows_the_detail_of_now_between_evaluations() -> None:
     assert logic.tick(0.03) is None  # skipped: not due
     assert logic.status(0.05)["detail"] == "last 40 ms ago"
     assert logic.tick(0.04) is None  # a look at the status does not move due on
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("path", [ROBOT, DUE], ids=["robot", "bounds"])
+def test_feed_samples_skips_only_feeds_that_change_nothing(seed: int, path: Path) -> None:
+    """The agent does not feed an ok observer the sample it holds again
+    (the process source returns an alive-only service's last sample between
+    full reads): the transitions are those of feeding every sample."""
+    from candiag.agent.wiring import feed_samples, process_observers
+
+    model = load_model(path)
+    runs = []
+    for skipping in (True, False):
+        logics = build_observers(model)
+        by_service = process_observers(model, logics)
+        observers = [o for group in by_service.values() for o in group]
+        for logic in observers:
+            logic.reset(0.0)
+        rng = random.Random(seed)
+        last: dict[str, ProcessSample | None] = {}
+        transitions, now = [], 0.0
+        for step in range(1500):
+            now += rng.choice((0.05, 0.1, 0.2, 0.2, 0.7))
+            samples = {}
+            for service in by_service:
+                r = rng.random()
+                if r < 0.6:
+                    samples[service] = last.get(service)  # the same again (None too)
+                elif r < 0.7:
+                    samples[service] = None
+                else:
+                    samples[service] = ProcessSample(
+                        pid=100 if rng.random() < 0.97 else 200, alive=rng.random() < 0.97,
+                        zombie=rng.random() < 0.01, threads=rng.choice((2, 3, 3, 4)),
+                        cpu_s=step * 0.001 if rng.random() < 0.8 else 0.0,
+                        rss_mb=rng.choice((10.0, 50.0, 500.0)))
+            last = samples
+            if skipping:
+                feed_samples(by_service, now, samples)
+            else:
+                for service, group in by_service.items():
+                    for logic in group:
+                        logic.feed(now, samples[service])
+            if rng.random() < 0.03:  # a repair's reset
+                for logic in observers:
+                    logic.reset(now)
+            if rng.random() < 0.7:  # (a wake-up for a sample alone only samples)
+                for logic in observers:
+                    change = logic.tick(now)
+                    if change is not None:
+                        transitions.append(change)
+        runs.append(transitions)
+    assert len(runs[1]) > 20
+    assert runs[0] == runs[1]
