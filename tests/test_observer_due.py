@@ -57,6 +57,8 @@ def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
                 logic.feed(now, bytes([rng.choice(HEARTBEAT_CODES)]))
             elif r < 0.31:
                 logic.feed(now, b"")  # malformed
+            elif r > 0.995:  # a repair's reset: an unexpected boot-up is judged afresh
+                logic.reset(now)
         elif isinstance(logic, Emcy):
             if r < 0.02:
                 code = rng.choice((0x0000, 0x8130, 0x2310))
@@ -123,22 +125,25 @@ def _run(seed: int, reference: bool, steps: int = 1500, path: Path = ROBOT) -> t
     for logic in logics:
         logic.reset(0.0)
     rng = random.Random(seed)
-    now, transitions, evaluations = 0.0, [], 0
+    now, transitions, evaluations, tick_at = 0.0, [], 0, 0.0
     for step in range(steps):
         # sometimes long quiet spells, so that deadlines pass between ticks
         now += rng.choice((0.001, 0.005, 0.01, 0.025, 0.025, 0.05, 0.2)) if rng.random() < 0.97 \
             else rng.uniform(0.3, 1.5)
         _feed(rng, logics, now, step)
-        tick_at = now + rng.choice((0.0, 0.003, 0.02))
+        if rng.random() < 0.4:
+            continue  # more input before the next tick (the readers' batches)
+        # a tick at a source's horizon may be before some of the input
+        tick_at = max(tick_at, now + rng.choice((0.0, 0.003, 0.02, -0.004)))
         for logic in logics:
             if reference:
                 logic.due = 0.0
             elif tick_at >= logic.due:
                 evaluations += 1
             change = logic.tick(tick_at)
-            if change is not None:
-                transitions.append(change)
-        now = tick_at
+            if change is not None:  # and the tick that saw it: not only its time
+                transitions.append((tick_at, change))
+        now = max(now, tick_at)
     return transitions, evaluations
 
 
@@ -157,7 +162,7 @@ def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_and_gua
     got, _ = _run(seed, reference=False, path=DUE)
     for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard", "can_threads",
                 "can_memory", "status_after_cmd"):
-        assert len([t for t in expected if t.observer == oid]) > 4, oid  # they really change
+        assert len([t for _, t in expected if t.observer == oid]) > 4, oid  # they really change
     assert got == expected
 
 
@@ -244,7 +249,7 @@ def test_feed_samples_skips_only_feeds_that_change_nothing(seed: int, path: Path
                 for logic in observers:
                     change = logic.tick(now)
                     if change is not None:
-                        transitions.append(change)
+                        transitions.append((now, change))
         runs.append(transitions)
     assert len(runs[1]) > 20
     assert runs[0] == runs[1]
