@@ -76,6 +76,8 @@ class Heartbeat(ObserverLogic):
         self.nmt = state
         if self.state is not OK or state not in self.expected:
             self.due = 0.0
+        elif self.reset_at is None:  # in time, in state, and ok: nothing changes until it is late
+            self.due = now + self.consumer
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         last = self.last

@@ -143,6 +143,10 @@ class Progress(ProcessObserver):
             self.pid, self.cpu, self.progress_at = sample.pid, sample.cpu_s, now
         elif sample.cpu_s > self.cpu:
             self.cpu, self.progress_at = sample.cpu_s, now
+        else:
+            return
+        if self.state is OK and self.missing_since is None:  # nothing changes until it stalls
+            self.due = self.progress_at + self.within
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         gone = self._gone()

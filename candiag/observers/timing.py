@@ -246,6 +246,11 @@ class Calls(ObserverLogic):
         self.last_answer = now
         if self.late is not None or self.state is not OK:
             self.due = 0.0
+        elif not self.pending:
+            # every call answered in time, and ok: nothing changes until the
+            # next call is overdue, whatever deadline ``due`` held (the
+            # demo's six were evaluated at every tick for an answer's 100 ms)
+            self.due = self.last_request + self.max_gap  # type: ignore[operator]
 
     def evaluate(self, now: float) -> tuple[ObserverState, str, float]:
         last = self.last_request
