@@ -15,9 +15,13 @@ that may change the state on its own account (the first event, a wrong
 DLC, a late answer, an EMCY) or bring a deadline forward sets ``due`` back;
 an ordinary feed in time only moves deadlines later, which a ``due`` from
 before still covers (the observer is evaluated early, finds nothing, and
-sets the later ``due``). ``tests/test_observer_due.py`` checks that this
-gives exactly the transitions of evaluating on every tick. The ``detail``
-shown between transitions is refreshed by :meth:`ObserverLogic.status`.
+sets the later ``due``). Where an ok observer's feed leaves one deadline
+as the only thing that can change it (every call answered, a heartbeat in
+state, CPU progress), the feed sets ``due`` to it itself: fed in time, it
+is not evaluated at all. ``tests/test_observer_due.py`` checks that this
+gives exactly the transitions of evaluating on every tick, at the same
+ticks. The ``detail`` shown between transitions is refreshed by
+:meth:`ObserverLogic.status`.
 """
 
 from __future__ import annotations
