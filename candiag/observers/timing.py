@@ -195,8 +195,9 @@ class Conditional(ObserverLogic):
             return VIOLATED, f"{self.what} {ms(self.late)} after {self.after} (max {ms(self.within)})", \
                 self.last_answer or now
         if self.last_trigger is not None:
-            stale_at = self.last_trigger + self.stale
-            if now - self.last_trigger > self.stale:
+            stale = self.stale  # (a property: learned from the triggers)
+            stale_at = self.last_trigger + stale
+            if now - self.last_trigger > stale:
                 return UNKNOWN, f"no {self.after} for {ms(now - self.last_trigger)}", stale_at
             self.due = min(self.due, stale_at)
         if self.answered:
