@@ -21,6 +21,8 @@ nothing else runs on the machine in between but what happens to).
 No figure here is the live agent's CPU (that is benchmarks/recovery.py's);
 this one runs no robot and measures only the loop's own code.
 
+Figures: benchmarks/results/loop.txt.
+
 Usage: python benchmarks/loop.py [--ticks N] [--cold-ticks N] [--json]
 """
 

@@ -158,3 +158,12 @@ def test_metrics_benchmark_scrapes_the_demos_agent():
                           capture_output=True, text=True, timeout=60)
     assert (proc.returncode, proc.stderr) == (2, "error: --scrapes must be >= 1, --every-ms and "
                                                  "--idle-s > 0\n")
+
+
+def test_loop_benchmark_runs_a_fault_free_robot():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "loop.py"), "--ticks", "40",
+                           "--cold-ticks", "0", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    warm = json.loads(proc.stdout)["warm"]
+    assert warm["not_ok"] == [] and warm["events"] == []  # every observer ok, nothing to report
+    assert warm["sample_us"] > 0 and warm["core_us"] > 0
