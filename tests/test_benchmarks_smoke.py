@@ -170,3 +170,12 @@ def test_reader_benchmark_runs():
     assert result["decode"]["drain_us"] > 0 and result["drain"]["read_us_per_frame"] > 0
     assert result["route"]["route_us_per_frame"] > 0
     assert result["loop"]["loop_and_route_us_per_frame"] > result["loop"]["loop_us_per_frame"] > 0
+
+
+def test_loop_benchmark_runs_a_fault_free_robot():
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "loop.py"), "--ticks", "40",
+                           "--cold-ticks", "0", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    warm = json.loads(proc.stdout)["warm"]
+    assert warm["not_ok"] == [] and warm["events"] == []  # every observer ok, nothing to report
+    assert warm["sample_us"] > 0 and warm["core_us"] > 0

@@ -23,7 +23,8 @@ from candiag.observers.busstate import decode_error_frame
 from candiag.observers.process import Progress, Threads
 
 ROBOT = Path(__file__).resolve().parents[1] / "models" / "robot.yaml"
-#: abs.dbc with an observer of each signal type, and a guarded node
+#: abs.dbc with an observer of each signal type, a guarded node, bounds
+#: crossed both ways and a conditional that goes stale within its window
 DUE = Path(__file__).resolve().parent / "models" / "due.yaml"
 
 HEARTBEAT_CODES = (0x05, 0x05, 0x05, 0x05, 0x7F, 0x04, 0x00)
@@ -56,6 +57,8 @@ def _feed(rng: random.Random, logics: list, now: float, step: int) -> None:
                 logic.feed(now, bytes([rng.choice(HEARTBEAT_CODES)]))
             elif r < 0.31:
                 logic.feed(now, b"")  # malformed
+            elif r > 0.995:  # a repair's reset: an unexpected boot-up is judged afresh
+                logic.reset(now)
         elif isinstance(logic, Emcy):
             if r < 0.02:
                 code = rng.choice((0x0000, 0x8130, 0x2310))
@@ -122,22 +125,25 @@ def _run(seed: int, reference: bool, steps: int = 1500, path: Path = ROBOT) -> t
     for logic in logics:
         logic.reset(0.0)
     rng = random.Random(seed)
-    now, transitions, evaluations = 0.0, [], 0
+    now, transitions, evaluations, tick_at = 0.0, [], 0, 0.0
     for step in range(steps):
         # sometimes long quiet spells, so that deadlines pass between ticks
         now += rng.choice((0.001, 0.005, 0.01, 0.025, 0.025, 0.05, 0.2)) if rng.random() < 0.97 \
             else rng.uniform(0.3, 1.5)
         _feed(rng, logics, now, step)
-        tick_at = now + rng.choice((0.0, 0.003, 0.02))
+        if rng.random() < 0.4:
+            continue  # more input before the next tick (the readers' batches)
+        # a tick at a source's horizon may be before some of the input
+        tick_at = max(tick_at, now + rng.choice((0.0, 0.003, 0.02, -0.004)))
         for logic in logics:
             if reference:
                 logic.due = 0.0
             elif tick_at >= logic.due:
                 evaluations += 1
             change = logic.tick(tick_at)
-            if change is not None:
-                transitions.append(change)
-        now = tick_at
+            if change is not None:  # and the tick that saw it: not only its time
+                transitions.append((tick_at, change))
+        now = max(now, tick_at)
     return transitions, evaluations
 
 
@@ -154,8 +160,9 @@ def test_due_skipping_gives_the_transitions_of_full_evaluation_of_signal_and_gua
         seed: int) -> None:
     expected, _ = _run(seed, reference=True, path=DUE)
     got, _ = _run(seed, reference=False, path=DUE)
-    for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard"):
-        assert len([t for t in expected if t.observer == oid]) > 4, oid  # they really change
+    for oid in ("wheel_range", "yaw_stuck", "brake_count", "sw_pages", "drive_guard", "can_threads",
+                "can_memory", "status_after_cmd"):
+        assert len([t for _, t in expected if t.observer == oid]) > 4, oid  # they really change
     assert got == expected
 
 
@@ -192,3 +199,57 @@ def test_status_shows_the_detail_of_now_between_evaluations() -> None:
     assert logic.tick(0.03) is None  # skipped: not due
     assert logic.status(0.05)["detail"] == "last 40 ms ago"
     assert logic.tick(0.04) is None  # a look at the status does not move due on
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("path", [ROBOT, DUE], ids=["robot", "bounds"])
+def test_feed_samples_skips_only_feeds_that_change_nothing(seed: int, path: Path) -> None:
+    """The agent does not feed an ok observer the sample it holds again
+    (the process source returns an alive-only service's last sample between
+    full reads): the transitions are those of feeding every sample."""
+    from candiag.agent.wiring import feed_samples, process_observers
+
+    model = load_model(path)
+    runs = []
+    for skipping in (True, False):
+        logics = build_observers(model)
+        by_service = process_observers(model, logics)
+        observers = [o for group in by_service.values() for o in group]
+        for logic in observers:
+            logic.reset(0.0)
+        rng = random.Random(seed)
+        last: dict[str, ProcessSample | None] = {}
+        transitions, now = [], 0.0
+        for step in range(1500):
+            now += rng.choice((0.05, 0.1, 0.2, 0.2, 0.7))
+            samples = {}
+            for service in by_service:
+                r = rng.random()
+                if r < 0.6:
+                    samples[service] = last.get(service)  # the same again (None too)
+                elif r < 0.7:
+                    samples[service] = None
+                else:
+                    samples[service] = ProcessSample(
+                        pid=100 if rng.random() < 0.97 else 200, alive=rng.random() < 0.97,
+                        zombie=rng.random() < 0.01, threads=rng.choice((2, 3, 3, 4)),
+                        cpu_s=step * 0.001 if rng.random() < 0.8 else 0.0,
+                        rss_mb=rng.choice((10.0, 50.0, 500.0)))
+            last = samples
+            if skipping:
+                feed_samples(by_service, now, samples)
+            else:
+                for service, group in by_service.items():
+                    for logic in group:
+                        logic.feed(now, samples[service])
+            if rng.random() < 0.03:  # a repair's reset
+                for logic in observers:
+                    logic.reset(now)
+            if rng.random() < 0.7:  # (a wake-up for a sample alone only samples)
+                for logic in observers:
+                    change = logic.tick(now)
+                    if change is not None:
+                        transitions.append((now, change))
+        runs.append(transitions)
+    assert len(runs[1]) > 20
+    assert runs[0] == runs[1]
