@@ -166,7 +166,7 @@ def test_a_full_ring_drops_counts_and_never_marks_past_the_gap(connection) -> No
     the rest (counted); no mark claims bytes after a dropped segment until
     the reader says it read them (skip_to), then marks go on in order."""
     ring, client, peer = connection
-    n = arrivals.FRAMES + 200
+    n = 2 * arrivals.FRAMES + 200  # twice the ring: drops even if some sends merge
     for _ in range(n):
         peer.send(b"z" * 10)
         client.recv(100)  # drained as it comes: the window stays open, no merging
@@ -178,3 +178,37 @@ def test_a_full_ring_drops_counts_and_never_marks_past_the_gap(connection) -> No
     peer.send(b"w" * 3)
     time.sleep(0.02)
     assert [c for _, c in ring.take(0.0)] == [n * 10 + 3]
+
+
+def test_an_ipv6_connection_is_watched_as_well() -> None:
+    """The same on ::1: the filter's IPv6 half (addresses in four words,
+    the ports right after the fixed header)."""
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    _ring_or_skip(socket.AF_INET6)
+    server = socket.socket(socket.AF_INET6)
+    try:
+        server.bind(("::1", 0))
+    except OSError:
+        server.close()
+        pytest.skip("no ::1 here")
+    server.listen()
+    client = socket.socket(socket.AF_INET6)
+    client.bind(("::1", 0))
+    ring = open_ring(socket.AF_INET6, server.getsockname(), client.getsockname()[1])
+    assert ring is not None
+    try:
+        client.connect(server.getsockname())
+        peer, _ = server.accept()
+        peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        peer.send(b"a" * 30)
+        time.sleep(0.01)
+        peer.send(b"b" * 12)
+        time.sleep(0.02)
+        assert [c for _, c in ring.take(0.0)] == [30, 42]
+        assert ring.synced
+        peer.close()
+    finally:
+        ring.close()
+        client.close()
+        server.close()
