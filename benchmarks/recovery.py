@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import os
 import shutil
 import statistics
@@ -228,6 +229,7 @@ def child_idle(seconds: float, metrics: bool = False) -> int:
             "by_thread_wake_ups_per_s": {name: round((n - wakes0.get(name, 0)) / wall, 1)
                                          for name, n in wake_ups(main_tid).items()},
             "bare_wake_up_us": bare_wake_up_us(),
+            "python_ns_per_step": python_speed_ns(),
             "rss_mb": round(rss[-1], 1), "rss_mb_max": round(max(rss), 1),
             "uss_mb": round(me.memory_full_info().uss / 2**20, 1),
             "threads": me.num_threads(),
@@ -295,6 +297,32 @@ def bare_wake_up_us(seconds: float = 2.0, period_s: float = 0.05) -> float:
     os.close(r)
     os.close(w)
     return round(result[0], 1)
+
+
+def python_speed_ns(steps: int = 200_000) -> float:
+    """How fast this machine runs Python now: ns of CPU a step of a small
+    warm loop (a dict lookup, an attribute, an addition), the best of five.
+    The VM's speed moves with its host's load (1.7x between two hours of
+    one day here): the agent's CPU share moves with it, and this says by
+    how much."""
+    class Holder:
+        x = 1
+
+    table = {i: i for i in range(64)}
+    holder = Holder()
+
+    def loop() -> int:
+        total = 0
+        for i in range(steps):
+            total += table.get(i & 63, 0) + holder.x
+        return total
+
+    best = math.inf
+    for _ in range(5):
+        t0 = time.thread_time()
+        loop()
+        best = min(best, time.thread_time() - t0)
+    return round(best / steps * 1e9, 1)
 
 
 # -- outside -----------------------------------------------------------------------------
@@ -422,6 +450,9 @@ def print_idle(idle: dict) -> None:
         print(f"  a bare thread wake-up costs {idle['bare_wake_up_us']:.0f} us of CPU on this machine:"
               f" the agent's {total:.0f} wake-ups/s alone {total * idle['bare_wake_up_us'] / 1e4:.2f} %"
               " of a core")
+    if idle.get("python_ns_per_step") is not None:
+        print(f"  this machine runs a step of a warm Python loop in {idle['python_ns_per_step']:.1f} ns"
+              " (the VM's speed now: the CPU share above moves with it)")
     if idle.get("tap_stamped_by"):
         print(f"  the MQTT tap's batches stamped by: {', '.join(idle['tap_stamped_by'])}")
     print("  (the process hosting the agent is the demo's: it also holds the demo's "
