@@ -5,9 +5,13 @@ on a robot has; skipped without it)."""
 
 from __future__ import annotations
 
+import os
 import socket
 import struct
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import Iterator
 
 import pytest
@@ -16,6 +20,7 @@ from candiag.sources import arrivals
 from candiag.sources.arrivals import Coverage, open_ring, segment
 
 SYN, ACK, PSH = 0x02, 0x10, 0x08
+ROOT = str(Path(__file__).resolve().parents[1])
 
 
 # -- offsets from sequence numbers --------------------------------------------------
@@ -212,3 +217,17 @@ def test_an_ipv6_connection_is_watched_as_well() -> None:
         ring.close()
         client.close()
         server.close()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to another user")
+def test_without_cap_net_raw_there_is_no_ring_and_no_error() -> None:
+    """The agent as a user without CAP_NET_RAW: open_ring says None (the
+    tap looks instead), it raises nothing."""
+    code = ("import ctypes, os, socket\n"  # (imported first: the user may not read them)
+            "from candiag.sources.arrivals import open_ring\n"
+            "os.setgid(65534); os.setuid(65534)\n"
+            "print(open_ring(socket.AF_INET, ('127.0.0.1', 1883), 40000))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "None"
