@@ -76,7 +76,7 @@ _SEQ = struct.Struct("!I")
 _V4 = struct.Struct("!BxH20xI4xBB")
 _LEN = struct.Struct("!H")
 _STATS = struct.Struct("=II")  # struct tpacket_stats: packets, drops
-_FIN, _SYN, _ACK = 0x01, 0x02, 0x10
+_SYN, _ACK = 0x02, 0x10
 _MOD = 1 << 32
 _HALF = 1 << 31
 
@@ -173,6 +173,11 @@ class Coverage:
 
     def add(self, flags: int, seq: int, payload: int) -> int | None:
         """The stream offset covered after this segment, when it moved."""
+        isn = self.isn
+        if isn is not None and payload > 0 and not flags & _SYN \
+                and (seq - isn - 1 - self.covered) % _MOD == 0:  # the usual one: next in order
+            self.covered += payload
+            return self.fill() if self._ahead else self.covered
         if flags & _SYN:
             if flags & _ACK and self.isn is None:
                 self.isn = seq
@@ -242,8 +247,7 @@ class ArrivalRing:
         stamps with CLOCK_REALTIME)."""
         ring, hdr, status, frame_at = self._ring, _HDR.unpack_from, _STATUS.pack_into, _AT
         v4 = _V4.unpack_from if self.family == socket.AF_INET else None
-        coverage = self.coverage
-        add, family = coverage.add, self.family
+        add, family = self.coverage.add, self.family
         marks: list[tuple[float, int]] = []
         i = self._next
         last = self._last_wall
@@ -257,17 +261,10 @@ class ArrivalRing:
             losing |= st & TP_STATUS_LOSING
             covered = None
             if v4 is not None and snaplen >= 34 and ring[at + net] == 0x45:
-                # the usual segment, in order: IPv4 without options, after the sync
+                # IPv4 without options, the usual segment: one unpack, no slice
                 _vihl, total, seq, doff, flags = v4(ring, at + net)
-                payload = total - 20 - (doff >> 4) * 4
-                isn = coverage.isn
-                if isn is not None and not flags & _SYN and payload > 0 \
-                        and (seq - isn - 1) % _MOD == coverage.covered % _MOD and doff >= 0x50:
-                    covered = coverage.covered = coverage.covered + payload
-                    if coverage._ahead:
-                        covered = coverage.fill()
-                else:
-                    covered = add(flags, seq, payload) if doff >= 0x50 else None
+                if doff >= 0x50:  # (a data offset of 5 words at least, as segment() asks)
+                    covered = add(flags, seq, total - 20 - (doff >> 4) * 4)
             else:
                 seg = segment(family, ring[at + net:at + net + snaplen])
                 if seg is not None:
@@ -291,7 +288,8 @@ class ArrivalRing:
     def _count_drops(self) -> None:
         try:
             _packets, drops = _STATS.unpack(self._sock.getsockopt(SOL_PACKET, PACKET_STATISTICS, 8))
-        except OSError:
+        except OSError as exc:  # (the drops go uncounted; the marks stay right: see Coverage)
+            logger.debug("arrival ring: no statistics: error=%s", exc)
             return
         if drops:
             self.dropped += drops
@@ -300,8 +298,8 @@ class ArrivalRing:
     def close(self) -> None:
         try:
             self._ring.close()
-        except (BufferError, ValueError):
-            pass
+        except (BufferError, ValueError) as exc:  # (the socket's close unmaps it with the process)
+            logger.debug("arrival ring: not unmapped: error=%s", exc)
         self._sock.close()
 
 
