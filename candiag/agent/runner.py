@@ -83,9 +83,10 @@ class Agent:
         self.frame_coalesce_s = frame_coalesce_s
         self.channel_coalesce_s = channel_coalesce(model) if channel_coalesce_s is None \
             else channel_coalesce_s
-        #: the tap looks at its socket every channel_coalesce_s (a message is
-        #: stamped by the first look that finds it there) and reads and feeds
-        #: what came every channel_batch_s, as the frame readers do
+        #: the tap reads and feeds what came every channel_batch_s, as the
+        #: frame readers do, each message stamped by its segment's arrival
+        #: (the kernel's), or by the first look, every channel_coalesce_s,
+        #: that finds it there where the kernel's cannot be had
         self.channel_batch_s = max(frame_coalesce_s, self.channel_coalesce_s) \
             if channel_batch_s is None else channel_batch_s
         #: the loop (or a reader) not looking for longer than this is a stall

@@ -163,7 +163,7 @@ class MulticastDrain:
             seconds, nanoseconds = _unpack_timespec(stamp)
             try:
                 msg = decode_datagram(data, seconds + nanoseconds * 1e-9)
-            except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for
+            except Exception as exc:  # noqa: BLE001 - what python-can's recv raises for it
                 self._malformed(data, exc)
                 continue
             if msg.is_fd and not self._fd_frames:

@@ -120,9 +120,11 @@ class MqttTap:
     waits that long after each wake-up before looking at the socket again,
     so that at a few hundred messages a second one wake-up takes several
     (each stamped up to ``coalesce_s`` late; none is lost, the kernel keeps
-    them). With ``batch_s`` as well, it reads only every ``batch_s`` and
-    looks at the socket every ``coalesce_s`` meanwhile, each message stamped
-    by the first look that found it whole (:meth:`_gather`).
+    them). With ``batch_s`` as well, it reads only every ``batch_s``, each
+    message stamped by the kernel's arrival of the TCP segment that
+    completed it (``arrivals``: :mod:`.arrivals`, :meth:`_take_arrivals`),
+    or where that cannot be had by the first look, every ``coalesce_s``,
+    that found it whole (:meth:`_gather`).
 
     :attr:`horizon` is the tap's clock time up to which every message that
     reached the socket has been fed to the sink: the ``now`` of the last
@@ -160,8 +162,8 @@ class MqttTap:
         self.keepalive_s = keepalive_s
         self.sink_error_log_s = sink_error_log_s
         self.coalesce_s = coalesce_s
-        #: with coalesce_s: read and feed only every batch_s, the socket being
-        #: looked at (FIONREAD) every coalesce_s meanwhile (see _read)
+        #: with coalesce_s: read and feed only every batch_s, the messages
+        #: stamped by arrivals or by looks meanwhile (see _read)
         self.batch_s = batch_s
         #: batches stamped by the kernel's arrival of each segment
         #: (:mod:`.arrivals`) rather than by looks, where the system gives it
@@ -214,6 +216,11 @@ class MqttTap:
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
         self._waker: Waker | None = None  # ends any wait of the thread: stop(), flush()
+
+    @property
+    def _batched(self) -> bool:
+        """Reads only every batch_s (see batch_s)."""
+        return bool(self.coalesce_s and self.batch_s > self.coalesce_s)
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> None:
@@ -407,8 +414,7 @@ class MqttTap:
         segments that will come to it (:mod:`.arrivals`) before it
         connects, so that the ring sees the broker's SYN-ACK."""
         self._close_ring()
-        if not (self.arrivals and self.coalesce_s and self.batch_s > self.coalesce_s) \
-                or family not in (socket.AF_INET, socket.AF_INET6):
+        if not (self.arrivals and self._batched) or family not in (socket.AF_INET, socket.AF_INET6):
             return
         try:
             sock.bind(("0.0.0.0" if family == socket.AF_INET else "::", 0))
@@ -443,8 +449,7 @@ class MqttTap:
         decoder = wire.Decoder()
         self._rx = 0
         self._marks.clear()
-        batches = bool(self.coalesce_s and self.batch_s > self.coalesce_s)
-        self.stamped_by = "looks" if batches and self._ring is None else None
+        self.stamped_by = "looks" if self._batched and self._ring is None else None
         try:
             self._send(sock, wire.connect(self.client_id, math.ceil(keepalive)))
             last_rx = last_tx = mono()
@@ -556,20 +561,21 @@ class MqttTap:
         stopped. Leaves ``_expected``."""
         self._expected = until
         timeout_ms = max(0.0, until - time.monotonic()) * 1e3
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, READ_SIZE)
-        except OSError:  # (then a byte ends the wait, as without a batch)
-            pass
+        self._low_water(sock, READ_SIZE)  # (if refused, a byte ends the wait, as without a batch)
         try:
             ready = poller.poll(timeout_ms)
         finally:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, 1)
-            except OSError:
-                pass
+            self._low_water(sock, 1)
         if any(fd != sock.fileno() for fd, _ in ready):
             return self._woken()
         return False
+
+    def _low_water(self, sock: socket.socket, size: int) -> None:
+        """``SO_RCVLOWAT``: the socket is readable once ``size`` bytes wait."""
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, size)
+        except OSError as exc:
+            logger.debug("SO_RCVLOWAT refused: broker=%s bytes=%d error=%s", self.broker, size, exc)
 
     def _take_arrivals(self, up: bool) -> None:
         """Before a read: the marks of the segments the ring saw since the
@@ -628,8 +634,8 @@ class MqttTap:
 
     def _read(self, sock: socket.socket, decoder: wire.Decoder) -> int:
         """One wake-up: read what is there (at most READ_BUDGET), feed every
-        message with one ``now`` (or, for what came by a mark _gather took,
-        that mark's time), advance the horizon. Returns the bytes
+        message with one ``now`` (or, for what came by a mark, an arrival's
+        or a look's, that mark's time), advance the horizon. Returns the bytes
         read (0: there were none), -1 when the budget ran out first (the
         horizon stays). Raises _Closed, ProtocolError or OSError when the
         connection ends."""
