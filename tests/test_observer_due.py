@@ -204,9 +204,9 @@ def test_status_shows_the_detail_of_now_between_evaluations() -> None:
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("path", [ROBOT, DUE], ids=["robot", "bounds"])
 def test_feed_samples_skips_only_feeds_that_change_nothing(seed: int, path: Path) -> None:
-    """The agent does not feed an ok observer the sample it holds again
+    """An ok observer passes over the sample it holds when fed it again
     (the process source returns an alive-only service's last sample between
-    full reads): the transitions are those of feeding every sample."""
+    full reads): the transitions are those of taking every sample."""
     from candiag.agent.wiring import feed_samples, process_observers
 
     model = load_model(path)
@@ -241,7 +241,7 @@ def test_feed_samples_skips_only_feeds_that_change_nothing(seed: int, path: Path
             else:
                 for service, group in by_service.items():
                     for logic in group:
-                        logic.feed(now, samples[service])
+                        logic._update(now, samples[service])  # every sample, none passed over
             if rng.random() < 0.03:  # a repair's reset
                 for logic in observers:
                     logic.reset(now)

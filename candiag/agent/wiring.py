@@ -7,7 +7,7 @@ import logging
 import threading
 from typing import Any, Callable, Mapping
 
-from ..model.types import ConnectionType, Model, ObserverState, ObserverType
+from ..model.types import ConnectionType, Model, ObserverType
 from ..monitor import Monitor
 from ..observers import Calls, Conditional, Periodic, ProcessSample
 from ..observers.base import ObserverLogic
@@ -15,8 +15,6 @@ from ..observers.process import ProcessObserver
 from ..sources.channel import event_mismatch
 
 logger = logging.getLogger(__name__)
-
-OK = ObserverState.OK
 
 Feed = Callable[[float], None]
 CallFeed = Callable[[float, object], None]
@@ -157,13 +155,9 @@ def process_observers(model: Model, logics: Mapping[str, ObserverLogic]) -> dict
 
 def feed_samples(by_service: Mapping[str, list[ProcessObserver]], now: float,
                  samples: Mapping[str, ProcessSample | None]) -> None:
-    """Each process observer its service's sample; not the one it holds
-    again while it is ok (the process source returns an alive-only
-    service's last sample between full reads), which would change nothing
-    there (:meth:`ProcessObserver.feed`): nine of the demo's twelve
-    observers at most samples."""
+    """Each process observer its service's sample (one it holds already is
+    passed over by the observer: :meth:`ProcessObserver.feed`)."""
     for service, observers in by_service.items():
         sample = samples.get(service)
         for observer in observers:
-            if sample is not observer.sample or observer.state is not OK or observer.judges_samples:
-                observer.feed(now, sample)
+            observer.feed(now, sample)

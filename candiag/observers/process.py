@@ -39,9 +39,16 @@ class ProcessObserver(ObserverLogic):
 
     def feed(self, now: float, sample: ProcessSample | None) -> None:
         """``None``: no process found for the service. The sample it holds,
-        fed again while it is ok, changes nothing but ``sampled_at``, which
-        only a bound's violation reads (``judges_samples``): the agent does
-        not feed it again (candiag.agent.wiring.feed_samples)."""
+        fed again while it is ok (the process source returns an alive-only
+        service's last sample between full reads), changes nothing: it is
+        passed over, ``sampled_at`` too, which only a bound's violation
+        reads (``judges_samples``)."""
+        if sample is self.sample and self.state is OK and not self.judges_samples:
+            return
+        self._update(now, sample)
+
+    def _update(self, now: float, sample: ProcessSample | None) -> None:
+        """What a sample changes (:meth:`feed`, once it was not passed over)."""
         if sample is None or not sample.alive or sample.zombie:
             if self.missing_since is None:
                 self.missing_since = now
