@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import select
+import time
 
 
 class Waker:
@@ -87,3 +88,15 @@ class Waker:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
+
+
+def next_beat(period: float, phase: float = 0.0, now: float | None = None,
+              at_least: float = 0.001) -> float:
+    """The first time after ``now + at_least`` (``time.monotonic()``) that
+    is ``phase`` past a multiple of ``period``: the beat that the agent's
+    threads which sleep between batches and ticks wake on, one after
+    another, instead of each at its own time."""
+    if now is None:
+        now = time.monotonic()
+    t = now + at_least - phase
+    return (t // period + 1) * period + phase

@@ -11,7 +11,7 @@ import can
 import pytest
 
 from candiag.agent.core import Phase
-from candiag.agent.runner import Agent
+from candiag.agent.runner import LOOP_PHASE_S, Agent
 from candiag.model import load_model
 
 NODE = """
@@ -29,7 +29,8 @@ def test_while_all_is_well_the_core_ticks_at_idle_tick_and_sampling_keeps_its_pe
     """idle_tick_s 0.2 s, sample_s 0.1 s: a wake-up for a sample alone
     does not tick the core; two ticks while watching with nothing violated
     are idle_tick_s apart by the agent's clock (they were sample_s apart,
-    the core's whole tick at every sample)."""
+    the core's whole tick at every sample), on the loop's beat (but for
+    the first, which may come sooner to put the loop on it)."""
     channel = f"loop-{uuid.uuid4().hex[:8]}"
     path = tmp_path / "loop.yaml"
     path.write_text(NODE.format(channel=channel))
@@ -67,10 +68,12 @@ def test_while_all_is_well_the_core_ticks_at_idle_tick_and_sampling_keeps_its_pe
     calm = [t for (t, well), (_, well_before) in zip(ticks[1:], ticks) if well and well_before]
     assert len(calm) >= 2, ticks  # (the observer came up ok and stayed so)
     gaps = [b - a for (a, wa), (b, wb) in zip(ticks, ticks[1:]) if wa and wb]
-    assert min(gaps) >= 0.2 - 0.002, gaps
+    assert min(gaps[1:]) >= 0.2 - 0.002, gaps
+    beats = [(t - LOOP_PHASE_S) % 0.2 for t, well in ticks[-4:] if well]
+    assert all(b < 0.02 or b > 0.2 - 0.002 for b in beats), beats  # (a wake-up may come late)
     assert len(samples) >= len(ticks)
     sampled_gaps = [b - a for a, b in zip(samples, samples[1:])]
-    assert min(sampled_gaps) >= 0.1 - 0.002
+    assert min(sampled_gaps[1:]) >= 0.1 - 0.002, sampled_gaps
 
 
 SERVICE = """

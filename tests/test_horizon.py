@@ -40,9 +40,10 @@ def virtual(robot):
     sender = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     sources = []
 
-    def make(coalesce_s: float) -> FrameSource:
+    def make(coalesce_s: float, beat_phase_s: float | None = None) -> FrameSource:
         source = FrameSource(robot, "can0", router, lock, coalesce_s=coalesce_s,
-                             factory=lambda **kw: can.Bus(**{**kw, "channel": channel}))
+                             factory=lambda **kw: can.Bus(**{**kw, "channel": channel}),
+                             beat_phase_s=beat_phase_s)
         sources.append(source)
         source.start()
         assert wait_until(lambda: source.bus is not None)
@@ -307,3 +308,40 @@ def test_a_reader_that_keeps_up_never_stalls(robot) -> None:
     monitor.tick(10.3)
     monitor.tick(10.4)
     assert monitor.stalls() == []
+
+
+def test_next_beat_is_the_first_beat_past_the_margin() -> None:
+    from candiag.waker import next_beat
+
+    assert next_beat(0.2, 0.0, now=10.05) == pytest.approx(10.2)
+    assert next_beat(0.2, 0.006, now=10.05) == pytest.approx(10.206)
+    assert next_beat(0.2, 0.006, now=10.206) == pytest.approx(10.406)  # woken on it: the next
+    assert next_beat(0.2, 0.0, now=10.1995) == pytest.approx(10.4)  # within the margin: the next
+    assert next_beat(0.2, 0.0, now=10.1995, at_least=0.0) == pytest.approx(10.2)
+
+
+def test_on_a_beat_the_reader_reads_on_it_and_the_frames_keep_their_gaps(virtual) -> None:
+    """beat_phase_s set: after the first batch the reader wakes on the beat
+    of the monotonic clock (every 0.2 s, ``phase`` past it: half a batch
+    from where a reader sleeping 0.2 s from its first read would read),
+    and a batch read there keeps the gaps the frames came with."""
+    make, sender, monitor, router = virtual
+    routed: list[float] = []
+    route = router.route
+
+    def timed(at, msg):
+        routed.append(time.monotonic())
+        route(at, msg)
+
+    router.route = timed
+    phase = (time.monotonic() + 0.1) % 0.2
+    make(coalesce_s=0.2, beat_phase_s=phase)
+    end = time.monotonic() + 1.3
+    while time.monotonic() < end:
+        sender.send(_sync())
+        time.sleep(0.013)
+    batches = [t for prev, t in zip(routed, routed[1:]) if t - prev > 0.05]
+    assert len(batches) >= 4, routed
+    late = [round((t - phase) % 0.2, 4) for t in batches]
+    assert all(x < 0.03 for x in late), late  # read on the beat (a wake-up may be late)
+    assert monitor.logics["sync"].gap_min >= 0.008  # stamped as they came, not as read

@@ -1062,6 +1062,27 @@ def test_batches_feed_every_message_in_order_stamped_by_the_looks_not_the_reads(
     assert tap.stamped_by == stamped_by
 
 
+def test_on_a_beat_the_batches_are_read_on_it(mosquitto: BrokerAddress, tap_for, publish) -> None:
+    """beat_phase_s: each batch ends on the beat of the monotonic clock
+    (every batch_s, ``phase`` past it), not batch_s after the last read,
+    and every message is still fed, in order."""
+    sink = TimedSink()
+    phase = (time.monotonic() + 0.1) % 0.2
+    tap, _ = tap_for(mosquitto, sink=sink, coalesce_s=0.05, batch_s=0.2, beat_phase_s=phase)
+    pub = publish(mosquitto)
+    sent = 200
+    for n in range(sent):  # ~1.4 s
+        pub.client.publish(EVENT, json.dumps({"n": n}))
+        time.sleep(0.007)
+    pub.send(EVENT, json.dumps({"n": sent}))
+    sink.wait(lambda s: len(s.of("event")) == sent + 1)
+    assert [json.loads(e[3])["n"] for e in sink.of("event")] == list(range(sent + 1))
+    reads = _clusters(sink.fed_at, 0.05)[1:-1]  # (the first before the beat, the last a flush's)
+    assert len(reads) >= 4, reads
+    late = [round((t - phase) % 0.2, 4) for t in reads]
+    assert all(x < 0.03 for x in late), late  # read on the beat (a wake-up may be late)
+
+
 def _voluntary_switches(native_id: int) -> int:
     with open(f"/proc/self/task/{native_id}/status") as f:
         for line in f:

@@ -24,7 +24,7 @@ from ..observers import Heartbeat
 from ..observers.frames import routers_for
 from ..paths import check_path
 from ..report import build_report
-from ..waker import Waker
+from ..waker import Waker, next_beat
 from .control import ControlServer
 from .core import AgentCore, Decision, Phase
 from .eventlog import EventLog, repair_history
@@ -43,6 +43,10 @@ LINK_STATE_S = 1.0
 #: 0.57-0.63 % of a core for the demo's 190 frames/s, 0.40-0.43 % at 200 ms);
 #: monitor.MAX_LAG_S leaves a batch 100 ms to come late
 FRAME_COALESCE_S = 0.2
+#: where the threads wake on their beat (waker.next_beat): the frame
+#: readers first, then the taps, then the loop, which then finds every
+#: reader's horizon just delivered
+FRAMES_PHASE_S, TAP_PHASE_S, LOOP_PHASE_S = 0.0, 0.003, 0.006
 
 
 class Agent:
@@ -106,7 +110,7 @@ class Agent:
                               history=history)
         self.routers = routers_for(model, self.logics)
         self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit,
-                                         coalesce_s=frame_coalesce_s)
+                                         coalesce_s=frame_coalesce_s, beat_phase_s=FRAMES_PHASE_S)
                         for bus, router in self.routers.items()}
         self.sinks: dict[str, ObserverSink] = {}
         self.taps: dict[str, Any] = {}
@@ -185,7 +189,8 @@ class Agent:
                                 monitor=self.monitor)
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
-                          coalesce_s=self.channel_coalesce_s, batch_s=self.channel_batch_s)
+                          coalesce_s=self.channel_coalesce_s, batch_s=self.channel_batch_s,
+                          beat_phase_s=TAP_PHASE_S)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
         self.monitor.set_horizons(
@@ -274,6 +279,7 @@ class Agent:
         next_tick = 0.0
         next_watchdog = 0.0
         looked = None  # when the loop last looked, plus the wait it planned then
+        beat = self.clock is time.monotonic  # the readers' beat is of that clock
         try:
             while not self._stop.is_set():
                 now = self.clock()
@@ -284,8 +290,9 @@ class Agent:
                 if now >= next_sample - 0.002 or ended:  # (a tick as long as the period: every tick)
                     self._waker.watched_ready = False
                     self._sample(now)
-                    next_sample = now + (self.sample_s if self.processes.ends_seen_at_once
-                                         else self.poll_sample_s)
+                    period = self.sample_s if self.processes.ends_seen_at_once \
+                        else self.poll_sample_s
+                    next_sample = next_beat(period, LOOP_PHASE_S, now) if beat else now + period
                 if self.monitor.violated() and self.monitor.settled_by_clock(now) \
                         and not self.monitor.stable(now):
                     flushed = self._flush(now)
@@ -296,7 +303,8 @@ class Agent:
                 # judged at the next tick, at the sample's time)
                 if now >= next_tick - 0.002 or ended or self.monitor.violated() \
                         or self.core.phase is not Phase.WATCHING:
-                    next_tick = now + self.idle_tick_s
+                    next_tick = next_beat(self.idle_tick_s, LOOP_PHASE_S, now) if beat \
+                        else now + self.idle_tick_s
                     with self.lock:
                         decision = self.core.tick(now)
                     if decision is not None:

@@ -48,7 +48,7 @@ import can
 from ..errors import AdapterError
 from ..model.types import Component, Model, ObserverType
 from ..observers.frames import FrameRouter
-from ..waker import Waker
+from ..waker import Waker, next_beat
 from .drain import RecvDrain, MulticastDrain, drain_for
 
 logger = logging.getLogger(__name__)
@@ -147,7 +147,7 @@ class FrameSource:
     def __init__(self, model: Model, bus_id: str, router: FrameRouter, lock: threading.Lock,
                  clock: Callable[[], float] = time.monotonic, factory: BusFactory = can.Bus,
                  on_report: Callable[[str, dict], None] | None = None,
-                 coalesce_s: float = 0.0) -> None:
+                 coalesce_s: float = 0.0, beat_phase_s: float | None = None) -> None:
         if not 0.0 <= coalesce_s < 1.0:
             raise AdapterError(f"bad coalesce_s {coalesce_s!r}: expected 0 <= seconds < 1")
         self.model = model
@@ -175,6 +175,10 @@ class FrameSource:
         self._skip_before: float | None = None
         self.skipped = 0  # frames received before a stall's end, not routed
         self._malformed_before = 0  # counted by the readers closed since
+        #: where not busy, the reader wakes on the beat of the monotonic clock
+        #: (waker.next_beat: every coalesce_s, this far past it); None: each
+        #: sleep coalesce_s from the end of the batch
+        self.beat_phase_s = beat_phase_s
 
     @property
     def malformed(self) -> int:
@@ -365,7 +369,10 @@ class FrameSource:
                 self._last_drain = drained_at
             else:
                 self._horizon = drained_at  # held there while frames may wait unread
-                self._wake.sleep(self._sleep_for(len(batch), drained_at))
+                sleep = self._sleep_for(len(batch), drained_at)
+                if sleep >= coalesce and self.beat_phase_s is not None:  # not busy: on the beat
+                    sleep = next_beat(coalesce, self.beat_phase_s) - time.monotonic()
+                self._wake.sleep(sleep)
 
     def _sleep_for(self, frames: int, drained_at: float | None) -> float:
         """The sleep before the next batch: ``coalesce_s``, or less on a busy

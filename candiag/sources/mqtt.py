@@ -73,7 +73,7 @@ except ImportError:  # pragma: no cover - not POSIX
 
 from ..errors import AdapterError
 from ..monitor import STALL_S
-from ..waker import Waker
+from ..waker import Waker, next_beat
 from . import mqttwire as wire
 from .arrivals import ArrivalRing, open_ring
 from .channel import ChannelSink, call_pair, correlation_id
@@ -140,7 +140,7 @@ class MqttTap:
                  reconnect_min_s: float = 0.1, reconnect_max_s: float = 2.0, *,
                  keepalive_s: float = 10, sink_error_log_s: float = 10.0,
                  coalesce_s: float = 0.0, batch_s: float = 0.0,
-                 arrivals: bool | None = None) -> None:
+                 arrivals: bool | None = None, beat_phase_s: float | None = None) -> None:
         self.host = host
         self.port = int(port)
         self.broker = f"{host}:{self.port}"
@@ -165,6 +165,10 @@ class MqttTap:
         #: with coalesce_s: read and feed only every batch_s, the messages
         #: stamped by arrivals or by looks meanwhile (see _read)
         self.batch_s = batch_s
+        #: where set, a batch ends on the beat of the monotonic clock
+        #: (waker.next_beat: every batch_s, this far past it) rather than
+        #: batch_s after the last read
+        self.beat_phase_s = beat_phase_s
         #: batches stamped by the kernel's arrival of each segment
         #: (:mod:`.arrivals`) rather than by looks, where the system gives it
         #: (None: on the default clock, which the kernel's stamps map onto)
@@ -503,7 +507,8 @@ class MqttTap:
                     # while up: let the next messages gather in the socket for coalesce_s,
                     # or for batch_s looking at them every coalesce_s
                     elif got > 0 and coalesce_s and was_up:
-                        until = last_rx + self.batch_s
+                        until = last_rx + self.batch_s if self.beat_phase_s is None \
+                            else next_beat(self.batch_s, self.beat_phase_s)
                         if keepalive:
                             until = min(until, last_tx + keepalive)  # (a PINGREQ is due then)
                         if (self._wait_batch(sock, poller, until) if self._ring is not None
