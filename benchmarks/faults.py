@@ -797,6 +797,25 @@ def run_sigkill(robot: AgentRobot, scenario: Scenario) -> dict:
 
 
 # -- a run of one scenario, inside its namespace -----------------------------------------
+def record_bus(bus, path: Path) -> Callable[[], None]:
+    """Every frame on the robot's bus into ``path`` (python-can's ASC
+    writer, its own Bus and Notifier) until the function returned is
+    called: with ``--keep``, what a foreign transmitter's trial saw, for
+    ``candiag replay`` or a look at the cadence."""
+    import can
+
+    listener = can.Bus(interface=bus.interface, channel=bus.channel, receive_own_messages=False)
+    writer = can.ASCWriter(str(path))
+    notifier = can.Notifier(listener, [writer])
+
+    def stop() -> None:
+        notifier.stop()
+        writer.stop()
+        listener.shutdown()
+
+    return stop
+
+
 def child_run(name: str, stalls: int, keep: Path | None) -> int:
     scenario = BY_NAME[name]
     bus = recovery._bus()
@@ -825,7 +844,13 @@ def child_run(name: str, stalls: int, keep: Path | None) -> int:
         if name in STALLS_S:
             trials = run_stalls(robot, scenario, stalls)
         elif name in ("foreign-sync", "foreign-tpdo", "flood"):
-            trials = [run_disturbance(robot, scenario)]
+            recording = record_bus(bus, workdir / "bus.asc") if keep is not None and \
+                name != "flood" else None
+            try:
+                trials = [run_disturbance(robot, scenario)]
+            finally:
+                if recording is not None:
+                    recording()
         elif name.startswith("mqtt-"):
             trials = [run_mqtt(robot, scenario)]
         elif name == "broker-kill":
@@ -915,7 +940,8 @@ def main() -> int:
                         help="only these (comma separated)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     parser.add_argument("--keep", type=Path, metavar="DIR",
-                        help="keep each run's event log and logs in DIR")
+                        help="keep each run's event log and logs in DIR (and, for a foreign "
+                             "transmitter, every frame on the bus: bus.asc)")
     parser.add_argument("--child-run", help=argparse.SUPPRESS)
     parser.add_argument("--transmit", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -161,7 +161,7 @@ class Harness:
         agent._sample(now)
         t1 = time.thread_time()
         if agent.monitor.violated() and agent.monitor.settled_by_clock(now) \
-                and not agent.monitor.stable(now):
+                and not agent.monitor.delivered(now):
             pass  # (a flush: never while all is well)
         with agent.lock:
             decision = agent.core.tick(now)

@@ -34,13 +34,15 @@ class Stall:
 class _Source:
     """The observers fed by one batching reader, and how far it lags."""
 
-    __slots__ = ("horizon", "logics", "ids", "name", "armed", "behind")
+    __slots__ = ("horizon", "logics", "ids", "name", "armed", "behind", "judged")
 
     def __init__(self, horizon: Callable[[], float], logics: list[ObserverLogic], name: str) -> None:
         self.horizon, self.logics, self.name = horizon, logics, name
         self.ids = [logic.id for logic in logics]
         self.armed = 0.0  # its observers' last reset
         self.behind: float | None = None  # where it fell more than STALL_S behind
+        #: where its observers were evaluated at the last tick (or reset)
+        self.judged = -float("inf")
 
 
 class Monitor:
@@ -68,7 +70,7 @@ class Monitor:
             self.logics[oid].reset(now)
         if observers is None:
             for source in self._by_horizon:
-                source.armed, source.behind = now, None
+                source.armed, source.behind, source.judged = now, None, now
         self._violated = {oid for oid, l in self.logics.items() if l.state is ObserverState.VIOLATED}
         self.last_change = now
 
@@ -94,7 +96,10 @@ class Monitor:
 
     def tick(self, now: float) -> list[Transition]:
         changes = []
-        groups = [(now, self._at_now)] + [(self._source_at(s, now), s.logics) for s in self._by_horizon]
+        groups = [(now, self._at_now)]
+        for source in self._by_horizon:
+            source.judged = at = self._source_at(source, now)
+            groups.append((at, source.logics))
         for at, logics in groups:
             for logic in logics:
                 if at >= logic.due:  # the check of ObserverLogic.tick, without the call
@@ -138,6 +143,15 @@ class Monitor:
         """The time up to which every observer has had all its input."""
         return min([now] + [_held(s.horizon(), now) for s in self._by_horizon])
 
+    def judged(self, now: float) -> float:
+        """The time up to which every observer has had all its input and
+        been judged on it: :meth:`horizon`, but for each reader no later
+        than where the last :meth:`tick` evaluated its observers. A reader
+        delivers between a tick and the look at its result: its horizon
+        then says more than its observers were asked (one deciding until
+        just after the tick's horizon has not decided yet)."""
+        return min([now] + [min(s.judged, _held(s.horizon(), now)) for s in self._by_horizon])
+
     def notices(self) -> list[Notice]:
         out: list[Notice] = []
         for logic in self._noisy:
@@ -154,8 +168,16 @@ class Monitor:
 
     def stable(self, now: float) -> bool:
         """No observer changed state for the settle time, as far as every
-        source has delivered its input (:meth:`horizon`), and none is
-        deciding (:attr:`ObserverLogic.deciding_until`)."""
+        source has delivered its input and its observers were judged on it
+        (:meth:`judged`), and none is deciding
+        (:attr:`ObserverLogic.deciding_until`)."""
+        judged = self.judged(now)
+        return judged - self.last_change >= self.settle_s and judged >= self.deciding_until
+
+    def delivered(self, now: float) -> bool:
+        """:meth:`stable` once the next tick at ``now`` has judged what the
+        readers have delivered so far (:meth:`horizon`): what the agent
+        waits for after waking its readers, before that tick."""
         horizon = self.horizon(now)
         return horizon - self.last_change >= self.settle_s and horizon >= self.deciding_until
 

@@ -159,14 +159,41 @@ def test_settling_waits_for_the_horizon_and_a_hung_source_is_capped(robot) -> No
     monitor.reset(0.0)
     horizon = [0.0]
     monitor.set_horizons([(lambda: horizon[0], ["sync"])])
-    monitor.last_change = 1.0
     horizon[0] = 1.4
+    monitor.tick(1.6)
+    monitor.last_change = 1.0
     assert monitor.settled_by_clock(1.6) and not monitor.stable(1.6)
+    assert not monitor.delivered(1.6)
     horizon[0] = 1.55
+    assert not monitor.tick(1.6)
     assert monitor.stable(1.6)
     horizon[0] = 0.0  # a reader that hangs holds its observers at most MAX_LAG_S
     assert monitor.horizon(5.0) == pytest.approx(5.0 - MAX_LAG_S)
+    monitor.tick(5.0)
     assert monitor.stable(5.0)
+
+
+def test_what_a_reader_delivers_after_a_tick_is_not_stable_before_a_tick_judged_it(robot) -> None:
+    """An observer deciding until 1.5 (the foreign transmitter's twin
+    watching a window of slots); the tick judged the reader's observers up
+    to 1.45; the reader then delivers up to 1.55. Its horizon is past the
+    decision, its observers are not: stable only after the next tick (the
+    diagnosis once came between the two, the twin undecided, and the
+    healthy drive was reset)."""
+    monitor = Monitor(robot, settle_s=0.5)
+    monitor.reset(0.0)
+    horizon = [1.45]
+    monitor.set_horizons([(lambda: horizon[0], ["sync"])])
+    monitor.tick(1.6)
+    monitor.last_change, monitor.deciding_until = 0.9, 1.5
+    assert not monitor.stable(1.6) and not monitor.delivered(1.6)
+    horizon[0] = 1.55  # (delivered outside the lock, after the tick)
+    assert monitor.delivered(1.6)  # what the agent's flush waits for: a tick is due
+    assert not monitor.stable(1.6)
+    assert monitor.judged(1.6) == pytest.approx(1.45)
+    monitor.tick(1.6)
+    assert monitor.judged(1.6) == pytest.approx(1.55)
+    assert monitor.stable(1.6)
 
 
 def test_the_monitor_collects_the_notices_of_heartbeat_and_emcy_observers(robot) -> None:

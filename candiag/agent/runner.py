@@ -294,7 +294,7 @@ class Agent:
                         else self.poll_sample_s
                     next_sample = next_beat(period, LOOP_PHASE_S, now) if beat else now + period
                 if self.monitor.violated() and self.monitor.settled_by_clock(now) \
-                        and not self.monitor.stable(now):
+                        and not self.monitor.delivered(now):
                     flushed = self._flush(now)
                     self._check_stall(now + self.FLUSH_WAIT_S, flushed)
                     now = flushed
@@ -357,7 +357,7 @@ class Agent:
         for reader in [*self.sources.values(), *self.taps.values()]:
             reader.flush()
         until = now + self.FLUSH_WAIT_S
-        while not self.monitor.stable(now) and now < until:
+        while not self.monitor.delivered(now) and now < until:
             time.sleep(0.0005)
             now = self.clock()
         return now
