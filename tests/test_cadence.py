@@ -307,3 +307,53 @@ def test_the_feed_follows_the_producers_clock_within_its_bounds(model):
         logic.feed(t)
         shortest = min(shortest, logic.period)
     assert shortest == learned * (1 - PERIOD_RANGE)
+
+
+def _pdo_times(path: Path) -> list[float]:
+    import can
+
+    return [m.timestamp for m in can.ASCReader(str(path)) if m.arbitration_id == 0x182]
+
+
+@pytest.mark.parametrize("first", range(5))
+def test_the_period_is_learned_without_a_late_frame_at_either_end_of_the_gaps(model, first):
+    """The robot's SYNC, and the drive's PDO after it, comes 2 ms late
+    every fifth period (and the next one early): wherever the eight gaps
+    that teach the period start, it is 20 ms, not 20 +- 2/8 ms (a slot
+    that drifts a quarter millisecond a period leaves the producer's band
+    within a few while another's frames keep it from following)."""
+    frames = [i * PERIOD + (0.002 if (i + first) % 5 == 0 else 0.0) for i in range(1, 40)]
+    logic = ForeignFrames(model.observers["drive_tpdo1_rate.foreign"])
+    logic.reset(0.0)
+    for t in frames:
+        logic.feed(t)
+    assert logic.learned == pytest.approx(PERIOD, abs=0.0001)
+
+
+def test_a_foreign_transmitter_recorded_on_the_demo_robot_is_told_at_once_and_without_flapping(model):
+    """tests/data/foreign-tpdo-robot.asc: the demo robot's SYNC and the
+    drive's TPDO1 with another transmitter at 100 Hz on the TPDO's id for
+    5 s (benchmarks/faults.py foreign-tpdo, recorded with --keep), its
+    frames some 0.7 ms after the drive's, in the slot's window. The twin
+    learned 20.5 ms there and held the slots still through the collision:
+    it took 3.5 s to decide, and a diagnosis in between, the twin
+    undecided, reset the healthy drive. Now it decides once a window of
+    slots has passed, and stays violated while the transmitter goes on."""
+    frames = _pdo_times(Path(__file__).parent / "data" / "foreign-tpdo-robot.asc")
+    logic = ForeignFrames(model.observers["drive_tpdo1_rate.foreign"])
+    logic.reset(0.0)
+    states, tick = [], frames[0]
+    for t in frames:
+        while tick + 0.01 <= t:
+            tick += 0.01
+            logic.due = 0.0
+            logic.tick(tick)
+            states.append((tick - frames[0], logic.state))
+        logic.feed(t)
+    learned = next(at for at, s in states if s is OK)
+    deciding = next(at for at, s in states if s is UNKNOWN and at > learned)
+    violated = next(at for at, s in states if s is VIOLATED)
+    assert violated - deciding < (WINDOW_SLOTS + 10) * PERIOD
+    assert logic.learned == pytest.approx(PERIOD, abs=0.0002)
+    until = deciding + 4.0  # (the transmitter's 5 s end some 4.7 s after it began to decide)
+    assert all(s is VIOLATED for at, s in states if violated <= at <= until)

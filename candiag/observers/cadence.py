@@ -13,8 +13,10 @@ twin of this type on the bus's foreign transmitter (``OBSERVER.foreign``).
 
 How it reads the frames:
 
-- **Learning**: the first :data:`LEARN_GAPS` gaps give the period (their
-  mean: a late frame's two gaps cancel) and the jitter, if they are alike (within :data:`LEARN_SPREAD`
+- **Learning**: the first :data:`LEARN_GAPS` gaps give the period (the
+  median of the mean gap between every two of their frames: late frames
+  count for nothing, where the mean of the gaps takes in the lateness of
+  the first or the last) and the jitter, if they are alike (within :data:`LEARN_SPREAD`
   of the median) and within the observer's bounds; else it learns on.
   After :data:`LEARN_GIVE_UP` gaps without a cadence the stream is
   irregular (an event-driven frame): nothing beside a cadence can be told,
@@ -122,6 +124,22 @@ def _hit_band(tolerance: float, jitter: float) -> float:
     band = 3 * jitter + HIT_MARGIN_S
     band = band if band > HIT_MIN_S else HIT_MIN_S
     return band if band < tolerance else tolerance
+
+
+def _median_slope(gaps: "deque[float] | list[float]") -> float:
+    """The period of the frames ``gaps`` apart: the median, over every two
+    of the frames, of the time between them over the periods between them
+    (Theil and Sen's estimator of a line's slope). Frames late or early are
+    outliers to it up to some three in ten; the mean of the gaps, the span
+    over their count, takes in all of a late first or last frame (the
+    robot's SYNC, 2 ms late every fifth period, gave 19.6-20.5 ms for 20)."""
+    times = [0.0]
+    for gap in gaps:
+        times.append(times[-1] + gap)
+    slopes = sorted((times[j] - times[i]) / (j - i)
+                    for i in range(len(times)) for j in range(i + 1, len(times)))
+    mid = len(slopes) // 2
+    return slopes[mid] if len(slopes) % 2 else (slopes[mid - 1] + slopes[mid]) / 2
 
 
 class ForeignFrames(ObserverLogic):
@@ -240,6 +258,8 @@ class ForeignFrames(ObserverLogic):
             if not self.extras:  # and its jitter, while nothing else is about
                 self.jitter += JITTER_GAIN * (abs(dev) - self.jitter)
             self.slot += PHASE_GAIN * dev
+        elif hit:  # and one within the producer's jitter among others: the phase, not the period
+            self.slot += PHASE_GAIN * dev
         self.slot += passed * period
         self.in_slot, self.closest = 0, INF
         if not hit or passed > 1:
@@ -289,8 +309,7 @@ class ForeignFrames(ObserverLogic):
         median = gaps[len(gaps) // 2]
         if median > 0 and self.min_gap <= median <= self.max_gap and \
                 all(abs(g - median) <= LEARN_SPREAD * median for g in gaps):
-            # the span over the gaps, not their median: a late frame's two gaps cancel
-            self.period = self.learned = sum(gaps) / len(gaps)
+            self.period = self.learned = _median_slope(self._learn)
             self.jitter = sum(abs(g - median) for g in gaps) / len(gaps) / 2
             self._lock(now)
         elif self._gaps_seen >= LEARN_GIVE_UP:
