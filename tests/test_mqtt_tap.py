@@ -1083,6 +1083,34 @@ def test_on_a_beat_the_batches_are_read_on_it(mosquitto: BrokerAddress, tap_for,
     assert all(x < 0.03 for x in late), late  # read on the beat (a wake-up may be late)
 
 
+def test_on_a_beat_the_keepalive_goes_with_a_batch(mosquitto: BrokerAddress, tap_for,
+                                                   publish) -> None:
+    """keepalive_s 2 on a beat of 0.2 s: each PINGREQ is sent at a batch's
+    end, on the beat (not at a wake-up of its own 2 s after the last),
+    before the keepalive runs out, and the broker keeps the connection."""
+    phase = 0.01
+    tap, sink = tap_for(mosquitto, sink=TimedSink(), coalesce_s=0.05, batch_s=0.2,
+                        beat_phase_s=phase, keepalive_s=2)
+    pings: list[float] = []
+    send = tap._send
+
+    def timed(sock, data):
+        if data == mqttwire.PINGREQ_PACKET:
+            pings.append(time.monotonic())
+        send(sock, data)
+
+    tap._send = timed
+    pub = publish(mosquitto)
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end:  # (a batch needs something to read)
+        pub.client.publish(EVENT, b"{}")
+        time.sleep(0.02)
+    assert len(pings) >= 2, pings
+    assert all((t - phase) % 0.2 < 0.03 for t in pings), [(t - phase) % 0.2 for t in pings]
+    assert all(1.5 < b - a <= 2.0 for a, b in zip(pings, pings[1:])), pings
+    assert sink.channel() == [True]
+
+
 def _voluntary_switches(native_id: int) -> int:
     with open(f"/proc/self/task/{native_id}/status") as f:
         for line in f:

@@ -109,7 +109,8 @@ class MqttTap:
     ``candiag-tap-<pid>-<random>``; the session is clean, so nothing is
     queued for the tap while it is away. ``keepalive_s`` bounds how long a
     silent (hung) broker goes unnoticed (about 1.5 times it): the tap sends
-    PINGREQ when it sent nothing for ``keepalive_s`` and drops a connection
+    PINGREQ when it sent nothing for ``keepalive_s`` (on a beat, with the
+    batch before that, ``beat_phase_s``) and drops a connection
     on which nothing came for 1.5 × ``keepalive_s`` (the TCP connect and
     each acknowledgement are held to the same bound; 0 turns the keepalive
     off, the bound is then 10 s). It may be fractional (the broker is told
@@ -444,6 +445,10 @@ class MqttTap:
         assert waker is not None
         mono = time.monotonic
         keepalive = self.keepalive_s
+        # on a beat, a PINGREQ due before the next batch's end goes with this
+        # one's (a wake-up of its own every keepalive_s was one in ten)
+        ping_at = keepalive - 1.5 * self.batch_s if self.beat_phase_s is not None and \
+            self._batched and keepalive > 3 * self.batch_s else keepalive
         answer_s = self._answer_s()
         coalesce_s = self.coalesce_s
         sock_fd = sock.fileno()
@@ -471,7 +476,7 @@ class MqttTap:
                     if keepalive:
                         if t - last_rx >= answer_s:
                             return f"keepalive timeout: nothing from the broker for {answer_s:g} s"
-                        if t - last_tx >= keepalive:
+                        if t - last_tx >= ping_at:
                             self._send(sock, wire.PINGREQ_PACKET)
                             last_tx = t
                         timeout_ms: float | None = (
