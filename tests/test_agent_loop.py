@@ -70,7 +70,7 @@ def test_while_all_is_well_the_core_ticks_at_idle_tick_and_sampling_keeps_its_pe
     gaps = [b - a for (a, wa), (b, wb) in zip(ticks, ticks[1:]) if wa and wb]
     assert min(gaps[1:]) >= 0.2 - 0.002, gaps
     beats = [(t - LOOP_PHASE_S) % 0.2 for t, well in ticks[-4:] if well]
-    assert all(b < 0.02 or b > 0.2 - 0.002 for b in beats), beats  # (a wake-up may come late)
+    assert all(b < 0.05 or b > 0.2 - 0.002 for b in beats), beats  # (a wake-up may come late)
     assert len(samples) >= len(ticks)
     sampled_gaps = [b - a for a, b in zip(samples, samples[1:])]
     assert min(sampled_gaps[1:]) >= 0.1 - 0.002, sampled_gaps

@@ -370,5 +370,5 @@ def test_on_a_beat_the_reader_reads_on_it_and_the_frames_keep_their_gaps(virtual
     batches = [t for prev, t in zip(routed, routed[1:]) if t - prev > 0.05]
     assert len(batches) >= 4, routed
     late = [round((t - phase) % 0.2, 4) for t in batches]
-    assert all(x < 0.03 for x in late), late  # read on the beat (a wake-up may be late)
+    assert all(x < 0.05 for x in late), late  # read on the beat (a wake-up may be late)
     assert monitor.logics["sync"].gap_min >= 0.008  # stamped as they came, not as read

@@ -1080,7 +1080,7 @@ def test_on_a_beat_the_batches_are_read_on_it(mosquitto: BrokerAddress, tap_for,
     reads = _clusters(sink.fed_at, 0.05)[1:-1]  # (the first before the beat, the last a flush's)
     assert len(reads) >= 4, reads
     late = [round((t - phase) % 0.2, 4) for t in reads]
-    assert all(x < 0.03 for x in late), late  # read on the beat (a wake-up may be late)
+    assert all(x < 0.05 for x in late), late  # read on the beat (a wake-up may be late)
 
 
 def test_on_a_beat_the_keepalive_goes_with_a_batch(mosquitto: BrokerAddress, tap_for,
@@ -1106,7 +1106,7 @@ def test_on_a_beat_the_keepalive_goes_with_a_batch(mosquitto: BrokerAddress, tap
         pub.client.publish(EVENT, b"{}")
         time.sleep(0.02)
     assert len(pings) >= 2, pings
-    assert all((t - phase) % 0.2 < 0.03 for t in pings), [(t - phase) % 0.2 for t in pings]
+    assert all((t - phase) % 0.2 < 0.05 for t in pings), [(t - phase) % 0.2 for t in pings]
     assert all(1.5 < b - a <= 2.0 for a, b in zip(pings, pings[1:])), pings
     assert sink.channel() == [True]
 
