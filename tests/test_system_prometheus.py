@@ -32,7 +32,10 @@ needs_prometheus = pytest.mark.skipif(
 
 #: inside the demo's own network namespace: nothing else listens there
 METRICS_PORT, PROMETHEUS_PORT = 9464, 9090
-SCRAPE = "200ms"
+#: the drive is abnormal from its diagnosis until it recovered, some 200 ms in
+#: the demo (silence-drive: diagnosed 869-879 ms after the fault, recovered
+#: 1071-1072): scrapes every 100 ms see it at least once
+SCRAPE = "100ms"
 CONFIG = f"""
 global:
   scrape_interval: {SCRAPE}
