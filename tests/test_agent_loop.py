@@ -11,7 +11,7 @@ import can
 import pytest
 
 from candiag.agent.core import Phase
-from candiag.agent.runner import LOOP_PHASE_S, Agent
+from candiag.agent.runner import BEAT_STEP_S, Agent
 from candiag.model import load_model
 
 NODE = """
@@ -68,12 +68,17 @@ def test_while_all_is_well_the_core_ticks_at_idle_tick_and_sampling_keeps_its_pe
     calm = [t for (t, well), (_, well_before) in zip(ticks[1:], ticks) if well and well_before]
     assert len(calm) >= 2, ticks  # (the observer came up ok and stayed so)
     gaps = [b - a for (a, wa), (b, wb) in zip(ticks, ticks[1:]) if wa and wb]
-    assert min(gaps[1:]) >= 0.2 - 0.002, gaps
-    beats = [(t - LOOP_PHASE_S) % 0.2 for t, well in ticks[-4:] if well]
+    # (on the beat: a wake-up that came late shortens the gap after it by as much)
+    assert min(gaps[1:]) >= 0.2 - 0.05, gaps
+    assert sorted(gaps)[len(gaps) // 2] == pytest.approx(0.2, abs=0.01), gaps
+    assert agent.loop_phase_s == BEAT_STEP_S  # after the one bus's reader
+    beats = [(t - agent.loop_phase_s) % 0.2 for t, well in ticks[-4:] if well]
     assert all(b < 0.05 or b > 0.2 - 0.002 for b in beats), beats  # (a wake-up may come late)
     assert len(samples) >= len(ticks)
     sampled_gaps = [b - a for a, b in zip(samples, samples[1:])]
-    assert min(sampled_gaps[1:]) >= 0.1 - 0.002, sampled_gaps
+    assert min(sampled_gaps[1:]) >= 0.1 - 0.05, sampled_gaps
+    assert sorted(sampled_gaps)[len(sampled_gaps) // 2] == pytest.approx(0.1, abs=0.005)
+    assert len(samples) <= 2.0 / 0.1 + 2  # never more often than its period
 
 
 SERVICE = """
@@ -147,3 +152,30 @@ def test_give_back_memory_returns_the_heap_that_start_up_freed():
     after = me.memory_info().rss
     assert before - after > 10 * 2**20, (before, after)
     assert keep[-1] == 19999 % 256
+
+
+TWO_BUSES = """
+name: two
+buses:
+  can0: {{interface: virtual, channel: {channel}a, bitrate: 500000}}
+  can1: {{interface: virtual, channel: {channel}b, bitrate: 500000}}
+nodes:
+  drive: {{node_id: 2, bus: can0, heartbeat_ms: 50}}
+  arm: {{node_id: 3, bus: can1, heartbeat_ms: 50}}
+observers:
+  drive_heartbeat: {{type: heartbeat, node: drive, mandatory: true}}
+  arm_heartbeat: {{type: heartbeat, node: arm, mandatory: true}}
+"""
+
+
+def test_each_reader_has_a_place_of_its_own_on_the_beat_and_the_loop_comes_after(tmp_path):
+    """Two buses: their readers wake 3 ms apart on the beat (at one instant
+    they would wait for each other's GIL), the loop after both."""
+    path = tmp_path / "two.yaml"
+    path.write_text(TWO_BUSES.format(channel=f"beat-{uuid.uuid4().hex[:8]}"))
+    agent = Agent(load_model(path), event_log=tmp_path / "events.jsonl", socket_path=None,
+                  log_dir=tmp_path / "logs")
+    phases = sorted(source.beat_phase_s for source in agent.sources.values())
+    assert phases == pytest.approx([0.0, BEAT_STEP_S])
+    assert agent.loop_phase_s == pytest.approx(2 * BEAT_STEP_S)
+    agent.log.close()

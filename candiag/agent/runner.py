@@ -44,9 +44,12 @@ LINK_STATE_S = 1.0
 #: monitor.MAX_LAG_S leaves a batch 100 ms to come late
 FRAME_COALESCE_S = 0.2
 #: where the threads wake on their beat (waker.next_beat): the frame
-#: readers first, then the taps, then the loop, which then finds every
-#: reader's horizon just delivered
-FRAMES_PHASE_S, TAP_PHASE_S, LOOP_PHASE_S = 0.0, 0.003, 0.006
+#: readers first, one after another, then the taps, then the loop, which
+#: then finds every reader's horizon just delivered, each this far after
+#: the one before (threads woken at one instant wait for the GIL: their
+#: wake-ups tripled, for no CPU saved); the demo: its bus on the beat, the
+#: tap 3 ms after, the loop 6 ms after
+BEAT_STEP_S = 0.003
 
 
 class Agent:
@@ -110,8 +113,10 @@ class Agent:
                               history=history)
         self.routers = routers_for(model, self.logics)
         self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit,
-                                         coalesce_s=frame_coalesce_s, beat_phase_s=FRAMES_PHASE_S)
-                        for bus, router in self.routers.items()}
+                                         coalesce_s=frame_coalesce_s, beat_phase_s=i * BEAT_STEP_S)
+                        for i, (bus, router) in enumerate(self.routers.items())}
+        #: where on the beat the loop wakes: after every reader's (set as the taps start)
+        self.loop_phase_s = len(self.sources) * BEAT_STEP_S
         self.sinks: dict[str, ObserverSink] = {}
         self.taps: dict[str, Any] = {}
         self.by_service = process_observers(model, self.logics)
@@ -190,9 +195,10 @@ class Agent:
             tap = MqttTap(comp.params["host"], comp.params["port"], events, calls, sink,
                           clock=self.clock, reconnect_min_s=0.05, reconnect_max_s=0.5, keepalive_s=2,
                           coalesce_s=self.channel_coalesce_s, batch_s=self.channel_batch_s,
-                          beat_phase_s=TAP_PHASE_S)
+                          beat_phase_s=(len(self.sources) + len(self.taps)) * BEAT_STEP_S)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
+        self.loop_phase_s = (len(self.sources) + len(self.taps)) * BEAT_STEP_S
         self.monitor.set_horizons(
             [(_horizon(source), fed_by(self.model, bus))
              for bus, source in self.sources.items()]
@@ -292,7 +298,7 @@ class Agent:
                     self._sample(now)
                     period = self.sample_s if self.processes.ends_seen_at_once \
                         else self.poll_sample_s
-                    next_sample = next_beat(period, LOOP_PHASE_S, now) if beat else now + period
+                    next_sample = next_beat(period, self.loop_phase_s, now) if beat else now + period
                 if self.monitor.violated() and self.monitor.settled_by_clock(now) \
                         and not self.monitor.delivered(now):
                     flushed = self._flush(now)
@@ -303,7 +309,7 @@ class Agent:
                 # judged at the next tick, at the sample's time)
                 if now >= next_tick - 0.002 or ended or self.monitor.violated() \
                         or self.core.phase is not Phase.WATCHING:
-                    next_tick = next_beat(self.idle_tick_s, LOOP_PHASE_S, now) if beat \
+                    next_tick = next_beat(self.idle_tick_s, self.loop_phase_s, now) if beat \
                         else now + self.idle_tick_s
                     with self.lock:
                         decision = self.core.tick(now)
