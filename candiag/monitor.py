@@ -171,19 +171,21 @@ class Monitor:
         source has delivered its input and its observers were judged on it
         (:meth:`judged`), and none is deciding
         (:attr:`ObserverLogic.deciding_until`)."""
-        judged = self.judged(now)
-        return judged - self.last_change >= self.settle_s and judged >= self.deciding_until
+        return self._settled_at(self.judged(now))
 
     def delivered(self, now: float) -> bool:
         """:meth:`stable` once the next tick at ``now`` has judged what the
         readers have delivered so far (:meth:`horizon`): what the agent
         waits for after waking its readers, before that tick."""
-        horizon = self.horizon(now)
-        return horizon - self.last_change >= self.settle_s and horizon >= self.deciding_until
+        return self._settled_at(self.horizon(now))
 
     def settled_by_clock(self, now: float) -> bool:
         """The settle time is over by the clock, whatever the horizons."""
-        return now - self.last_change >= self.settle_s and now >= self.deciding_until
+        return self._settled_at(now)
+
+    def _settled_at(self, t: float) -> bool:
+        """As of ``t``: no change for the settle time, and none deciding."""
+        return t - self.last_change >= self.settle_s and t >= self.deciding_until
 
     def all_ok(self) -> bool:
         return all(l.state is ObserverState.OK for l in self.logics.values())

@@ -115,8 +115,6 @@ class Agent:
         self.sources = {bus: FrameSource(model, bus, router, self.lock, clock, on_report=self.emit,
                                          coalesce_s=frame_coalesce_s, beat_phase_s=i * BEAT_STEP_S)
                         for i, (bus, router) in enumerate(self.routers.items())}
-        #: where on the beat the loop wakes: after every reader's (set as the taps start)
-        self.loop_phase_s = len(self.sources) * BEAT_STEP_S
         self.sinks: dict[str, ObserverSink] = {}
         self.taps: dict[str, Any] = {}
         self.by_service = process_observers(model, self.logics)
@@ -143,6 +141,12 @@ class Agent:
         #: how late the loop woke last time, past the wait it asked for (s)
         self.loop_lag_s = 0.0
         self._link_states: dict[str, tuple[float, dict | None]] = {}  # channel -> (read at, state)
+
+    @property
+    def loop_phase_s(self) -> float:
+        """Where on the beat the loop wakes: after every reader's (the
+        buses', then the taps', BEAT_STEP_S apart)."""
+        return (len(self.sources) + len(self.taps)) * BEAT_STEP_S
 
     # -- events ----------------------------------------------------------------
     def emit(self, verb: str, fields: dict) -> None:
@@ -198,7 +202,6 @@ class Agent:
                           beat_phase_s=(len(self.sources) + len(self.taps)) * BEAT_STEP_S)
             self.sinks[cid], self.taps[cid] = sink, tap
             tap.start()
-        self.loop_phase_s = (len(self.sources) + len(self.taps)) * BEAT_STEP_S
         self.monitor.set_horizons(
             [(_horizon(source), fed_by(self.model, bus))
              for bus, source in self.sources.items()]
