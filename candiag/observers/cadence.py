@@ -254,11 +254,12 @@ class ForeignFrames(ObserverLogic):
             period += PERIOD_GAIN * dev  # min(hi, max(lo, period)), written out:
             period = period if period > lo else lo
             self.period = period = period if period < hi else hi
-        if alone:  # a cadence beside it, the producer's or another's, keeps the slots
-            if not self.extras:  # and its jitter, while nothing else is about
-                self.jitter += JITTER_GAIN * (abs(dev) - self.jitter)
-            self.slot += PHASE_GAIN * dev
-        elif hit:  # and one within the producer's jitter among others: the phase, not the period
+        if alone and not self.extras:  # its jitter, while nothing else is about
+            self.jitter += JITTER_GAIN * (abs(dev) - self.jitter)
+        # the phase: a cadence alone in the window (the producer's or another's)
+        # keeps the slots, and so does a frame within the producer's jitter
+        # among others' (not the period: another's steady cadence would pull it)
+        if alone or hit:
             self.slot += PHASE_GAIN * dev
         self.slot += passed * period
         self.in_slot, self.closest = 0, INF

@@ -207,8 +207,7 @@ class Coverage:
         if received > self.covered:
             self.covered = received
             if self._ahead:
-                self.fill()
-                self._ahead = [(s, e) for s, e in self._ahead if e > self.covered]
+                self.fill()  # (what is left starts past the covered end)
 
     def fill(self) -> int:
         """Take in the segments after a gap that the covered end reached."""
