@@ -216,6 +216,7 @@ class MqttTap:
         self._expected = math.inf
         self._sock: socket.socket | None = None
         self._ring: ArrivalRing | None = None
+        self._lowat = 1  # the connection's SO_RCVLOWAT, as last set
         self._started = False
         self._stopped = False
         self._stop_event = threading.Event()
@@ -457,6 +458,7 @@ class MqttTap:
         poller.register(waker.fileno(), select.POLLIN)
         decoder = wire.Decoder()
         self._rx = 0
+        self._lowat = 1  # (a new socket's SO_RCVLOWAT)
         self._marks.clear()
         self.stamped_by = "looks" if self._batched and self._ring is None else None
         try:
@@ -490,6 +492,7 @@ class MqttTap:
                     timeout_ms = (last_rx + answer_s - t) * 1e3
                 if not coalesced:
                     expected = math.inf if timeout_ms is None else t + max(0.0, timeout_ms) / 1e3
+                    self._low_water(sock, 1)  # (a batch's: any byte ends this wait)
                     ready = poller.poll(None if timeout_ms is None else max(0.0, timeout_ms))
                     if not ready:
                         continue
@@ -572,20 +575,24 @@ class MqttTap:
         self._expected = until
         timeout_ms = max(0.0, until - time.monotonic()) * 1e3
         self._low_water(sock, READ_SIZE)  # (if refused, a byte ends the wait, as without a batch)
-        try:
-            ready = poller.poll(timeout_ms)
-        finally:
-            self._low_water(sock, 1)
+        ready = poller.poll(timeout_ms)
         if any(fd != sock.fileno() for fd, _ in ready):
             return self._woken()
         return False
 
     def _low_water(self, sock: socket.socket, size: int) -> None:
-        """``SO_RCVLOWAT``: the socket is readable once ``size`` bytes wait."""
+        """``SO_RCVLOWAT``: the socket is readable once ``size`` bytes wait.
+        Set where it changes only: batch after batch it stays at READ_SIZE,
+        and the wait for a first byte puts it back to 1 (two system calls a
+        batch otherwise)."""
+        if size == self._lowat:
+            return
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVLOWAT, size)
         except OSError as exc:
             logger.debug("SO_RCVLOWAT refused: broker=%s bytes=%d error=%s", self.broker, size, exc)
+            return
+        self._lowat = size
 
     def _take_arrivals(self, up: bool) -> None:
         """Before a read: the marks of the segments the ring saw since the
