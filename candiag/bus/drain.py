@@ -42,9 +42,14 @@ MAX_DATAGRAM = 4096
 _INF = float("inf")
 _new = object.__new__
 try:
+    from msgpack import UnpackException as _UnpackException
     from msgpack import unpackb as _unpackb
 except ImportError:  # python-can's udp_multicast needs it too: no MulticastDrain then
     _unpackb = None
+    _UnpackException = ValueError
+#: what a datagram that is no frame python-can's sender packs raises in
+#: decode_datagram's own path (msgpack's errors, no mapping, a key missing)
+_NOT_OURS = (_UnpackException, ValueError, TypeError, KeyError)
 
 
 class MulticastFrame:
@@ -98,7 +103,7 @@ def decode_datagram(datagram: bytes, timestamp: float) -> MulticastFrame | can.M
             frame.dlc, frame.data, frame.is_fd = dlc, data, fd
             frame.bitrate_switch, frame.error_state_indicator = brs, esi
             return frame
-    except Exception:  # noqa: BLE001 - no frame python-can's sender packs: python-can judges it
+    except _NOT_OURS:  # no frame python-can's sender packs: python-can's own code judges it
         pass
     from can.interfaces.udp_multicast.utils import unpack_message
 
