@@ -27,11 +27,13 @@ def model():
 
 
 def _run(model, frames: list[float], observer: str = "sync.foreign", every_tick: bool = True,
-         tick_s: float = 0.01, heartbeats: list[tuple[float, bytes]] = ()) -> list[tuple[float, ObserverState, str]]:
+         tick_s: float = 0.01, heartbeats: list[tuple[float, bytes]] = (),
+         logic: ForeignFrames | None = None) -> list[tuple[float, ObserverState, str]]:
     """Feeds ``frames`` (times) and the producing node's ``heartbeats``
     (time, data) in order, ticking every ``tick_s`` between them and for a
-    while after the last; the transitions as (at, state, detail)."""
-    logic = ForeignFrames(model.observers[observer])
+    while after the last; the transitions as (at, state, detail).
+    ``logic``: the observer to feed (else a new one of ``observer``)."""
+    logic = logic or ForeignFrames(model.observers[observer])
     logic.reset(0.0)
     out, tick = [], 0.0
 
@@ -340,20 +342,12 @@ def test_a_foreign_transmitter_recorded_on_the_demo_robot_is_told_at_once_and_wi
     undecided, reset the healthy drive. Now it decides once a window of
     slots has passed, and stays violated while the transmitter goes on."""
     frames = _pdo_times(Path(__file__).parent / "data" / "foreign-tpdo-robot.asc")
+    assert frames[0] < 0.01  # (the recording's times count from its start, as _run's ticks)
     logic = ForeignFrames(model.observers["drive_tpdo1_rate.foreign"])
-    logic.reset(0.0)
-    states, tick = [], frames[0]
-    for t in frames:
-        while tick + 0.01 <= t:
-            tick += 0.01
-            logic.due = 0.0
-            logic.tick(tick)
-            states.append((tick - frames[0], logic.state))
-        logic.feed(t)
-    learned = next(at for at, s in states if s is OK)
-    deciding = next(at for at, s in states if s is UNKNOWN and at > learned)
-    violated = next(at for at, s in states if s is VIOLATED)
+    transitions = _run(model, frames, logic=logic)
+    assert _states(transitions)[:3] == [OK, UNKNOWN, VIOLATED]
+    deciding, violated = transitions[1][0], transitions[2][0]
     assert violated - deciding < (WINDOW_SLOTS + 10) * PERIOD
     assert logic.learned == pytest.approx(PERIOD, abs=0.0002)
     until = deciding + 4.0  # (the transmitter's 5 s end some 4.7 s after it began to decide)
-    assert all(s is VIOLATED for at, s in states if violated <= at <= until)
+    assert all(at > until for at, _, _ in transitions[3:])  # violated all the while
